@@ -1,0 +1,72 @@
+"""Atomic file writing: a reader sees the old file or the complete new one, never a partial write."""
+
+from __future__ import annotations
+
+import os
+import secrets
+from collections.abc import Callable
+from pathlib import Path
+from typing import BinaryIO
+
+import numpy as np
+
+__all__ = ["atomic_save_npz", "atomic_write", "atomic_write_bytes"]
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make a rename inside ``folder`` durable (POSIX only; a no-op elsewhere)."""
+    if os.name != "posix":
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path: str | os.PathLike[str], writer: Callable[[BinaryIO], None]) -> Path:
+    """Write ``path`` atomically: ``writer(f)`` fills a temp file beside it, then flush, fsync, rename.
+
+    The parent folder is created if needed and fsynced after the rename. The temp file gets the usual
+    permissions (0o666 minus the umask). On any error the temp file is removed and ``path`` is left as it
+    was. Returns ``path`` as a ``Path``.
+    """
+    path = Path(path)
+    folder = path.parent
+    folder.mkdir(parents=True, exist_ok=True)
+    while True:
+        tmp = folder / f".{path.name}.{secrets.token_hex(6)}.tmp"
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
+            break
+        except FileExistsError:
+            continue
+    try:
+        with os.fdopen(fd, "wb") as f:
+            writer(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(folder)
+    return path
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
+    """Atomically replace ``path`` with ``data``."""
+    return atomic_write(path, lambda f: f.write(data))
+
+
+def atomic_save_npz(path: str | os.PathLike[str], *, compress: bool = False, **arrays: np.ndarray) -> Path:
+    """Atomically write ``arrays`` as an ``.npz`` at exactly ``path`` (no ``.npz`` suffix is added).
+
+    Object arrays are refused so that the file always loads with ``np.load(..., allow_pickle=False)``.
+    ``compress`` selects zip deflate (smaller, much slower for large frame arrays).
+    """
+    for name, arr in arrays.items():
+        if np.asarray(arr).dtype.hasobject:
+            raise TypeError(f"array {name!r} has dtype object; it would need pickle to load")
+    save = np.savez_compressed if compress else np.savez
+    return atomic_write(path, lambda f: save(f, **arrays))

@@ -1,0 +1,1 @@
+"""Network building blocks: encoders (ConvMAE, MAE, CNN), the RSSM, MLP heads."""

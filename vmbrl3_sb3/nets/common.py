@@ -1,0 +1,63 @@
+"""Small shared pieces: the MLP used by every head, 2D sin-cos positions, a transformer stack."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def mlp(in_dim: int, out_dim: int, units: int, layers: int, norm: bool = True) -> nn.Sequential:
+    """``layers`` hidden layers of ``units`` (Linear -> LayerNorm -> ELU, as DreamerV2), then a linear output."""
+    mods: list[nn.Module] = []
+    dim = in_dim
+    for _ in range(layers):
+        mods.append(nn.Linear(dim, units, bias=not norm))
+        if norm:
+            mods.append(nn.LayerNorm(units))
+        mods.append(nn.ELU())
+        dim = units
+    mods.append(nn.Linear(dim, out_dim))
+    return nn.Sequential(*mods)
+
+
+def sincos_2d(grid: int, dim: int) -> torch.Tensor:
+    """Fixed 2D sin-cos positional embedding (MAE), shape (grid*grid, dim); dim divisible by 4."""
+    if dim % 4:
+        raise ValueError(f"sin-cos embedding needs a width divisible by 4, got {dim}")
+    quarter = dim // 4
+    omega = 1.0 / (10000 ** (torch.arange(quarter, dtype=torch.float32) / quarter))
+    coords = torch.arange(grid, dtype=torch.float32)
+    yy, xx = torch.meshgrid(coords, coords, indexing="ij")
+    out_y = yy.reshape(-1, 1) * omega[None]
+    out_x = xx.reshape(-1, 1) * omega[None]
+    return torch.cat([out_y.sin(), out_y.cos(), out_x.sin(), out_x.cos()], dim=1)
+
+
+def transformer(width: int, heads: int, depth: int) -> nn.TransformerEncoder:
+    """Pre-norm transformer blocks (MHSA + GELU MLP of ratio 4), input (N, L, width)."""
+    layer = nn.TransformerEncoderLayer(
+        d_model=width,
+        nhead=heads,
+        dim_feedforward=4 * width,
+        dropout=0.0,
+        activation="gelu",
+        batch_first=True,
+        norm_first=True,
+    )
+    return nn.TransformerEncoder(layer, num_layers=depth, enable_nested_tensor=False)
+
+
+def init_linear(module: nn.Module) -> None:
+    """Xavier-uniform weights and zero biases for every Linear in ``module`` (MAE's init)."""
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.xavier_uniform_(m.weight)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+
+def param_count(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+__all__ = ["mlp", "sincos_2d", "transformer", "init_linear", "param_count"]

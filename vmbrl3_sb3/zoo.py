@@ -1,0 +1,139 @@
+"""The zoo: hyperparameters per env id (``zoo_configs/vmbrl3.yml``) and named pre-trained checkpoints
+(``zoo_configs/pretrained.yml``).
+
+A checkpoint name resolves, in order, to the local cache (``$VMBRL3_HOME``, default ``~/.cache/vmbrl3``),
+then to the file shipped in the repository (``zoo_configs/pretrained/``), then to its ``url`` (downloaded
+once into the cache). Every file is checked against the registry's sha256 before use.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from vmbrl3_sb3.io import atomic_write
+
+ZOO_DIR = Path(__file__).resolve().parent.parent / "zoo_configs"
+
+
+def zoo_dir() -> Path:
+    """The folder holding ``vmbrl3.yml`` and ``pretrained.yml`` (override with ``$VMBRL3_ZOO``)."""
+    return Path(os.environ.get("VMBRL3_ZOO", ZOO_DIR))
+
+
+def cache_dir() -> Path:
+    """``$VMBRL3_HOME`` or ``~/.cache/vmbrl3``: where downloaded checkpoints live."""
+    return Path(os.environ.get("VMBRL3_HOME", Path.home() / ".cache" / "vmbrl3"))
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise FileNotFoundError(f"zoo file {path} is missing; set $VMBRL3_ZOO to a folder holding it")
+    with open(path) as f:
+        data = yaml.safe_load(f) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} must hold a mapping at the top level")
+    return data
+
+
+# -- hyperparameters ---------------------------------------------------------------------------------
+def env_group(env_id: str) -> str | None:
+    """``dmc`` for ``DMC-*`` ids, ``metaworld`` for ``MW-*`` ids."""
+    if env_id.startswith("DMC-"):
+        return "dmc"
+    if env_id.startswith("MW-"):
+        return "metaworld"
+    return None
+
+
+def hyperparams(env_id: str) -> dict[str, Any]:
+    """``default``, then the env's group, then the env id's own entry of ``vmbrl3.yml``, merged."""
+    table = _read_yaml(zoo_dir() / "vmbrl3.yml")
+    merged: dict[str, Any] = {}
+    for key in ("default", env_group(env_id), env_id):
+        if key is not None:
+            merged.update(table.get(key) or {})
+    return merged
+
+
+# -- pre-trained checkpoints -------------------------------------------------------------------------
+def registry() -> dict[str, dict[str, Any]]:
+    """The entries of ``pretrained.yml`` by name."""
+    path = zoo_dir() / "pretrained.yml"
+    return _read_yaml(path) if path.is_file() else {}
+
+
+def sha256_of(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def build_hint(entry: dict[str, Any]) -> str:
+    commands = entry.get("commands") or []
+    return "\n".join(f"  {c}" for c in commands) or "  (the registry gives no command)"
+
+
+def _verified(path: Path, entry: dict[str, Any], name: str) -> Path:
+    expected = entry.get("sha256")
+    actual = sha256_of(path)
+    if expected and actual != expected:
+        raise ValueError(
+            f"pre-trained checkpoint {name!r} at {path} has sha256 {actual}, but the registry says {expected}: "
+            f"refusing to load it. Delete the file and rebuild it with:\n{build_hint(entry)}"
+        )
+    return path
+
+
+def locate(name: str) -> Path | None:
+    """Where a named checkpoint is (cache, then shipped), without downloading; None if nowhere."""
+    entry = registry().get(name)
+    if entry is None:
+        return None
+    for folder in (cache_dir() / "pretrained", zoo_dir() / "pretrained"):
+        candidate = folder / entry["file"]
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def resolve_pretrained(name_or_path: str | Path) -> Path:
+    """A path to a verified checkpoint file for a registry name (or an existing path, as it is)."""
+    path = Path(name_or_path)
+    if path.suffix == ".safetensors" or path.is_file():
+        if not path.is_file():
+            raise FileNotFoundError(f"pre-trained checkpoint {path} does not exist")
+        return path
+    name = str(name_or_path)
+    entries = registry()
+    if name not in entries:
+        known = ", ".join(sorted(entries)) or "(none)"
+        raise ValueError(f"unknown pre-trained checkpoint {name!r}; the zoo knows: {known}. "
+                         "Pass a registry name or a path to a .safetensors file.")
+    entry = entries[name]
+    found = locate(name)
+    if found is not None:
+        return _verified(found, entry, name)
+    url = entry.get("url")
+    if url:
+        target = cache_dir() / "pretrained" / entry["file"]
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with urllib.request.urlopen(url) as response:  # noqa: S310 (file:// and https:// by design)
+            atomic_write(target, lambda f: shutil.copyfileobj(response, f))
+        try:
+            return _verified(target, entry, name)
+        except ValueError:
+            target.unlink(missing_ok=True)
+            raise
+    raise FileNotFoundError(
+        f"pre-trained checkpoint {name!r} ({entry['file']}) is not in {cache_dir() / 'pretrained'} nor shipped in "
+        f"{zoo_dir() / 'pretrained'}, and has no url. Build it with:\n{build_hint(entry)}"
+    )

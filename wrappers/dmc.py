@@ -1,0 +1,105 @@
+"""DeepMind Control Suite tasks as pixel envs (the DreamerV2 ``dmc_vision`` conventions)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from dm_control import suite
+from dm_control.suite import quadruped
+
+from wrappers.common import PixelEnv, unknown
+
+DEFAULT_CAMERAS = {"quadruped": 2}
+"""Cameras that differ from the default camera 0 (as DreamerV2)."""
+
+_UNBOUNDED = 1e6  # lqr's action bounds are +-1e10, i.e. "unbounded": such actions pass through unscaled
+
+
+def _get_sensor_names(self: quadruped.Physics, *sensor_types: int) -> list[str]:
+    """``quadruped.Physics._get_sensor_names`` without ``np.in1d`` (removed in NumPy 2.4)."""
+    try:
+        return self._sensor_types_to_names[sensor_types]
+    except KeyError:
+        [sensor_ids] = np.where(np.isin(self.model.sensor_type, sensor_types))
+        names = [self.model.id2name(i, "sensor") for i in sensor_ids]
+        self._sensor_types_to_names[sensor_types] = names
+        return names
+
+
+if not hasattr(np, "in1d"):  # dm-control 1.0.28 (the last release for mujoco 3.3) still calls it
+    quadruped.Physics._get_sensor_names = _get_sensor_names
+
+
+class DMCPixelEnv(PixelEnv):
+    """A ``dm_control.suite`` task seen through a camera.
+
+    Observations are ``(size, size, 3)`` uint8 frames, actions ``Box(-1, 1)`` (rescaled to the
+    task's bounds). One step repeats the action ``action_repeat`` times and sums the rewards;
+    ``truncated`` is set after ``time_limit`` frames (dm_control control steps). ``info["state"]``
+    is dm_control's flattened observation (float64) and ``info["frames"]`` the frames so far.
+
+    Args:
+        domain: suite domain, e.g. ``"cheetah"``.
+        task: task of the domain, e.g. ``"run"``.
+        size: observation height and width.
+        camera: camera id; ``None`` is the domain's default (2 for quadruped, else 0).
+        action_repeat: frames per agent step.
+        time_limit: frames per episode (1000 frames = 500 agent steps at repeat 2).
+        fast_render: render observations without shadows, reflections and anti-aliasing.
+        render_mode: ``"rgb_array"`` to get ``render_size`` frames from :meth:`render`.
+        render_size: frame size of :meth:`render`.
+    """
+
+    def __init__(
+        self,
+        domain: str,
+        task: str,
+        size: int = 64,
+        camera: int | None = None,
+        action_repeat: int = 2,
+        time_limit: int = 1000,
+        fast_render: bool = True,
+        render_mode: str | None = None,
+        render_size: int = 256,
+    ) -> None:
+        if (domain, task) not in suite.ALL_TASKS:
+            valid = [f"{d}-{t}" for d, t in suite.ALL_TASKS]
+            raise unknown("dm_control task", f"{domain}-{task}", valid, " (ids are 'DMC-<domain>-<task>')")
+        # dm_control's own time limit is switched off: the frame limit here truncates instead.
+        self._env = suite.load(
+            domain, task, task_kwargs={"time_limit": float("inf")}, environment_kwargs={"flat_observation": True}
+        )
+        physics = self._env.physics
+        self.model, self.data = physics.model.ptr, physics.data.ptr
+        spec = self._env.action_spec()
+        bounded = np.isfinite(spec.minimum) & np.isfinite(spec.maximum) & (np.abs(spec.maximum) < _UNBOUNDED)
+        self._scale = np.where(bounded, (spec.maximum - spec.minimum) / 2, 1.0)
+        self._offset = np.where(bounded, (spec.maximum + spec.minimum) / 2, 0.0)
+        super().__init__(
+            action_dim=spec.shape[0],
+            camera=DEFAULT_CAMERAS.get(domain, 0) if camera is None else camera,
+            size=size,
+            action_repeat=action_repeat,
+            time_limit=time_limit,
+            fast_render=fast_render,
+            render_mode=render_mode,
+            render_size=render_size,
+            frame_rate=1.0 / self._env.control_timestep(),
+        )
+        self.domain, self.task = domain, task
+
+    @property
+    def physics(self) -> Any:
+        """The dm_control ``Physics`` of the task."""
+        return self._env.physics
+
+    def _reset_sim(self, seed: int) -> tuple[np.ndarray, dict[str, Any]]:
+        self._env.task.random.seed(seed)  # the RandomState that initialize_episode draws from
+        timestep = self._env.reset()
+        return timestep.observation["observations"].astype(np.float64), {}
+
+    def _step_sim(self, action: np.ndarray) -> tuple[float, bool, np.ndarray, dict[str, Any]]:
+        timestep = self._env.step(action * self._scale + self._offset)
+        state = timestep.observation["observations"].astype(np.float64)
+        return float(timestep.reward or 0.0), timestep.last(), state, {}
