@@ -7,3 +7,23 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 import torch  # noqa: E402
 
 torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory):
+    """A stage-1+2 checkpoint of the tiny preset with random weights (the format, not the learning)."""
+    from vmbrl3_sb3.checkpoint import model_config, save_pretrained
+    from vmbrl3_sb3.nets.encoders import make_encoder
+    from vmbrl3_sb3.presets import get_preset
+    from vmbrl3_sb3.world_model import TaskAgnosticModel
+
+    torch.manual_seed(123)
+    preset = get_preset("tiny")
+    encoder = make_encoder("conv_mae", preset)
+    task_agnostic = TaskAgnosticModel(encoder.num_tokens, encoder.token_dim, preset)
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.safetensors"
+    save_pretrained(path, encoder, task_agnostic, model_config("tiny", encoder, task_agnostic))
+    return path

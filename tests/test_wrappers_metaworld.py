@@ -20,13 +20,14 @@ def drawer():
     env.close()
 
 
-def mean_rows(model, data, camera, size=64):
+def mean_rows(renderer, data, camera):
     """Mean image row of the table's pixels and of the gripper's, from a segmentation render."""
-    with mujoco.Renderer(model, size, size) as renderer:
-        renderer.enable_segmentation_rendering()
-        renderer.update_scene(data, camera=camera)
-        segments = renderer.render()
-    rows = np.broadcast_to(np.arange(size)[:, None], (size, size))
+    model = renderer.model
+    renderer.enable_segmentation_rendering()
+    renderer.update_scene(data, camera=camera)
+    segments = renderer.render()
+    renderer.disable_segmentation_rendering()
+    rows = np.broadcast_to(np.arange(segments.shape[0])[:, None], segments.shape[:2])
     geoms = segments[..., 1] == mujoco.mjtObj.mjOBJ_GEOM
     bodies = np.array([model.body(model.geom_bodyid[g]).name for g in range(model.ngeom)])[segments[..., 0]]
     table = geoms & (bodies == "tablelink")
@@ -63,7 +64,7 @@ def test_scripted_policy_succeeds(drawer):
     while not info["success"] and steps < 250:
         _, _, _, _, info = drawer.step(policy.get_action(info["state"]))
         steps += 1
-    assert info["success"] and steps < 150, steps
+    assert info["success"] and steps < 150, steps  # about 45 agent steps (90 frames)
 
 
 def test_seeding_makes_goals_and_frames_reproducible(drawer):
@@ -94,29 +95,29 @@ def test_frames_are_upright_rotations_of_metaworlds_own():
     model, data = raw.unwrapped.model, raw.unwrapped.data
     rolled = raw.render()  # Meta-world's own frame
     raw.close()
-    table_row, gripper_row = mean_rows(model, data, "corner2")
-    assert table_row < gripper_row  # upside down: the table above the gripper
-    assert make_cameras_upright(model, data) == ["corner", "corner2", "corner3", "corner4"]
     with mujoco.Renderer(model, 64, 64) as renderer:
+        table_row, gripper_row = mean_rows(renderer, data, "corner2")
+        assert table_row < gripper_row  # upside down: the table above the gripper
+        assert make_cameras_upright(model, data) == ["corner", "corner2", "corner3", "corner4"]
         renderer.update_scene(data, camera="corner2")
         upright = renderer.render()
-    difference = np.abs(upright.astype(int) - np.rot90(rolled, 2)).mean()
-    assert difference < 1.0, difference  # a 180-degree rotation of the same picture...
-    assert np.abs(upright.astype(int) - rolled[::-1]).mean() > 10 * max(difference, 1.0)  # ...not a flip
-    for camera in ("corner", "corner2", "corner3", "corner4", "behindGripper"):
-        table_row, gripper_row = mean_rows(model, data, camera)
-        assert table_row > gripper_row, camera  # the table is below the gripper, which is above it
+        difference = np.abs(upright.astype(int) - np.rot90(rolled, 2)).mean()
+        assert difference < 1.0, difference  # a 180-degree rotation of the same picture...
+        assert np.abs(upright.astype(int) - rolled[::-1]).mean() > 10 * max(difference, 1.0)  # ...not a flip
+        for camera in ("corner", "corner2", "corner3", "corner4", "behindGripper"):
+            table_row, gripper_row = mean_rows(renderer, data, camera)
+            assert table_row > gripper_row, camera  # the table is below the gripper, which is above it
 
 
 def test_env_frames_are_upright_for_every_camera():
     env = wrappers.MetaWorldPixelEnv("drawer-open", camera="corner", fast_render=False)
     obs, _ = env.reset(seed=0)
-    for camera in ("corner", "corner2", "corner3", "corner4", "behindGripper"):
-        table_row, gripper_row = mean_rows(env.model, env.data, camera)
-        assert table_row > gripper_row, camera
-    with mujoco.Renderer(env.model, 64, 64) as renderer:  # the env renders what the model's camera sees
+    with mujoco.Renderer(env.model, 64, 64) as renderer:  # the env shows what the model's camera sees
         renderer.update_scene(env.data, camera="corner")
         np.testing.assert_array_equal(obs, renderer.render())
+        for camera in ("corner", "corner2", "corner3", "corner4", "behindGripper"):
+            table_row, gripper_row = mean_rows(renderer, env.data, camera)
+            assert table_row > gripper_row, camera
     env.close()
 
 

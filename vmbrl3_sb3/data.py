@@ -154,11 +154,13 @@ def _run_jobs(
 
     todo = []
     for job in jobs:
-        missing = [c for c, path in job.files.items() if path.name not in manifest.entries]
-        for camera in missing:  # a file written just before an interruption, before its manifest entry
-            entry = _entry_from_file(job.files[camera]) if job.files[camera].is_file() else None
-            if entry is not None:
-                manifest.add(entry)
+        for path in job.files.values():
+            if not path.is_file():  # listed but gone: redo it
+                manifest.entries.pop(path.name, None)
+            elif path.name not in manifest.entries:  # written just before an interruption, not yet listed
+                entry = _entry_from_file(path)
+                if entry is not None:
+                    manifest.add(entry)
         if any(path.name not in manifest.entries for path in job.files.values()):
             todo.append(job)
     manifest.save()
@@ -178,42 +180,61 @@ def _run_jobs(
     return {"episodes": len(todo), "frames": frames, "seconds": elapsed}
 
 
-def _metaworld_rollout(
-    job: _Job, cameras: Sequence[str], size: int, action_repeat: int, max_frames: int, noise: float
-) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
-    """One expert episode (with Gaussian action noise) rendered from every camera of ``cameras``."""
-    from metaworld.policies import ENV_POLICY_MAP
+class _MetaWorldRecorder:
+    """Runs expert episodes (with Gaussian action noise) and renders them from every camera.
 
-    import wrappers
-    from wrappers.rendering import FrameRenderer
+    One env per task is kept between its episodes (making one takes about a second); the first camera is the
+    env's own observation, the others are rendered from the same physics by the same renderer class.
+    """
 
-    env = wrappers.MetaWorldPixelEnv(job.task, size=size, camera=cameras[0], action_repeat=action_repeat,
-                                     time_limit=max_frames, fast_render=True)  # fmt: skip
-    extra = [FrameRenderer(env.model, size, camera, fast=True) for camera in cameras[1:]]
-    try:
-        policy = ENV_POLICY_MAP[f"{job.task}-v3"]()
+    def __init__(self, cameras: Sequence[str], size: int, action_repeat: int, max_frames: int, noise: float):
+        self.cameras, self.size, self.action_repeat, self.max_frames, self.noise = (
+            list(cameras), size, action_repeat, max_frames, noise)  # fmt: skip
+        self.task: str | None = None
+        self.env: Any = None
+        self.extra: list[Any] = []
+
+    def _open(self, task: str) -> None:
+        import wrappers
+        from wrappers.rendering import FrameRenderer
+
+        self.close()
+        self.env = wrappers.MetaWorldPixelEnv(task, size=self.size, camera=self.cameras[0], fast_render=True,
+                                              action_repeat=self.action_repeat, time_limit=self.max_frames)  # fmt: skip
+        self.extra = [FrameRenderer(self.env.model, self.size, c, fast=True) for c in self.cameras[1:]]
+        self.task = task
+
+    def __call__(self, job: _Job) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+        from metaworld.policies import ENV_POLICY_MAP
+
+        if job.task != self.task:
+            self._open(job.task)
+        env, policy = self.env, ENV_POLICY_MAP[f"{job.task}-v3"]()
         rng = np.random.default_rng(job.seed)
         obs, info = env.reset(seed=job.seed)
-        views = [[obs], *([r.render(env.data)] for r in extra)]
+        views = [[obs], *([r.render(env.data)] for r in self.extra)]
         actions, rewards, success = [], [], []
         done = False
         while not done:
-            action = policy.get_action(info["state"]) + noise * rng.standard_normal(env.action_space.shape)
+            action = policy.get_action(info["state"]) + self.noise * rng.standard_normal(env.action_space.shape)
             action = np.clip(action, -1.0, 1.0).astype(np.float32)
             obs, reward, terminated, truncated, info = env.step(action)
             views[0].append(obs)
-            for view, renderer in zip(views[1:], extra, strict=True):
+            for view, renderer in zip(views[1:], self.extra, strict=True):
                 view.append(renderer.render(env.data))
             actions.append(action)
             rewards.append(reward)
             success.append(info["success"])
             done = terminated or truncated
-    finally:
-        for renderer in extra:
+        arrays = (np.asarray(actions), np.asarray(rewards), np.asarray(success, bool))
+        return {camera: (np.stack(view), *arrays) for camera, view in zip(self.cameras, views, strict=True)}
+
+    def close(self) -> None:
+        for renderer in self.extra:
             renderer.close()
-        env.close()
-    arrays = (np.asarray(actions), np.asarray(rewards), np.asarray(success, bool))
-    return {camera: (np.stack(view), *arrays) for camera, view in zip(cameras, views, strict=True)}
+        if self.env is not None:
+            self.env.close()
+        self.env, self.extra, self.task = None, [], None
 
 
 def collect_metaworld(
@@ -257,8 +278,11 @@ def collect_metaworld(
     manifest.extend("cameras", cameras)
     manifest.extend("held_out_tasks", [t for t in exclude if t not in manifest.data["tasks"]])
     jobs = _jobs(out, tasks, cameras, episodes_per_task, seed)
-    rollout = lambda job: _metaworld_rollout(job, cameras, size, action_repeat, max_frames, noise)  # noqa: E731
-    return _run_jobs(manifest, jobs, rollout, "collect metaworld", progress)
+    recorder = _MetaWorldRecorder(cameras, size, action_repeat, max_frames, noise)
+    try:
+        return _run_jobs(manifest, jobs, recorder, "collect metaworld", progress)
+    finally:
+        recorder.close()
 
 
 def scripted_actions(kind: str, steps: int, dim: int, rng: np.random.Generator) -> np.ndarray:

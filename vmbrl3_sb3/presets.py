@@ -2,7 +2,9 @@
 
 ``tiny`` keeps tests fast (< 1 M parameters), ``small`` is for CPU work (one update at
 batch 16x50 in about a second on 2 cores), ``paper`` follows Table 1 of the paper
-(about 36 M parameters in all; for GPUs).
+(about 36 M parameters in all; for GPUs): MAE width 256, GRU state 1024 as APV, 32x32 latents,
+4x400 heads; the MAE decoder (width 128, as MAE's light decoders) and the RSSM's layers (768) are
+sized so that the total lands at the paper's 36 M.
 """
 
 from __future__ import annotations
@@ -90,11 +92,11 @@ PRESETS: dict[str, SizePreset] = {
         conv_channels=(32, 64, 128),
         mae_width=256,
         mae_heads=8,
-        decoder_width=256,
-        decoder_heads=8,
+        decoder_width=128,
+        decoder_heads=4,
         wm_heads=8,
         deter=1024,
-        hidden=1024,
+        hidden=768,
         stoch=32,
         classes=32,
         mlp_units=400,

@@ -106,6 +106,7 @@ class VMBRL3(OffPolicyAlgorithm):
     :param verbose: 0 silent, 1 info, 2 debug.
     :param seed: seed of torch, numpy, the env and the replay sampling.
     :param device: ``"auto"`` (CUDA when present), ``"cpu"``, ``"cuda"``.
+    :param policy: the policy class or its alias (``"VMBRL3Policy"``, the only one).
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"VMBRL3Policy": VMBRL3Policy}
@@ -153,6 +154,7 @@ class VMBRL3(OffPolicyAlgorithm):
         verbose: int = 0,
         seed: int | None = None,
         device: torch.device | str = "auto",
+        policy: str | type[VMBRL3Policy] = "VMBRL3Policy",
         _init_setup_model: bool = True,
     ) -> None:
         if variant not in VARIANTS:
@@ -199,7 +201,7 @@ class VMBRL3(OffPolicyAlgorithm):
         }
         kwargs.update(policy_kwargs or {})
         super().__init__(
-            VMBRL3Policy,
+            policy,
             env,
             learning_rate,
             buffer_size=buffer_size,
@@ -317,6 +319,9 @@ class VMBRL3(OffPolicyAlgorithm):
     # -- training -------------------------------------------------------------------------------------
     def train(self, gradient_steps: int, batch_size: int) -> None:
         """``gradient_steps`` updates of encoder, world model and actor-critic (more on the first call)."""
+        if not self.replay_buffer.can_sample(self.batch_length):
+            # e.g. right after loading a model without its replay buffer: collect first.
+            return
         self.policy.set_training_mode(True)
         if self._n_updates == 0:
             gradient_steps = max(gradient_steps, self.pretrain_gradient_steps)

@@ -49,20 +49,26 @@ class TokenEncoder(nn.Module):
 class RepresentationPredictor(nn.Module):
     """p(e_t | h_t, z_t): a 2-layer transformer decoder from the latent feature to the L tokens.
 
-    The feature is projected to width D and added to L fixed sin-cos queries: (..., F) -> (..., L, D).
+    The feature is projected to a narrow code per token (L x ``code``), lifted to width D and added to L
+    fixed sin-cos queries, so each token starts from its own function of the latent: (..., F) -> (..., L, D).
     Its negative log-likelihood is a unit-variance Gaussian's, 0.5 * squared error summed over (L, D).
     """
 
-    def __init__(self, feat_dim: int, num_tokens: int, token_dim: int, heads: int, layers: int) -> None:
+    def __init__(
+        self, feat_dim: int, num_tokens: int, token_dim: int, heads: int, layers: int, code: int = 8
+    ) -> None:
         super().__init__()
-        self.proj = nn.Linear(feat_dim, token_dim)
+        self.code = code
+        self.proj = nn.Linear(feat_dim, num_tokens * code)
+        self.lift = nn.Linear(code, token_dim)
         self.register_buffer("queries", sincos_2d(_grid(num_tokens), token_dim), persistent=False)
         self.blocks = transformer(token_dim, heads, layers)
         self.out = nn.Sequential(nn.LayerNorm(token_dim), nn.Linear(token_dim, token_dim))
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
         lead = feat.shape[:-1]
-        x = self.proj(feat.reshape(-1, feat.shape[-1]))[:, None] + self.queries
+        codes = self.proj(feat.reshape(-1, feat.shape[-1])).view(-1, self.queries.shape[0], self.code)
+        x = self.lift(codes) + self.queries
         return self.out(self.blocks(x)).view(*lead, *self.queries.shape)
 
     def nll(self, feat: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:

@@ -17,7 +17,14 @@ class UnknownEnvError(gym.error.NameNotFound, ValueError):
 
 
 def unknown(what: str, name: str, valid: Iterable[str], hint: str = "") -> UnknownEnvError:
-    """Build the error for an unknown ``name`` of kind ``what``, naming the nearest ``valid`` names."""
+    """The error for an unknown name, naming the nearest valid ones (``difflib``).
+
+    Args:
+        what: what the name is, e.g. ``"env id"``.
+        name: the unknown name.
+        valid: the valid names.
+        hint: text appended to the message.
+    """
     valid = list(valid)
     nearest = difflib.get_close_matches(name, valid, n=5, cutoff=0.4)
     suggestion = f" Did you mean: {', '.join(nearest)}?" if nearest else f" Valid: {', '.join(valid[:10])}, ..."
@@ -31,8 +38,8 @@ class PixelEnv(gym.Env[np.ndarray, np.ndarray]):
     after the last frame. The episode is truncated when ``time_limit`` simulator frames have run.
     ``info`` holds ``frames`` (simulator frames so far) and ``state`` (the low-dimensional state).
 
-    Subclasses set ``self.model``/``self.data`` (MuJoCo) and implement :meth:`_reset_sim` and
-    :meth:`_step_sim`.
+    Subclasses set ``self.model``/``self.data`` (MuJoCo) and implement :meth:`_reset_sim`,
+    :meth:`_step_sim` and :meth:`_state`.
 
     Args:
         action_dim: number of action dimensions.
@@ -75,12 +82,16 @@ class PixelEnv(gym.Env[np.ndarray, np.ndarray]):
         self._human_renderer: FrameRenderer | None = None
         self._frames = 0
 
-    def _reset_sim(self, seed: int) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start a simulator episode seeded by ``seed``; return the state and extra info."""
+    def _reset_sim(self, seed: int) -> dict[str, Any]:
+        """Start a simulator episode seeded by ``seed``; return extra info."""
         raise NotImplementedError
 
-    def _step_sim(self, action: np.ndarray) -> tuple[float, bool, np.ndarray, dict[str, Any]]:
-        """Advance one simulator frame; return reward, terminated, state and extra info."""
+    def _step_sim(self, action: np.ndarray) -> tuple[float, bool, dict[str, Any]]:
+        """Advance one simulator frame; return reward, terminated and extra info."""
+        raise NotImplementedError
+
+    def _state(self) -> np.ndarray:
+        """The low-dimensional state now, as a flat float64 array."""
         raise NotImplementedError
 
     def _merge_info(self, infos: list[dict[str, Any]]) -> dict[str, Any]:
@@ -96,8 +107,8 @@ class PixelEnv(gym.Env[np.ndarray, np.ndarray]):
         """
         super().reset(seed=seed)
         self._frames = 0
-        state, info = self._reset_sim(int(self.np_random.integers(2**31)))
-        return self._renderer.render(self.data), {**info, "frames": 0, "state": state}
+        info = self._reset_sim(int(self.np_random.integers(2**31)))
+        return self._renderer.render(self.data), {**info, "frames": 0, "state": self._state()}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict]:
         """Repeat ``action`` for ``action_repeat`` frames (or up to the frame limit), render once.
@@ -108,14 +119,14 @@ class PixelEnv(gym.Env[np.ndarray, np.ndarray]):
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         reward, terminated, infos = 0.0, False, []
         for _ in range(self.action_repeat):
-            frame_reward, terminated, state, info = self._step_sim(action)
+            frame_reward, terminated, info = self._step_sim(action)
             reward += frame_reward
             infos.append(info)
             self._frames += 1
             if terminated or self._frames >= self.time_limit:
                 break
         truncated = not terminated and self._frames >= self.time_limit
-        info = {**self._merge_info(infos), "frames": self._frames, "state": state}
+        info = {**self._merge_info(infos), "frames": self._frames, "state": self._state()}
         return self._renderer.render(self.data), reward, terminated, truncated, info
 
     def render(self) -> np.ndarray | None:

@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 from dm_control import suite
+from dm_control.rl.control import flatten_observation
 from dm_control.suite import quadruped
 
 from wrappers.common import PixelEnv, unknown
@@ -27,7 +28,7 @@ def _get_sensor_names(self: quadruped.Physics, *sensor_types: int) -> list[str]:
         return names
 
 
-if not hasattr(np, "in1d"):  # dm-control 1.0.28 (the last release for mujoco 3.3) still calls it
+if not hasattr(np, "in1d"):  # dm-control 1.0.28 (pinned: newer ones need a newer mujoco) still calls it
     quadruped.Physics._get_sensor_names = _get_sensor_names
 
 
@@ -72,6 +73,7 @@ class DMCPixelEnv(PixelEnv):
         )
         physics = self._env.physics
         self.model, self.data = physics.model.ptr, physics.data.ptr
+        self._sub_steps = round(self._env.control_timestep() / physics.timestep())
         spec = self._env.action_spec()
         bounded = np.isfinite(spec.minimum) & np.isfinite(spec.maximum) & (np.abs(spec.maximum) < _UNBOUNDED)
         self._scale = np.where(bounded, (spec.maximum - spec.minimum) / 2, 1.0)
@@ -94,12 +96,19 @@ class DMCPixelEnv(PixelEnv):
         """The dm_control ``Physics`` of the task."""
         return self._env.physics
 
-    def _reset_sim(self, seed: int) -> tuple[np.ndarray, dict[str, Any]]:
+    def _reset_sim(self, seed: int) -> dict[str, Any]:
         self._env.task.random.seed(seed)  # the RandomState that initialize_episode draws from
-        timestep = self._env.reset()
-        return timestep.observation["observations"].astype(np.float64), {}
+        self._env.reset()
+        return {}
 
-    def _step_sim(self, action: np.ndarray) -> tuple[float, bool, np.ndarray, dict[str, Any]]:
-        timestep = self._env.step(action * self._scale + self._offset)
-        state = timestep.observation["observations"].astype(np.float64)
-        return float(timestep.reward or 0.0), timestep.last(), state, {}
+    def _step_sim(self, action: np.ndarray) -> tuple[float, bool, dict[str, Any]]:
+        # control.Environment.step without its per-frame observation: only the last frame's is used.
+        task, physics = self._env.task, self._env.physics
+        task.before_step(action * self._scale + self._offset, physics)
+        physics.step(self._sub_steps)
+        task.after_step(physics)
+        return float(task.get_reward(physics)), task.get_termination(physics) is not None, {}
+
+    def _state(self) -> np.ndarray:
+        observation = flatten_observation(self._env.task.get_observation(self._env.physics))
+        return observation["observations"].astype(np.float64)

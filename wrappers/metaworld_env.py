@@ -49,6 +49,7 @@ class MetaWorldPixelEnv(PixelEnv):
     ``time_limit`` frames. ``info["success"]`` (bool) is whether any frame of the step succeeded,
     ``info["state"]`` Meta-world's 39-number observation (what ``metaworld.policies`` take).
     Every reset draws a new goal position; ``reset(seed=s)`` makes that draw reproducible.
+    ``sim`` is the Meta-world env underneath (``sim.model``, ``sim.data``: MuJoCo).
 
     Args:
         task: Meta-world task without ``-v3``, e.g. ``"drawer-open"`` (see :data:`METAWORLD_TASKS`).
@@ -105,15 +106,18 @@ class MetaWorldPixelEnv(PixelEnv):
         )
         self.task = task
 
-    def _reset_sim(self, seed: int) -> tuple[np.ndarray, dict[str, Any]]:
+    def _reset_sim(self, seed: int) -> dict[str, Any]:
         # Meta-world ignores reset(seed=...): its RNG (goal and object positions) is seeded by seed().
         self.sim.seed(seed)
-        state, _ = self.sim.reset()
-        return state, {"success": False}
+        self._last_state, _ = self.sim.reset()
+        return {"success": False}
 
-    def _step_sim(self, action: np.ndarray) -> tuple[float, bool, np.ndarray, dict[str, Any]]:
-        state, reward, _, _, info = self.sim.step(action.astype(np.float32))
-        return float(reward), False, state, {**info, "success": bool(info["success"])}
+    def _step_sim(self, action: np.ndarray) -> tuple[float, bool, dict[str, Any]]:
+        self._last_state, reward, _, _, info = self.sim.step(action.astype(np.float32))
+        return float(reward), False, {**info, "success": bool(info["success"])}
+
+    def _state(self) -> np.ndarray:
+        return self._last_state
 
     def _merge_info(self, infos: list[dict[str, Any]]) -> dict[str, Any]:
         return {**infos[-1], "success": any(info["success"] for info in infos)}

@@ -106,8 +106,12 @@ class HeadlessGLError(RuntimeError):
 
 
 def no_backend_message(tried: list[str]) -> str:
-    """The error text when none of the backends in ``tried`` works: what to install and set."""
-    hints = "\n".join(f"  {name}: apt-get install {DEBIAN_PACKAGES[name]}" for name in tried)
+    """The error text when no backend works: the packages to install, and ``MUJOCO_GL``.
+
+    Args:
+        tried: the backends that were probed, e.g. ``["egl", "osmesa"]``.
+    """
+    hints = "\n".join(f"  {name}: apt-get install {DEBIAN_PACKAGES.get(name, '...')}" for name in tried)
     return (
         f"No headless OpenGL backend for MuJoCo works here (tried {', '.join(tried)}). Install one:\n"
         f"{hints}\nthen run again, or set MUJOCO_GL (egl, osmesa or glfw) yourself."

@@ -1,0 +1,154 @@
+"""Shared by the benchmarks: what machine ran them, how much CPU the host stole, atomic JSON output."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shlex
+import sys
+import tempfile
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "MUJOCO_GL", "PYOPENGL_PLATFORM", "LP_NUM_THREADS")
+"""Environment variables that change benchmark results; recorded when set."""
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_info(packages: tuple[str, ...] = ("torch", "numpy", "mujoco", "gymnasium")) -> dict[str, Any]:
+    """The machine and software a benchmark ran on.
+
+    Args:
+        packages: distributions whose installed versions to record (missing ones are ``None``).
+
+    Returns:
+        CPU model, logical cores (all and usable by this process), memory, Python, OS, the package
+        versions, the set :data:`ENV_VARS` and the time.
+    """
+    versions = {}
+    for name in packages:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    try:
+        meminfo = Path("/proc/meminfo").read_text().split()
+        memory_gib = round(int(meminfo[meminfo.index("MemTotal:") + 1]) / 2**20, 1)
+    except (OSError, ValueError):
+        memory_gib = None
+    return {
+        "cpu_model": _cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "cpus_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "memory_gib": memory_gib,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "packages": versions,
+        "env": {name: os.environ[name] for name in ENV_VARS if name in os.environ},
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+
+
+def command_line() -> str:
+    """The command that ran this process, with the :data:`ENV_VARS` that were set, e.g. for a JSON report."""
+    env = " ".join(f"{name}={shlex.quote(os.environ[name])}" for name in ENV_VARS if name in os.environ)
+    main = sys.modules["__main__"]
+    spec = getattr(main, "__spec__", None)
+    args = ["-m", spec.name, *sys.argv[1:]] if spec is not None and spec.name else sys.argv
+    return " ".join(part for part in (env, "python", shlex.join(args)) if part)
+
+
+def _cpu_times() -> list[int] | None:
+    """The aggregate ``cpu`` line of /proc/stat (clock ticks), or ``None`` where there is none."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(x) for x in f.readline().split()[1:9]]  # user nice system idle iowait irq softirq steal
+    except (OSError, ValueError):
+        return None
+
+
+def _own_cpu_seconds() -> float:
+    times = os.times()
+    return times.user + times.system
+
+
+class StealMeter:
+    """Measures how much of the machine's CPU time was not ours while the ``with`` block ran.
+
+    ``fraction``: share of all CPUs' time stolen by the hypervisor (a virtual CPU wanted to run,
+    the host ran something else; it slows timings without showing in ``ps``), 0..1 (0.5 on 2 cores
+    is one core's worth). ``seconds``: the stolen CPU-seconds. ``others_fraction``: share of all
+    CPUs' time that other processes of this machine used. All are ``None`` without /proc/stat.
+
+    Example::
+
+        with StealMeter() as steal:
+            run()
+        print(steal.fraction, steal.others_fraction)
+    """
+
+    def __init__(self) -> None:
+        self.fraction: float | None = None
+        self.seconds: float | None = None
+        self.others_fraction: float | None = None
+        self._start: list[int] | None = None
+        self._own_start = 0.0
+
+    def __enter__(self) -> StealMeter:
+        self._start, self._own_start = _cpu_times(), _own_cpu_seconds()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        end, own = _cpu_times(), _own_cpu_seconds() - self._own_start
+        if self._start is None or end is None:
+            return
+        user, nice, system, idle, iowait, irq, softirq, steal = (b - a for a, b in zip(self._start, end, strict=True))
+        total, tick = user + nice + system + idle + iowait + irq + softirq + steal, os.sysconf("SC_CLK_TCK")
+        busy = user + nice + system + irq + softirq
+        self.seconds = steal / tick
+        self.fraction = steal / total if total else 0.0
+        self.others_fraction = max(0.0, busy - own * tick) / total if total else 0.0
+
+    def as_dict(self) -> dict[str, float | None]:
+        """``steal_fraction``, ``steal_cpu_seconds`` and ``others_cpu_fraction`` for a JSON report."""
+        return {"steal_fraction": self.fraction, "steal_cpu_seconds": self.seconds,
+                "others_cpu_fraction": self.others_fraction}  # fmt: skip
+
+
+def _to_json(value: Any) -> Any:
+    if hasattr(value, "tolist"):  # numpy arrays and scalars, torch tensors
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serializable: {type(value).__name__}")
+
+
+def write_json(path: str | os.PathLike, data: Any) -> Path:
+    """Write ``data`` as indented JSON to ``path`` atomically (a reader sees the old or the new file).
+
+    Args:
+        path: the output file; missing parent folders are created.
+        data: JSON-able data; numpy values and paths are converted.
+
+    Returns:
+        The path written.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(data, indent=2, default=_to_json) + "\n"  # fails before any file is touched
+    with tempfile.NamedTemporaryFile("w", dir=path.parent, prefix=f".{path.name}.", delete=False) as f:
+        f.write(text)
+    os.replace(f.name, path)
+    return path
