@@ -1,8 +1,9 @@
 """Agent steps/s of the pixel envs against a bare MuJoCo loop on the same model.
 
-The bare loop does only what an agent step must: ``action_repeat`` physics steps and one 64x64
-``mujoco.Renderer`` render with the same fast settings (no shadows, reflections or anti-aliasing).
-The two are timed in alternating rounds, since the host is noisy; steal time is recorded.
+The bare loop does only what an agent step must: ``action_repeat`` x ``mj_step`` and one 64x64
+``mujoco.Renderer`` render with the same fast settings (no shadows, reflections or anti-aliasing),
+on a copy of the same model started from the same state. The two are timed in alternating rounds,
+since the host is noisy; steal time and other processes' CPU use are recorded.
 
 Run from the repository root::
 
@@ -12,6 +13,7 @@ Run from the repository root::
 from __future__ import annotations
 
 import argparse
+import copy
 import statistics
 import time
 from collections.abc import Callable
@@ -19,75 +21,67 @@ from pathlib import Path
 
 import wrappers  # first: picks the headless GL backend before MuJoCo loads  # isort: skip
 
-import gymnasium as gym
 import mujoco
 import numpy as np
-from dm_control import suite
 
 from benchmarks.common import StealMeter, command_line, machine_info, write_json
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def fast_renderer(model: mujoco.MjModel, size: int) -> mujoco.Renderer:
-    """A plain ``mujoco.Renderer`` with shadows, reflections and multi-sampling off."""
-    samples, model.vis.quality.offsamples = model.vis.quality.offsamples, 0
-    renderer = mujoco.Renderer(model, size, size)
-    model.vis.quality.offsamples = samples
-    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-    return renderer
+class BareLoop:
+    """The bare reference: ``repeat`` x (apply action, ``mj_step``) and one fast render, nothing else.
 
+    It runs on its own copy of the toolkit env's MuJoCo model (same cameras, same fast render
+    settings) and starts each round from the toolkit env's state, so both render the same scenes.
 
-def bare_dmc(domain: str, task: str, camera: int, repeat: int, size: int) -> Callable[[np.ndarray], np.ndarray]:
-    """One bare agent step on the suite task's model: set controls, ``mj_step`` the sub-steps, render."""
-    env = suite.load(domain, task)
-    env.reset()
-    model, data = env.physics.model.ptr, env.physics.data.ptr
-    sub_steps = round(env.control_timestep() / model.opt.timestep)
-    renderer = fast_renderer(model, size)
+    Args:
+        env: the toolkit env (unwrapped) whose model to copy.
+    """
 
-    def step(action: np.ndarray) -> np.ndarray:
-        for _ in range(repeat):
-            data.ctrl[:] = action
-            mujoco.mj_step(model, data, nstep=sub_steps)
-        renderer.update_scene(data, camera=camera)
-        return renderer.render()
+    _MODEL_FIELDS = ("body_pos", "body_quat", "geom_pos", "geom_quat", "site_pos", "site_quat", "cam_pos", "cam_quat")
 
-    return step
+    def __init__(self, env: wrappers.PixelEnv) -> None:
+        self.model = copy.deepcopy(env.model)
+        self.data = mujoco.MjData(self.model)
+        self.camera, self.repeat = env.camera, env.action_repeat
+        samples, self.model.vis.quality.offsamples = self.model.vis.quality.offsamples, 0
+        self.renderer = mujoco.Renderer(self.model, env.size, env.size)
+        self.model.vis.quality.offsamples = samples
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        if isinstance(env, wrappers.DMCPixelEnv):
+            self.sub_steps, self.mocap = env.sub_steps, None
+        else:  # Meta-world: xyz moves the mocap (as SawyerXYZEnv.set_xyz_action), the 4th number the gripper
+            sim = env.sim
+            self.sub_steps, self.mocap = sim.frame_skip, (sim.action_scale, sim.mocap_low, sim.mocap_high)
 
+    def sync(self, env: wrappers.PixelEnv) -> None:
+        """Take over the env's state (and the model fields its reset moves, e.g. Meta-world's goal)."""
+        for field in self._MODEL_FIELDS:
+            getattr(self.model, field)[:] = getattr(env.model, field)
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(env.model, spec))
+        mujoco.mj_getState(env.model, env.data, state, spec)
+        mujoco.mj_setState(self.model, self.data, state, spec)
+        mujoco.mj_forward(self.model, self.data)
 
-def bare_metaworld(task: str, camera: str, repeat: int, size: int) -> Callable[[np.ndarray], np.ndarray]:
-    """One bare agent step on Meta-world's model: move the mocap, set the gripper, ``mj_step``, render."""
-    mt1 = gym.make("Meta-World/MT1", env_name=f"{task}-v3", seed=0, disable_env_checker=True)
-    mt1.reset(seed=0)  # sets one of MT1's tasks
-    sim = mt1.unwrapped
-    model, data = sim.model, sim.data
-    renderer = fast_renderer(model, size)
-    low, high = sim.mocap_low, sim.mocap_high
+    def step(self, action: np.ndarray) -> np.ndarray:
+        """One agent step: the physics of ``repeat`` frames, then one render."""
+        for _ in range(self.repeat):
+            if self.mocap is None:
+                self.data.ctrl[:] = action
+            else:
+                scale, low, high = self.mocap
+                self.data.mocap_pos[0] = np.clip(self.data.mocap_pos[0] + action[:3] * scale, low, high)
+                self.data.ctrl[:] = (action[3], -action[3])
+            mujoco.mj_step(self.model, self.data, nstep=self.sub_steps)
+        self.renderer.update_scene(self.data, camera=self.camera)
+        return self.renderer.render()
 
-    def step(action: np.ndarray) -> np.ndarray:
-        for _ in range(repeat):
-            data.mocap_pos[0] = np.clip(data.mocap_pos[0] + action[:3] * sim.action_scale, low, high)
-            data.ctrl[:] = (action[3], -action[3])
-            mujoco.mj_step(model, data, nstep=sim.frame_skip)
-        renderer.update_scene(data, camera=camera)
-        return renderer.render()
-
-    return step
-
-
-def toolkit_loop(env: gym.Env) -> Callable[[np.ndarray], np.ndarray]:
-    """One agent step through the toolkit (``wrappers.make``'s env), resetting at episode ends."""
-    env.reset(seed=0)
-
-    def step(action: np.ndarray) -> np.ndarray:
-        obs, _, terminated, truncated, _ = env.step(action)
-        if terminated or truncated:
-            obs, _ = env.reset()
-        return obs
-
-    return step
+    def close(self) -> None:
+        """Free the GL context."""
+        self.renderer.close()
 
 
 def steps_per_second(step: Callable[[np.ndarray], np.ndarray], actions: np.ndarray) -> float:
@@ -99,25 +93,30 @@ def steps_per_second(step: Callable[[np.ndarray], np.ndarray], actions: np.ndarr
 
 
 def measure(env_id: str, rounds: int, steps: int) -> dict:
-    """Alternate toolkit and bare rounds of ``steps`` agent steps on ``env_id``; return the figures."""
+    """Alternate toolkit and bare rounds of ``steps`` agent steps on ``env_id``; return the figures.
+
+    Each round resets the toolkit env (seed = round), gives the bare loop the same state, and times
+    both over the same random actions: the same scenes are rendered, and resets are not timed.
+    """
     env = wrappers.make(env_id)
     base = env.unwrapped
-    if isinstance(base, wrappers.DMCPixelEnv):
-        bare = bare_dmc(base.domain, base.task, base.camera, base.action_repeat, base.size)
-    else:
-        bare = bare_metaworld(base.task, base.camera, base.action_repeat, base.size)
-    loops = {"toolkit": toolkit_loop(env), "bare": bare}
-    actions = np.random.default_rng(0).uniform(-1, 1, (steps, *env.action_space.shape)).astype(np.float32)
-    for step in loops.values():  # warm up: first renders, caches
-        steps_per_second(step, actions[:20])
+    bare = BareLoop(base)
+    loops = {"toolkit": lambda action: env.step(action)[0], "bare": bare.step}
+    rng = np.random.default_rng(0)
     results = {name: [] for name in loops}
     steal, others = [], []
-    for _ in range(rounds):
+    for i in range(-1, rounds):  # round -1 warms up (first renders, caches) and is not kept
+        actions = rng.uniform(-1, 1, (steps, *env.action_space.shape)).astype(np.float32)
+        env.reset(seed=i + 1)
+        bare.sync(base)
         with StealMeter() as meter:
-            for name, step in loops.items():
-                results[name].append(steps_per_second(step, actions))
-        steal.append(meter.fraction)
-        others.append(meter.others_fraction)
+            speeds = {name: steps_per_second(step, actions) for name, step in loops.items()}
+        if i >= 0:
+            for name, speed in speeds.items():
+                results[name].append(speed)
+            steal.append(meter.fraction)
+            others.append(meter.others_fraction)
+    bare.close()
     env.close()
     ratios = [t / b for t, b in zip(results["toolkit"], results["bare"], strict=True)]
     toolkit, bare_median = statistics.median(results["toolkit"]), statistics.median(results["bare"])

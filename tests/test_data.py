@@ -24,6 +24,7 @@ from vmbrl3_sb3.data import (
 from vmbrl3_sb3.io import atomic_save_npz
 
 CAMERAS = ["corner2", "topview"]
+pytestmark = pytest.mark.filterwarnings("ignore:Constant.*may be too high")  # metaworld's scripted policies
 
 
 @pytest.fixture(scope="module")
@@ -102,8 +103,9 @@ def test_dmc_collection(tmp_path: Path) -> None:
         with np.load(tmp_path / entry["file"]) as z:
             assert z["frames"].shape == (9, 64, 64, 3) and z["actions"].shape == (8, 6)
         assert entry["success"] is None and entry["camera"] == "default"
-    first = [np.load(tmp_path / e["file"])["frames"] for e in manifest["episodes"]]
-    assert not np.array_equal(first[0][-1], first[1][-1])
+    folder = VideoFolder(tmp_path)
+    assert len(folder) == 3 and folder.describe()["tasks"] == ["cheetah-run"]
+    assert not np.array_equal(folder.frames(0)[-1], folder.frames(1)[-1])
 
 
 @pytest.mark.parametrize("kind", ["random", "smooth", "sine"])
@@ -201,7 +203,7 @@ def test_datasets(mixed_dir: Path) -> None:
         np.testing.assert_array_equal(window.permute(0, 2, 3, 1).numpy(), folder.frames(video)[start : start + 24])
     with pytest.warns(UserWarning, match="shorter than seq_len=26"):
         assert len(SequenceDataset(folder, 26).indices) == 4
-    with pytest.raises(ValueError, match="seq-len"):
+    with pytest.raises(ValueError, match="seq-len"), pytest.warns(UserWarning, match="shorter"):
         SequenceDataset(folder, 100)
 
 

@@ -141,8 +141,11 @@ def test_reconstruct_pastes_visible_patches() -> None:
 def test_cnn_rejects_masking() -> None:
     enc = build("cnn")
     images = squares(2)
-    for call in (lambda: enc(images, mask_ratio=0.75), lambda: enc.loss(images, 0.5),
-                 lambda: enc.reconstruct(images, 0.75)):
+    for call in (
+        lambda: enc(images, mask_ratio=0.75),
+        lambda: enc.loss(images, 0.5),
+        lambda: enc.reconstruct(images, 0.75),
+    ):
         with pytest.raises(ValueError, match="does not support masking"):
             call()
 
@@ -150,3 +153,14 @@ def test_cnn_rejects_masking() -> None:
 def test_make_encoder_rejects_unknown_kind() -> None:
     with pytest.raises(ValueError, match="conv_mae.*mae.*cnn"):
         make_encoder("vit", TINY)
+
+
+@pytest.mark.parametrize("kind", ["conv_mae", "mae", "cnn"])
+def test_decode_of_features_matches_reconstruction_at_mask_zero(kind):
+    torch.manual_seed(0)
+    encoder = make_encoder(kind, PRESETS["tiny"])
+    images = torch.randint(0, 255, (3, 3, 64, 64), dtype=torch.uint8)
+    decoded = encoder.decode(encoder.features(images))
+    recon, _ = encoder.reconstruct(images, 0.0)
+    assert decoded.shape == (3, 3, 64, 64) and decoded.min() >= 0 and decoded.max() <= 1
+    torch.testing.assert_close(decoded, recon)

@@ -13,6 +13,7 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.profiler import record_function
 
 from vmbrl3_sb3.nets.common import mlp
 from vmbrl3_sb3.nets.distributions import ACTION_DISTS, ActionDistribution, make_action_dist
@@ -133,7 +134,8 @@ class ActorCritic(nn.Module):
             entropies.append(dist.entropy())
             return dist.rsample()
 
-        feats = imagine(policy_fn, start, self.horizon)
+        with record_function("imagine"):
+            feats = imagine(policy_fn, start, self.horizon)
         if len(entropies) != feats.shape[0] - 1:
             raise RuntimeError(f"imagine made {len(entropies)} policy calls for {feats.shape[0] - 1} steps")
         reward = reward_fn(feats)
@@ -151,18 +153,20 @@ class ActorCritic(nn.Module):
         # world model's and the critics' .grad stay untouched.
         entropy = torch.stack(entropies, 0)
         actor_loss = -(weight[:-1] * (target + self.entropy_coef * entropy)).mean()
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        actor_loss.backward(inputs=list(self.actor.parameters()))
-        actor_grad_norm = nn.utils.clip_grad_norm_(self.actor.parameters(), self.grad_clip)
-        self.actor_optimizer.step()
+        with record_function("actor_update"):
+            self.actor_optimizer.zero_grad(set_to_none=True)
+            actor_loss.backward(inputs=list(self.actor.parameters()))
+            actor_grad_norm = nn.utils.clip_grad_norm_(self.actor.parameters(), self.grad_clip)
+            self.actor_optimizer.step()
 
         # The critic's value head is a unit-variance normal: -log_prob = 0.5 * error^2 + const.
-        value = self.value(feats[:-1].detach())
-        critic_loss = (weight[:-1] * 0.5 * (value - target.detach()).square()).mean()
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward(inputs=list(self.critic.parameters()))
-        critic_grad_norm = nn.utils.clip_grad_norm_(self.critic.parameters(), self.grad_clip)
-        self.critic_optimizer.step()
+        with record_function("critic_update"):
+            value = self.value(feats[:-1].detach())
+            critic_loss = (weight[:-1] * 0.5 * (value - target.detach()).square()).mean()
+            self.critic_optimizer.zero_grad(set_to_none=True)
+            critic_loss.backward(inputs=list(self.critic.parameters()))
+            critic_grad_norm = nn.utils.clip_grad_norm_(self.critic.parameters(), self.grad_clip)
+            self.critic_optimizer.step()
 
         self.updates += 1
         if self.updates % self.target_update_interval == 0:

@@ -225,11 +225,11 @@ def _grid(rows: list[np.ndarray], pad: int = 2) -> np.ndarray:
     return out
 
 
-def command_line() -> str:
-    """This process's command line as one would type it again."""
+def command_line(argv: Sequence[str] | None = None) -> str:
+    """The command line to type again: this process's, or ``python -m vmbrl3_sb3.pretrain ARGV`` for ``argv``."""
     argv0 = Path(sys.argv[0])
-    if argv0.name in ("pretrain.py", "__main__.py"):
-        return shlex.join(["python", "-m", "vmbrl3_sb3.pretrain", *sys.argv[1:]])
+    if argv is not None or argv0.name in ("pretrain.py", "__main__.py", "run.py", "torchrun"):
+        return shlex.join(["python", "-m", "vmbrl3_sb3.pretrain", *(sys.argv[1:] if argv is None else argv)])
     return shlex.join([argv0.name, *sys.argv[1:]])
 
 
@@ -454,6 +454,7 @@ class Pretrainer:
         """Validation losses of the trained parts (fixed frames, windows, masks and samples), and the PNGs."""
         devices = [self.dist.device] if self.dist.device.type == "cuda" else []
         metrics: dict[str, float] = {}
+        modes = [(m, m.training) for m in (self.encoder, self.wm) if m is not None]
         with torch.random.fork_rng(devices=devices):
             torch.manual_seed(self.cfg.seed)
             self.encoder.eval()
@@ -471,8 +472,8 @@ class Pretrainer:
                 metrics.update({k: float(np.mean([p[k] for p in parts])) for k in parts[0]})
                 if images and self.dist.main:
                     self._open_loop_png(windows[1])
-                self.wm.train()
-            self.encoder.train()
+        for module, training in modes:
+            module.train(training)
         return metrics
 
     def _wm_eval(self, batch: torch.Tensor) -> dict[str, float]:
@@ -560,8 +561,9 @@ class Pretrainer:
             self.wm.train(train_wm)
         self.log(f"phase {name}: steps {self.step}/{steps} on {len(self.train_ids)} training videos "
                  f"({self.dist.world} process(es), {self.dist.device})")  # fmt: skip
-        if self.step == 0 and cfg.eval_every > 0:
-            self._log_metrics({f"{k}_init": v for k, v in self.evaluate(name, images=False).items()}, "val", name)
+        if self.step == 0:
+            self.results[name] = {"val_init": self.evaluate(name, images=False)}
+            self._log_metrics({f"{k}_init": v for k, v in self.results[name]["val_init"].items()}, "val", name)
         tick, tick_step, sums = time.perf_counter(), self.step, {}
         while self.step < steps:
             if self._should_stop(ran):
@@ -589,7 +591,7 @@ class Pretrainer:
                 self.save_state()
         final = self.evaluate(name)
         self._log_metrics(final, "val", name)
-        self.results[name] = {"steps": steps, "val": final}
+        self.results[name] = {**self.results.get(name, {}), "steps": steps, "val": final}
         return True, ran
 
     def _log_metrics(self, metrics: dict[str, float], kind: str, name: str = "") -> None:
@@ -766,11 +768,11 @@ def add_pretrain_arguments(parser: argparse.ArgumentParser) -> None:
     a("--debug-dump", default=None, help="each rank writes a hash of its parameters here at the end")
 
 
-def run_pretrain(args: argparse.Namespace) -> Path | None:
-    """Run ``vmbrl3 pretrain`` from parsed arguments."""
+def run_pretrain(args: argparse.Namespace, argv: Sequence[str] | None = None) -> Path | None:
+    """Run ``vmbrl3 pretrain`` from parsed arguments; ``argv`` (default: this process's) is recorded in ``info``."""
     fields = {f.name for f in dataclasses.fields(PretrainConfig)}
     config = PretrainConfig(**{k: v for k, v in vars(args).items() if k in fields})
-    config.command = command_line()
+    config.command = command_line(argv)
     return pretrain(config)
 
 
@@ -781,7 +783,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     )  # fmt: skip
     add_pretrain_arguments(parser)
     try:
-        run_pretrain(parser.parse_args(argv))
+        run_pretrain(parser.parse_args(argv), argv)
     except (ValueError, FileNotFoundError) as err:
         parser.exit(2, f"vmbrl3 pretrain: error: {err}\n")
 

@@ -24,6 +24,7 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from torch.profiler import record_function
 
 import wrappers
 from vmbrl3_sb3.buffers import SequenceReplayBuffer
@@ -335,42 +336,49 @@ class VMBRL3(OffPolicyAlgorithm):
             self.logger.record(f"train/{key}", value / gradient_steps)
 
     def _update(self, batch_size: int) -> dict[str, float]:
+        """One update of every part on one batch; each part is labelled for ``torch.profiler``."""
         policy = self.policy
-        batch = self.replay_buffer.sample(batch_size, self.batch_length)
+        with record_function("sample"):
+            batch = self.replay_buffer.sample(batch_size, self.batch_length)
         frames = batch.obs.flatten(0, 1)
         metrics: dict[str, float] = {}
 
-        pick = torch.randperm(frames.shape[0], device=frames.device)[: self.mae_batch_size]
-        encoder_loss, encoder_metrics = policy.encoder.loss(frames[pick], self.mask_ratio)
-        metrics.update(encoder_metrics)
-        metrics["encoder_grad_norm"] = _step(policy.encoder_optimizer, encoder_loss, policy.encoder.parameters(),
-                                             self.grad_clip)
-        with torch.no_grad():
+        with record_function("encoder_update"):
+            pick = torch.randperm(frames.shape[0], device=frames.device)[: self.mae_batch_size]
+            encoder_loss, encoder_metrics = policy.encoder.loss(frames[pick], self.mask_ratio)
+            metrics.update(encoder_metrics)
+            metrics["encoder_grad_norm"] = _step(
+                policy.encoder_optimizer, encoder_loss, policy.encoder.parameters(), self.grad_clip
+            )
+        with torch.no_grad(), record_function("features"):
             tokens = policy.encoder.features(batch.obs)
 
         wm = policy.world_model
-        model_loss, model_metrics, obs = wm.loss(
-            tokens,
-            batch.action,
-            batch.reward,
-            batch.is_terminal,
-            kl_balance=self.kl_balance,
-            free_nats=self.free_nats,
-            kl_scale=self.kl_scale,
-            beta_pre=0.0 if self.frozen else self.beta_pre,
-            frozen=self.frozen,
-        )
-        metrics.update(model_metrics)
-        metrics["model_grad_norm"] = _step(policy.model_optimizer, model_loss, policy.model_parameters(),
-                                           self.grad_clip)
+        with record_function("world_model_update"):
+            model_loss, model_metrics, obs = wm.loss(
+                tokens,
+                batch.action,
+                batch.reward,
+                batch.is_terminal,
+                kl_balance=self.kl_balance,
+                free_nats=self.free_nats,
+                kl_scale=self.kl_scale,
+                beta_pre=0.0 if self.frozen else self.beta_pre,
+                frozen=self.frozen,
+            )
+            metrics.update(model_metrics)
+            metrics["model_grad_norm"] = _step(
+                policy.model_optimizer, model_loss, policy.model_parameters(), self.grad_clip
+            )
 
         tc = wm.task_conditional
-        behavior_metrics = policy.behavior.train_step(
-            obs.states.flatten().detach(),
-            wm.imagine,
-            tc.predict_reward,
-            tc.predict_continuation if tc.continuation is not None else None,
-        )
+        with record_function("behavior_update"):
+            behavior_metrics = policy.behavior.train_step(
+                obs.states.flatten().detach(),
+                wm.imagine,
+                tc.predict_reward,
+                tc.predict_continuation if tc.continuation is not None else None,
+            )
         metrics.update(behavior_metrics)
         return metrics
 

@@ -17,6 +17,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.profiler import record_function
 
 from vmbrl3_sb3.nets.common import mlp, sincos_2d, transformer
 from vmbrl3_sb3.nets.rssm import RSSM, State, kl_balance_loss
@@ -230,13 +231,14 @@ class WorldModel(nn.Module):
         """
         tf_states = tf_post = tf_prior = None
         if self.stacked:
-            with torch.set_grad_enabled(torch.is_grad_enabled() and not frozen):
+            with torch.set_grad_enabled(torch.is_grad_enabled() and not frozen), record_function("task_agnostic"):
                 tf_states, tf_post, tf_prior, embed = self.task_agnostic.observe(tokens)
         else:
             embed = self.embed(tokens)
         rssm = self.task_conditional.rssm
         x_proj = rssm.project_posterior_input(self.posterior_input(embed, tf_states))
-        states, post, prior = rssm.observe(x_proj, actions)
+        with record_function("task_conditional_scan"):
+            states, post, prior = rssm.observe(x_proj, actions)
         return Observation(states, post, prior, tf_states, tf_post, tf_prior, embed)
 
     def loss(

@@ -73,7 +73,8 @@ class DMCPixelEnv(PixelEnv):
         )
         physics = self._env.physics
         self.model, self.data = physics.model.ptr, physics.data.ptr
-        self._sub_steps = round(self._env.control_timestep() / physics.timestep())
+        self.sub_steps: int = round(self._env.control_timestep() / physics.timestep())
+        """MuJoCo steps per frame (dm_control's ``n_sub_steps``)."""
         spec = self._env.action_spec()
         bounded = np.isfinite(spec.minimum) & np.isfinite(spec.maximum) & (np.abs(spec.maximum) < _UNBOUNDED)
         self._scale = np.where(bounded, (spec.maximum - spec.minimum) / 2, 1.0)
@@ -105,7 +106,7 @@ class DMCPixelEnv(PixelEnv):
         # control.Environment.step without its per-frame observation: only the last frame's is used.
         task, physics = self._env.task, self._env.physics
         task.before_step(action * self._scale + self._offset, physics)
-        physics.step(self._sub_steps)
+        physics.step(self.sub_steps)
         task.after_step(physics)
         return float(task.get_reward(physics)), task.get_termination(physics) is not None, {}
 

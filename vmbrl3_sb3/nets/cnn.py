@@ -72,9 +72,7 @@ class ConvAutoencoder(Encoder):
         x = self.unproj(tokens).transpose(1, 2)
         return self.deconvs(x.reshape(x.shape[0], x.shape[1], self.grid, self.grid))
 
-    def forward(
-        self, images: Tensor, mask_ratio: float = 0.0, generator: torch.Generator | None = None
-    ) -> Tensor:
+    def forward(self, images: Tensor, mask_ratio: float = 0.0, generator: torch.Generator | None = None) -> Tensor:
         """(N, 3, H, W) in [0, 255] -> tokens (N, L, D); ``mask_ratio`` must be 0."""
         self._check(mask_ratio)
         return self._encode(self.normalize(images))
@@ -87,6 +85,11 @@ class ConvAutoencoder(Encoder):
         pixels = self.normalize(images)
         loss = (self._decode(self._encode(pixels)) - pixels).pow(2).mean()
         return loss, {"mae_loss": loss.item()}
+
+    @torch.no_grad()
+    def decode(self, tokens: Tensor) -> Tensor:
+        """Tokens (N, L, D) -> images in [0, 1] (N, 3, H, W)."""
+        return self.denormalize(self._decode(tokens))
 
     @torch.no_grad()
     def reconstruct(

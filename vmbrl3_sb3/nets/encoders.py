@@ -72,9 +72,7 @@ class Encoder(nn.Module, abc.ABC):
         return tokens.reshape(*lead, self.num_tokens, self.token_dim)
 
     @abc.abstractmethod
-    def forward(
-        self, images: Tensor, mask_ratio: float = 0.0, generator: torch.Generator | None = None
-    ) -> Tensor:
+    def forward(self, images: Tensor, mask_ratio: float = 0.0, generator: torch.Generator | None = None) -> Tensor:
         """Tokens of the visible patches after the final LayerNorm: (N, L_visible, D).
 
         ``mask_ratio=0`` gives all L tokens in grid order (row-major), no shuffling.
@@ -86,6 +84,10 @@ class Encoder(nn.Module, abc.ABC):
     ) -> tuple[Tensor, dict[str, float]]:
         """Scalar pixel reconstruction loss (eq. 2 with a unit-variance Gaussian: MSE on
         normalized pixels) and metrics ``{"mae_loss": ...}``."""
+
+    @abc.abstractmethod
+    def decode(self, tokens: Tensor) -> Tensor:
+        """Images in [0, 1] (N, 3, H, W) from all L tokens (N, L, D), e.g. tokens the world model predicted."""
 
     @abc.abstractmethod
     def reconstruct(

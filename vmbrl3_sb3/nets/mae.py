@@ -116,8 +116,10 @@ class MaskedAutoencoder(Encoder):
         with torch.no_grad():
             out = embed(torch.zeros(1, 3, image_size, image_size))
         if tuple(out.shape[1:]) != (width, grid, grid):
-            raise ValueError(f"embed must map (N, 3, {image_size}, {image_size}) to (N, {width}, "
-                             f"{grid}, {grid}), got {tuple(out.shape)}")
+            raise ValueError(
+                f"embed must map (N, 3, {image_size}, {image_size}) to (N, {width}, "
+                f"{grid}, {grid}), got {tuple(out.shape)}"
+            )
 
     def patchify(self, pixels: Tensor) -> Tensor:
         """(N, 3, H, W) -> (N, L, 8*8*3) patches in token (row-major) order, pixel order (y, x, c)."""
@@ -149,9 +151,7 @@ class MaskedAutoencoder(Encoder):
             x = torch.gather(torch.cat([x, fill], dim=1), 1, ids_restore.unsqueeze(-1).expand(-1, -1, width))
         return self.decoder_norm(self.decoder_blocks(x + self.decoder_pos))
 
-    def forward(
-        self, images: Tensor, mask_ratio: float = 0.0, generator: torch.Generator | None = None
-    ) -> Tensor:
+    def forward(self, images: Tensor, mask_ratio: float = 0.0, generator: torch.Generator | None = None) -> Tensor:
         """(N, 3, H, W) in [0, 255] -> visible tokens (N, L_visible, D); all L in order at m=0."""
         return self._encode(images, mask_ratio, generator)[0]
 
@@ -169,6 +169,11 @@ class MaskedAutoencoder(Encoder):
             target = torch.gather(target, 1, ids_masked.unsqueeze(-1).expand(-1, -1, target.shape[-1]))
         loss = (self.decoder_pred(hidden) - target).pow(2).mean()
         return loss, {"mae_loss": loss.item()}
+
+    @torch.no_grad()
+    def decode(self, tokens: Tensor) -> Tensor:
+        """All L encoder tokens (N, L, D) -> images in [0, 1] (N, 3, H, W) through the decoder."""
+        return self.denormalize(self.unpatchify(self.decoder_pred(self._decode_hidden(tokens, None))))
 
     @torch.no_grad()
     def reconstruct(

@@ -1,0 +1,194 @@
+"""Seconds per VMBRL3 training update (MAE + world model + actor + critic) at batch 16x50, per preset.
+
+For each preset it measures, in one run: the wall time of an update, its per-part profile
+(``torch.profiler`` labels set in the agent), the model FLOPs of an update (``FlopCounterMode``:
+matmuls, convolutions, attention; forward and backward), and this machine's fp32 matmul FLOP/s, giving
+``flop_efficiency = FLOPs / seconds / matmul peak``. Also the per-step ``predict`` latency (batch 1).
+The replay buffer holds random frames: speed does not depend on the pixels.
+
+    OMP_NUM_THREADS=2 python benchmarks/train_throughput.py --presets tiny small paper
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "2")
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from gymnasium import spaces  # noqa: E402
+from torch.profiler import ProfilerActivity, profile  # noqa: E402
+from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import StealMeter, command_line, machine_info, write_json  # noqa: E402
+
+from vmbrl3_sb3 import VMBRL3  # noqa: E402
+
+PARTS = ("sample", "encoder_update", "features", "world_model_update", "task_agnostic", "task_conditional_scan",
+         "behavior_update", "imagine", "actor_update", "critic_update")
+GOALS = {"paper": {"flop_efficiency": 0.5}, "small": {"updates_per_s": 1.0, "predict_ms": 5.0}}
+
+
+class RandomPixels(gym.Env):
+    """Random 64x64 frames and a 6-dim action (cheetah's): only shapes matter for speed."""
+
+    observation_space = spaces.Box(0, 255, (64, 64, 3), np.uint8)
+    action_space = spaces.Box(-1.0, 1.0, (6,), np.float32)
+
+    def __init__(self) -> None:
+        self._rng = np.random.default_rng(0)
+        self._t = 0
+
+    def reset(self, *, seed=None, options=None):
+        self._t = 0
+        return self._rng.integers(0, 255, (64, 64, 3), dtype=np.uint8), {}
+
+    def step(self, action):
+        self._t += 1
+        frame = self._rng.integers(0, 255, (64, 64, 3), dtype=np.uint8)
+        return frame, float(self._rng.normal()), False, self._t >= 500, {}
+
+
+def matmul_peak(n: int = 2048, reps: int = 10) -> float:
+    """fp32 matmul FLOP/s of this machine with the current torch threads (best of ``reps``)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    best = float("inf")
+    for _ in range(reps):
+        start = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - start)
+    return 2 * n**3 / best
+
+
+def make_agent(size: str) -> VMBRL3:
+    """An agent whose replay buffer holds two random 500-step episodes."""
+    model = VMBRL3(RandomPixels(), size=size, buffer_size=2_000, seed=0)
+    env = RandomPixels()
+    obs, _ = env.reset()
+    buffer = model.replay_buffer
+    chw = obs.transpose(2, 0, 1)[None]
+    for _ in range(1000):
+        next_obs, reward, _, truncated, _ = env.step(None)
+        nxt = next_obs.transpose(2, 0, 1)[None]
+        buffer.add(chw, nxt, np.zeros((1, 6), np.float32), np.array([reward]), np.array([truncated]),
+                   [{"TimeLimit.truncated": truncated}])
+        chw = nxt
+    return model
+
+
+def time_updates(model: VMBRL3, reps: int) -> list[float]:
+    times = []
+    for _ in range(reps):
+        start = time.perf_counter()
+        model._update(model.batch_size)
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def part_profile(model: VMBRL3) -> dict[str, float]:
+    """Wall seconds of each labelled part in one update."""
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        model._update(model.batch_size)
+    totals = {e.key: e.cpu_time_total / 1e6 for e in prof.key_averages() if e.key in PARTS}
+    return {part: round(totals.get(part, 0.0), 4) for part in PARTS}
+
+
+def update_flops(model: VMBRL3) -> int:
+    counter = FlopCounterMode(display=False)
+    with counter:
+        model._update(model.batch_size)
+    return int(counter.get_total_flops())
+
+
+def predict_latency(model: VMBRL3, reps: int = 200) -> float:
+    obs = np.zeros((1, 3, 64, 64), np.uint8)
+    state, starts = None, np.zeros(1, bool)
+    for _ in range(10):
+        _, state = model.predict(obs, state, starts)
+    start = time.perf_counter()
+    for _ in range(reps):
+        _, state = model.predict(obs, state, starts)
+    return (time.perf_counter() - start) / reps
+
+
+def bench(size: str, reps: int) -> dict:
+    model = make_agent(size)
+    time_updates(model, 1)  # warm-up (allocations, first Adam steps)
+    peak_before = matmul_peak()
+    with StealMeter() as steal:
+        times = time_updates(model, reps)
+    peak_after = matmul_peak()
+    peak = max(peak_before, peak_after)
+    flops = update_flops(model)
+    seconds = float(np.median(times))
+    result = {
+        "preset": size,
+        "parameters": sum(p.numel() for p in model.policy.parameters()),
+        "seconds_per_update": seconds,
+        "seconds_per_update_all": times,
+        "updates_per_s": 1.0 / seconds,
+        "flops_per_update": flops,
+        "achieved_flops_per_s": flops / seconds,
+        "matmul_peak_flops_per_s": peak,
+        "flop_efficiency": flops / seconds / peak,
+        "profile_seconds": part_profile(model),
+        "predict_ms": 1000 * predict_latency(model),
+        **steal.as_dict(),
+    }
+    goals = {}
+    for key, goal in GOALS.get(size, {}).items():
+        value = result[key]
+        met = value <= goal if key.endswith("_ms") else value >= goal
+        goals[key] = {"goal": goal, "value": value, "met": met, "ratio_to_goal": value / goal}
+    result["goals"] = goals
+    return result
+
+
+def plot(results: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(results), figsize=(4.5 * len(results), 3.6), squeeze=False)
+    for ax, res in zip(axes[0], results):
+        parts = ["encoder_update", "features", "world_model_update", "behavior_update"]
+        ax.bar(parts, [res["profile_seconds"][p] for p in parts], color="tab:blue")
+        ax.set_title(f"{res['preset']}: {res['seconds_per_update']:.2f} s/update, "
+                     f"eff {res['flop_efficiency']:.2f}", fontsize=9)
+        ax.set_ylabel("seconds")
+        ax.tick_params(axis="x", rotation=30, labelsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--presets", nargs="+", default=["tiny", "small", "paper"])
+    parser.add_argument("--reps", type=int, default=5, help="timed updates per preset (paper: min(reps, 3))")
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "train_throughput.json"))
+    args = parser.parse_args()
+    torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+    results = []
+    for size in args.presets:
+        res = bench(size, min(args.reps, 3) if size == "paper" else args.reps)
+        print(f"{size}: {res['seconds_per_update']:.3f} s/update, {res['flops_per_update'] / 1e9:.1f} GFLOP, "
+              f"efficiency {res['flop_efficiency']:.2f}, predict {res['predict_ms']:.2f} ms, "
+              f"profile {res['profile_seconds']}", flush=True)
+        results.append(res)
+    out = Path(args.out)
+    write_json(out, {"command": command_line(), "machine": machine_info(), "batch": [16, 50], "results": results})
+    plot(results, out.with_suffix(".png"))
+    print(f"wrote {out} and {out.with_suffix('.png')}")
+
+
+if __name__ == "__main__":
+    main()
