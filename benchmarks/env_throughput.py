@@ -21,8 +21,10 @@ from pathlib import Path
 
 import wrappers  # first: picks the headless GL backend before MuJoCo loads  # isort: skip
 
+import gymnasium as gym
 import mujoco
 import numpy as np
+from dm_control import suite
 
 from benchmarks.common import StealMeter, command_line, machine_info, write_json
 
@@ -42,19 +44,21 @@ class BareLoop:
     _MODEL_FIELDS = ("body_pos", "body_quat", "geom_pos", "geom_quat", "site_pos", "site_quat", "cam_pos", "cam_quat")
 
     def __init__(self, env: wrappers.PixelEnv) -> None:
-        self.model = copy.deepcopy(env.model)
+        self._setup(env, copy.deepcopy(env.model))
         self.data = mujoco.MjData(self.model)
-        self.camera, self.repeat = env.camera, env.action_repeat
-        samples, self.model.vis.quality.offsamples = self.model.vis.quality.offsamples, 0
-        self.renderer = mujoco.Renderer(self.model, env.size, env.size)
-        self.model.vis.quality.offsamples = samples
-        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         if isinstance(env, wrappers.DMCPixelEnv):
             self.sub_steps, self.mocap = env.sub_steps, None
         else:  # Meta-world: xyz moves the mocap (as SawyerXYZEnv.set_xyz_action), the 4th number the gripper
             sim = env.sim
             self.sub_steps, self.mocap = sim.frame_skip, (sim.action_scale, sim.mocap_low, sim.mocap_high)
+
+    def _setup(self, env: wrappers.PixelEnv, model: mujoco.MjModel) -> None:
+        self.model, self.camera, self.repeat = model, env.camera, env.action_repeat
+        samples, model.vis.quality.offsamples = model.vis.quality.offsamples, 0
+        self.renderer = mujoco.Renderer(model, env.size, env.size)
+        model.vis.quality.offsamples = samples
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
 
     def sync(self, env: wrappers.PixelEnv) -> None:
         """Take over the env's state (and the model fields its reset moves, e.g. Meta-world's goal)."""
@@ -66,22 +70,60 @@ class BareLoop:
         mujoco.mj_setState(self.model, self.data, state, spec)
         mujoco.mj_forward(self.model, self.data)
 
+    def frame(self, action: np.ndarray) -> None:
+        """One simulator frame."""
+        if self.mocap is None:
+            self.data.ctrl[:] = action
+        else:
+            scale, low, high = self.mocap
+            self.data.mocap_pos[0] = np.clip(self.data.mocap_pos[0] + action[:3] * scale, low, high)
+            self.data.ctrl[:] = (action[3], -action[3])
+        mujoco.mj_step(self.model, self.data, nstep=self.sub_steps)
+
     def step(self, action: np.ndarray) -> np.ndarray:
-        """One agent step: the physics of ``repeat`` frames, then one render."""
+        """One agent step: ``repeat`` frames, then one render."""
         for _ in range(self.repeat):
-            if self.mocap is None:
-                self.data.ctrl[:] = action
-            else:
-                scale, low, high = self.mocap
-                self.data.mocap_pos[0] = np.clip(self.data.mocap_pos[0] + action[:3] * scale, low, high)
-                self.data.ctrl[:] = (action[3], -action[3])
-            mujoco.mj_step(self.model, self.data, nstep=self.sub_steps)
+            self.frame(action)
         self.renderer.update_scene(self.data, camera=self.camera)
         return self.renderer.render()
 
     def close(self) -> None:
         """Free the GL context."""
         self.renderer.close()
+
+
+class LibraryLoop(BareLoop):
+    """Like :class:`BareLoop`, but each frame is the simulator library's own step, reward included.
+
+    dm_control's ``control.Environment.step`` or Meta-world's ``SawyerXYZEnv.step``, on a second
+    instance of the task: the toolkit minus the toolkit, to tell its own overhead from theirs.
+
+    Args:
+        env: the toolkit env (unwrapped) whose task to load again.
+    """
+
+    def __init__(self, env: wrappers.PixelEnv) -> None:
+        if isinstance(env, wrappers.DMCPixelEnv):
+            self.library = suite.load(env.domain, env.task, task_kwargs={"time_limit": float("inf")})
+            self.library.reset()
+            self.frame = self.library.step
+            self.close_library = self.library.close
+            physics = self.library.physics
+            self._setup(env, physics.model.ptr)
+            self.data = physics.data.ptr
+        else:
+            mt1 = gym.make("Meta-World/MT1", env_name=f"{env.task}-v3", seed=0, disable_env_checker=True)
+            mt1.reset(seed=0)  # sets one of MT1's tasks
+            sim = mt1.unwrapped
+            sim.max_path_length = 2**62  # rounds are not episodes
+            self.frame, self.close_library = sim.step, mt1.close
+            self._setup(env, sim.model)
+            self.data = sim.data
+
+    def close(self) -> None:
+        """Free the GL context and the library env."""
+        super().close()
+        self.close_library()
 
 
 def steps_per_second(step: Callable[[np.ndarray], np.ndarray], actions: np.ndarray) -> float:
@@ -100,8 +142,8 @@ def measure(env_id: str, rounds: int, steps: int) -> dict:
     """
     env = wrappers.make(env_id)
     base = env.unwrapped
-    bare = BareLoop(base)
-    loops = {"toolkit": lambda action: env.step(action)[0], "bare": bare.step}
+    bare, library = BareLoop(base), LibraryLoop(base)
+    loops = {"toolkit": lambda action: env.step(action)[0], "bare": bare.step, "library": library.step}
     rng = np.random.default_rng(0)
     results = {name: [] for name in loops}
     steal, others = [], []
@@ -109,6 +151,7 @@ def measure(env_id: str, rounds: int, steps: int) -> dict:
         actions = rng.uniform(-1, 1, (steps, *env.action_space.shape)).astype(np.float32)
         env.reset(seed=i + 1)
         bare.sync(base)
+        library.sync(base)
         with StealMeter() as meter:
             speeds = {name: steps_per_second(step, actions) for name, step in loops.items()}
         if i >= 0:
@@ -117,8 +160,10 @@ def measure(env_id: str, rounds: int, steps: int) -> dict:
             steal.append(meter.fraction)
             others.append(meter.others_fraction)
     bare.close()
+    library.close()
     env.close()
     ratios = [t / b for t, b in zip(results["toolkit"], results["bare"], strict=True)]
+    library_ratios = [t / b for t, b in zip(results["toolkit"], results["library"], strict=True)]
     toolkit, bare_median = statistics.median(results["toolkit"]), statistics.median(results["bare"])
     return {
         "action_repeat": base.action_repeat,
@@ -129,10 +174,14 @@ def measure(env_id: str, rounds: int, steps: int) -> dict:
         "toolkit_frames_per_s": round(toolkit * base.action_repeat, 1),
         "ratio": round(statistics.median(ratios), 3),
         "ratio_of_medians": round(toolkit / bare_median, 3),
+        "library_steps_per_s": round(statistics.median(results["library"]), 1),
+        "ratio_to_library": round(statistics.median(library_ratios), 3),
         "rounds": {
             "toolkit_steps_per_s": [round(x, 1) for x in results["toolkit"]],
             "bare_steps_per_s": [round(x, 1) for x in results["bare"]],
+            "library_steps_per_s": [round(x, 1) for x in results["library"]],
             "ratio": [round(x, 3) for x in ratios],
+            "ratio_to_library": [round(x, 3) for x in library_ratios],
             "steal_fraction": [None if s is None else round(s, 4) for s in steal],
             "others_cpu_fraction": [None if s is None else round(s, 3) for s in others],
         },
@@ -148,16 +197,18 @@ def plot(results: dict, path: Path) -> None:
 
     ids = list(results)
     x = np.arange(len(ids))
+    label = {"toolkit": "toolkit (wrappers.make)", "library": "library step + render", "bare": "mj_step + render"}
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
-    for offset, name, color in ((-0.2, "toolkit", "tab:blue"), (0.2, "bare", "tab:gray")):
+    bars = ((-0.27, "toolkit", "tab:blue"), (0, "library", "tab:olive"), (0.27, "bare", "tab:gray"))
+    for offset, name, color in bars:
         rounds = [results[i]["rounds"][f"{name}_steps_per_s"] for i in ids]
         medians = [results[i][f"{name}_steps_per_s"] for i in ids]
         errors = [[m - min(r) for m, r in zip(medians, rounds, strict=True)],
                   [max(r) - m for m, r in zip(medians, rounds, strict=True)]]  # fmt: skip
-        ax.bar(x + offset, medians, 0.4, yerr=errors, label=name, color=color, capsize=3)
+        ax.bar(x + offset, medians, 0.27, yerr=errors, label=label[name], color=color, capsize=3)
     for i, env_id in enumerate(ids):
-        top = max(max(results[env_id]["rounds"][f"{n}_steps_per_s"]) for n in ("toolkit", "bare"))
-        ax.text(i, top * 1.03, f"ratio {results[env_id]['ratio']:.2f}", ha="center", fontsize=9)
+        top = max(max(results[env_id]["rounds"][f"{n}_steps_per_s"]) for n in ("toolkit", "library", "bare"))
+        ax.text(i, top * 1.03, f"toolkit/bare {results[env_id]['ratio']:.2f}", ha="center", fontsize=8)
     ax.set_xticks(x, ids)
     ax.set_ylabel("agent steps / s (64x64, repeat 2)")
     ax.set_ylim(0, ax.get_ylim()[1] * 1.1)
@@ -184,8 +235,9 @@ def main() -> None:
         "benchmark": "env_throughput",
         "command": command_line(),
         "description": "agent steps/s through wrappers.make(env_id) vs a bare loop (action_repeat x mj_step + one "
-        "mujoco.Renderer render, same model and render settings); medians over alternating rounds; "
-        "ratio = median of per-round toolkit/bare (goal >= 0.9)",
+        "mujoco.Renderer render, same model, state and render settings) and vs a library loop (action_repeat x "
+        "dm_control's / Meta-world's own step, rewards included, + the same render); medians over alternating "
+        "rounds; ratio = median of per-round toolkit/bare (goal >= 0.9), ratio_to_library = toolkit/library",
         "gl_backend": wrappers.GL_BACKEND,
         "machine": machine_info(packages=("torch", "numpy", "mujoco", "dm-control", "metaworld", "gymnasium")),
         **steal.as_dict(),
@@ -195,7 +247,8 @@ def main() -> None:
     write_json(args.out / "env_throughput.json", report)
     plot(results, args.out / "env_throughput.png")
     for env_id, r in results.items():
-        print(f"{env_id}: toolkit {r['toolkit_steps_per_s']} steps/s, bare {r['bare_steps_per_s']}, ratio {r['ratio']}")
+        print(f"{env_id}: toolkit {r['toolkit_steps_per_s']} steps/s, library {r['library_steps_per_s']}, "
+              f"bare {r['bare_steps_per_s']}; toolkit/bare {r['ratio']}, toolkit/library {r['ratio_to_library']}")
 
 
 if __name__ == "__main__":

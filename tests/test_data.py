@@ -83,6 +83,8 @@ def test_collection_resumes(mw_dir: Path) -> None:
     kwargs = dict(tasks=["reach"], cameras=CAMERAS, episodes_per_task=2, max_frames=20, progress=False)
     assert collect_metaworld(mw_dir, **kwargs)["episodes"] == 0
     (mw_dir / "reach__corner2__0001.npz").unlink()  # interrupted before this camera was written
+    with pytest.warns(UserWarning, match="listed in manifest.json but missing: reach__corner2__0001.npz"):
+        assert len(VideoFolder(mw_dir)) == 3
     data = json.loads(manifest_path.read_text())
     data["episodes"] = [e for e in data["episodes"] if e["file"] != "reach__topview__0000.npz"]
     manifest_path.write_text(json.dumps(data))  # file written, manifest not yet updated

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -138,6 +139,25 @@ def test_longer_rerun_continues(squares: Path, tmp_path: Path) -> None:
     assert load_pretrained(twice).info["stages"]["1"]["steps"] == 5
     pretrain(config(squares, twice, stage="1", steps=2, resume=False))  # start over
     assert load_pretrained(twice).info["stages"]["1"]["steps"] == 2
+
+
+def test_ctrl_c_saves_state(squares: Path, tmp_path: Path) -> None:
+    """The first SIGINT stops after the current step with the training state saved; a rerun resumes."""
+    out = tmp_path / "sig.safetensors"
+    cmd = [sys.executable, "-m", "vmbrl3_sb3.pretrain", "--data", str(squares), "--out", str(out), "--stage", "1",
+           "--steps", "100000", "--log-every", "5", "--log-dir", str(tmp_path / "logs"), *FAST]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    for line in proc.stdout:
+        if "[mae] step 5 train" in line:
+            break
+    proc.send_signal(signal.SIGINT)
+    rest = proc.communicate(timeout=60)[0]
+    assert proc.returncode == 0 and "stopped at mae step" in rest, rest
+    saved = torch.load(tmp_path / "sig.safetensors.state.pt", weights_only=True)
+    assert saved["step"] >= 5 and not out.exists()
+    assert pretrain(config(squares, out, stage="1", steps=saved["step"] + 2)) == out
+    assert load_pretrained(out).info["stages"]["1"]["steps"] == saved["step"] + 2
 
 
 @pytest.mark.parametrize(("encoder", "interleave"), [("cnn", False), ("mae", True)])

@@ -75,7 +75,8 @@ class Manifest:
                                      "held_out_tasks": [], "episodes": []}  # fmt: skip
         if self.path.is_file():
             old = json.loads(self.path.read_text())
-            wrong = [f"{k}: {old.get(k)!r} there, {settings[k]!r} now" for k in settings if old.get(k) != settings[k]]
+            wrong = [f"{k}: {old.get(k)!r} there, {settings.get(k)!r} now" for k in EPISODE_KEYS
+                     if old.get(k) != settings.get(k)]  # fmt: skip
             if wrong:
                 raise ValueError(
                     f"{folder} holds a collection made with other settings ({'; '.join(wrong)}). "
@@ -516,8 +517,11 @@ class VideoFolder:
             if frames is not None:
                 self._decoded[len(self.videos)] = frames
             self.videos.append(info)
+        gone = sorted(set(known) - {str(p.relative_to(self.root)) for p in files})
+        if gone:
+            skipped.append(f"{len(gone)} file(s) listed in {MANIFEST} but missing: {', '.join(gone[:5])}")
         if skipped:
-            warnings.warn(f"skipped {len(skipped)} unusable video file(s): " + "; ".join(skipped), stacklevel=2)
+            warnings.warn(f"skipped unusable or missing videos in {self.root}: " + "; ".join(skipped), stacklevel=2)
         if not self.videos:
             raise FileNotFoundError(
                 f"no usable videos (.npz, {', '.join(VIDEO_EXTENSIONS)}) in {self.root}; "
@@ -730,7 +734,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     """``python -m vmbrl3_sb3.data {metaworld,dmc} ...`` (the same as ``vmbrl3 collect``)."""
     parser = argparse.ArgumentParser(prog="vmbrl3 collect", description="Render pre-training videos.")
     add_collect_arguments(parser)
-    run_collect(parser.parse_args(argv))
+    args = parser.parse_args(argv)
+    try:
+        run_collect(args)
+    except ValueError as err:
+        parser.exit(2, f"vmbrl3 collect: error: {err}\n")
 
 
 if __name__ == "__main__":

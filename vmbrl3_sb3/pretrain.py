@@ -5,7 +5,8 @@
 checkpoint whose ``info`` records validation losses, steps, the data and the command line.
 
 - Stage 1 trains the encoder to reconstruct masked frames (mask 0.75; 0 for ``cnn``): AdamW (betas 0.9/0.95,
-  weight decay 0.05 on matrices, as MAE), lr 3e-4 after a linear warmup (``--warmup`` steps), then constant.
+  eps 1e-8, weight decay 0.05 on matrices, as MAE), lr 3e-4 after a linear warmup (``--warmup`` steps), then
+  constant.
 - Stage 2 trains :class:`~vmbrl3_sb3.world_model.TaskAgnosticModel` (eq. 4) on the frozen encoder's mask-0
   tokens of ``seq_len``-frame windows: Adam (lr 3e-4, eps 1e-5, DreamerV2), KL balance 0.8, free nats 1.
   With a frozen encoder the tokens of every frame are computed once and kept in RAM as float16
@@ -15,8 +16,9 @@ checkpoint whose ``info`` records validation losses, steps, the data and the com
 
 Both stages clip gradients at norm 100. Constant learning rates (after warmup) keep a longer ``--steps`` on
 rerun a plain continuation. A training state (weights, optimizers, step, RNG states of every rank) is written
-atomically to ``<out>.state.pt`` every ``--checkpoint-every`` steps and when a stage ends; rerunning the
-same command resumes from it (``--no-resume`` starts over), and continues exactly as if never stopped.
+atomically to ``<out>.state.pt`` every ``--checkpoint-every`` steps, when a stage ends, at ``--stop-after`` /
+``--time-limit``, and on the first Ctrl-C or SIGTERM (single process); rerunning the same command resumes
+from it (``--no-resume`` starts over) and continues exactly as if never stopped.
 """
 
 from __future__ import annotations
@@ -29,7 +31,9 @@ import json
 import math
 import os
 import shlex
+import signal
 import sys
+import threading
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -225,12 +229,20 @@ def _grid(rows: list[np.ndarray], pad: int = 2) -> np.ndarray:
     return out
 
 
-def command_line(argv: Sequence[str] | None = None) -> str:
-    """The command line to type again: this process's, or ``python -m vmbrl3_sb3.pretrain ARGV`` for ``argv``."""
-    argv0 = Path(sys.argv[0])
-    if argv is not None or argv0.name in ("pretrain.py", "__main__.py", "run.py", "torchrun"):
-        return shlex.join(["python", "-m", "vmbrl3_sb3.pretrain", *(sys.argv[1:] if argv is None else argv)])
-    return shlex.join([argv0.name, *sys.argv[1:]])
+def command_line(argv: Sequence[str] | None = None, given: str | None = None) -> str:
+    """The command line to type again: ``given`` (the ``vmbrl3`` CLI's), ``python -m vmbrl3_sb3.pretrain ARGV``
+    or this process's, behind ``torchrun --nproc_per_node N`` when run under torchrun."""
+    if given:
+        base = shlex.split(given)
+    elif argv is not None or Path(sys.argv[0]).name in ("pretrain.py", "__main__.py"):
+        base = ["python", "-m", "vmbrl3_sb3.pretrain", *(sys.argv[1:] if argv is None else argv)]
+    else:
+        base = [Path(sys.argv[0]).name, *sys.argv[1:]]
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1:
+        torchrun = ["torchrun", "--nproc_per_node", os.environ.get("LOCAL_WORLD_SIZE", str(world))]
+        base = [*torchrun, *base[1:]] if base[:2] == ["python", "-m"] else [*torchrun, "--no-python", *base]
+    return shlex.join(base)
 
 
 # ------------------------------------------------------------------------------------------------ trainer
@@ -274,6 +286,7 @@ class Pretrainer:
         self.phase, self.step, self.results, self.done = 0, 0, {}, False
         self._tokens: dict[int, torch.Tensor] | None = None
         self._writer: Any = None
+        self._stop_requested = False
         self.started = time.perf_counter()
 
     # -------------------------------------------------------------------------------------- bookkeeping
@@ -526,8 +539,15 @@ class Pretrainer:
 
     # --------------------------------------------------------------------------------------------- loop
 
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        """First Ctrl-C / SIGTERM: stop cleanly after the current step, state saved; the second one aborts."""
+        if self._stop_requested:
+            raise KeyboardInterrupt
+        self._stop_requested = True
+        self.log("stopping after this step with the state saved (signal again to abort without saving)")
+
     def _should_stop(self, ran: int) -> bool:
-        if self.cfg.stop_after is not None and ran >= self.cfg.stop_after:
+        if self._stop_requested or (self.cfg.stop_after is not None and ran >= self.cfg.stop_after):
             return True
         if self.cfg.time_limit is None:
             return False
@@ -610,19 +630,24 @@ class Pretrainer:
             self.log(f"{self.out} is already complete (state {self.state_path}); pass --no-resume to train again")
             return self.out
         ran = 0
+        previous = {}
+        if self.dist.world == 1 and threading.current_thread() is threading.main_thread():
+            previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             while self.phase < len(self.phases):
                 name, steps = self.phases[self.phase]
+                if self.step == 0 and ran > 0 and self._should_stop(ran):  # at a stage boundary
+                    self.save_state()
+                    self.log(f"stopped before phase {name} (state saved to {self.state_path}); rerun to resume")
+                    return None
                 finished, ran = self._run_phase(name, steps, ran)
                 if not finished:
                     return None
                 self.phase, self.step = self.phase + 1, 0
                 self.save_state()
-        except KeyboardInterrupt:
-            if self.dist.world == 1:
-                self.save_state()
-                self.log(f"interrupted: state saved to {self.state_path}; rerun the same command to resume")
-            raise
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
         self.done = True
         self._finish()
         self.save_state()
@@ -709,6 +734,8 @@ def resolve_config(cfg: PretrainConfig) -> PretrainConfig:
         cfg.mask_ratio = 0.0 if cfg.encoder == "cnn" else 0.75
     if cfg.seq_len < 2:
         raise ValueError("--seq-len must be at least 2")
+    if cfg.eval_batches < 1 or cfg.log_every < 1:
+        raise ValueError("--eval-batches and --log-every must be at least 1")
     return cfg
 
 
@@ -772,7 +799,7 @@ def run_pretrain(args: argparse.Namespace, argv: Sequence[str] | None = None) ->
     """Run ``vmbrl3 pretrain`` from parsed arguments; ``argv`` (default: this process's) is recorded in ``info``."""
     fields = {f.name for f in dataclasses.fields(PretrainConfig)}
     config = PretrainConfig(**{k: v for k, v in vars(args).items() if k in fields})
-    config.command = command_line(argv)
+    config.command = command_line(argv, getattr(args, "command_line", None))
     return pretrain(config)
 
 

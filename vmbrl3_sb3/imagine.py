@@ -1,0 +1,134 @@
+"""The imagination strip: what the world model predicts, open loop, beside what the env showed.
+
+The agent acts in the env for ``context + horizon`` steps, recording frames and actions. The first
+``context`` frames are filtered by the world model (``WorldModel.observe``); from the last posterior state
+the task-conditional prior rolls forward with the recorded actions (``rssm.imagine_step``), its
+representation predictor gives the tokens of each imagined frame, and the MAE decoder turns them into
+pixels. Top row: the observed frames; bottom row: the model's reconstruction of the context frames, then
+its imagined frames (a red line marks where imagination starts).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from vmbrl3_sb3.io import atomic_write_bytes
+from vmbrl3_sb3.nets.rssm import State
+
+
+def decode_tokens(encoder: Any, tokens: torch.Tensor) -> torch.Tensor:
+    """Tokens (N, L, D) -> images in [0, 1] (N, 3, H, W) through the encoder's decoder (``encoder.decode``)."""
+    decode = getattr(encoder, "decode", None)
+    if decode is not None:
+        return decode(tokens)
+    if hasattr(encoder, "decoder_pred"):
+        hidden = encoder._decode_hidden(tokens, None)
+        return encoder.denormalize(encoder.unpatchify(encoder.decoder_pred(hidden)))
+    return encoder.denormalize(encoder._decode(tokens))
+
+
+def rollout(model: Any, env: gym.Env, steps: int, seed: int | None = 0,
+            deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Act for ``steps`` steps: frames (T, H, W, 3) uint8 seen before each action, actions (T, A) in [-1, 1]."""
+    obs, _ = env.reset(seed=seed)
+    frames, actions, state = [], [], None
+    for t in range(steps):
+        frames.append(np.asarray(obs))
+        action, state = model.predict(obs, state, np.array([t == 0]), deterministic=deterministic)
+        actions.append(model.policy.scale_action(np.asarray(action, dtype=np.float32).reshape(1, -1))[0])
+        obs, _, terminated, truncated, _ = env.step(action)
+        if (terminated or truncated) and t < steps - 1:
+            raise ValueError(f"the episode ended after {t + 1} steps, before the {steps} steps of the strip; "
+                             "lower --context/--horizon")  # fmt: skip
+    return np.stack(frames), np.stack(actions).astype(np.float32)
+
+
+def _channel_first(frames: np.ndarray) -> np.ndarray:
+    return frames if frames.shape[1] == 3 else frames.transpose(0, 3, 1, 2)
+
+
+@torch.no_grad()
+def imagine(model: Any, frames: np.ndarray, actions: np.ndarray, context: int) -> np.ndarray:
+    """Model frames (T, H, W, 3) uint8: reconstructions of the first ``context``, then the open-loop prediction.
+
+    :param frames: (T, H, W, 3) or (T, 3, H, W) uint8 frames, frame t seen before action t.
+    :param actions: (T, A) actions in [-1, 1], action t taken after frame t.
+    """
+    policy = model.policy
+    policy.set_training_mode(False)
+    steps = len(frames)
+    if not 1 <= context < steps:
+        raise ValueError(f"context must be in [1, {steps - 1}] for {steps} frames, got {context}")
+    device = policy.device
+    obs = torch.as_tensor(_channel_first(frames), device=device)[None]
+    tokens = policy.encoder.features(obs)
+    prev = torch.zeros(1, steps, actions.shape[-1], device=device)
+    prev[0, 1:] = torch.as_tensor(actions[:-1], device=device)
+    wm = policy.world_model
+    tc = wm.task_conditional
+    posterior = wm.observe(tokens[:, :context], prev[:, :context], frozen=True).states
+    state = State(posterior.deter[:, -1], posterior.stoch[:, -1])
+    feats = []
+    for t in range(context, steps):
+        state = tc.rssm.imagine_step(state, prev[:, t])
+        feats.append(state.feat())
+    predicted = torch.cat([tc.representation(posterior.feat()), tc.representation(torch.stack(feats, 1))], 1)
+    images = decode_tokens(policy.encoder, predicted[0])
+    return (images.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+
+
+def make_strip(observed: np.ndarray, imagined: np.ndarray, context: int) -> np.ndarray:
+    """Two rows, (2H, T*W, 3): observed frames on top, model frames below, a red line where imagination starts."""
+    observed, imagined = _channel_last(observed), _channel_last(imagined)
+    top = np.concatenate(list(observed), axis=1)
+    bottom = np.concatenate(list(imagined), axis=1)
+    bottom[:, context * observed.shape[2]] = (255, 0, 0)
+    return np.concatenate([top, bottom], axis=0)
+
+
+def _channel_last(frames: np.ndarray) -> np.ndarray:
+    return frames if frames.shape[-1] == 3 else frames.transpose(0, 2, 3, 1)
+
+
+def imagination_strip(
+    model: Any, env: gym.Env, context: int = 5, horizon: int = 15, seed: int | None = 0
+) -> np.ndarray:
+    """Run ``model`` in ``env`` and return the strip (2H, (context + horizon) * W, 3) uint8."""
+    if context < 1 or horizon < 1:
+        raise ValueError(f"--context and --horizon must be positive, got {context} and {horizon}")
+    torch.manual_seed(0 if seed is None else seed)
+    frames, actions = rollout(model, env, context + horizon, seed=seed)
+    return make_strip(frames, imagine(model, frames, actions, context), context)
+
+
+def write_png(path: str | Path, image: np.ndarray) -> Path:
+    """Write an (H, W, 3) RGB uint8 image as PNG, atomically."""
+    import cv2
+
+    ok, data = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]))
+    if not ok:
+        raise ValueError(f"cannot encode a {image.shape} image as PNG")
+    return atomic_write_bytes(path, data.tobytes())
+
+
+def run_imagine(model_path: str | Path, env_id: str | None, out: str | Path, context: int = 5, horizon: int = 15,
+                seed: int = 0, device: str = "auto") -> Path:  # fmt: skip
+    """``vmbrl3 imagine``: write the strip of the model at ``model_path`` in ``env_id`` as a PNG."""
+    from vmbrl3_sb3.evaluation import load_for_env
+
+    model, env, env_id = load_for_env(model_path, env_id, device=device)
+    try:
+        image = imagination_strip(model, env, context, horizon, seed=seed)
+    finally:
+        env.close()
+    path = write_png(out, image)
+    print(f"imagination strip ({context} observed + {horizon} imagined frames of {env_id}): {path}")
+    return path
+
+
+__all__ = ["decode_tokens", "imagination_strip", "imagine", "make_strip", "rollout", "run_imagine", "write_png"]

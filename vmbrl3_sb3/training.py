@@ -1,0 +1,729 @@
+"""The ``vmbrl3 train`` run: run folder, config, logs, evaluations, resumable checkpoints.
+
+A run lives in ``LOG_DIR/<env>_<variant>_s<seed>/``::
+
+    config.yml            everything used: settings, every agent argument, pretrained path + sha256, versions
+    progress.csv          SB3 logger (also printed), and tensorboard events beside it
+    evaluations.npz       as SB3's EvalCallback writes it (timesteps, results, ep_lengths[, successes])
+    imagination.png       the newest imagination strip (also a tensorboard image)
+    checkpoints/
+      step_000010000/     model.zip (networks, optimizers, counters), replay.npz, state.json (RNG states,
+                          logger and evaluation positions)
+      latest.json         pointer to the newest complete checkpoint, written last
+    final_model.zip
+
+Every file is written atomically, and ``latest.json`` only after all files of its checkpoint, so a run
+killed at any moment resumes (``--resume``) from its newest complete checkpoint. A checkpoint is taken
+between rollouts (after the updates of the last one), so on resume the step counter, the update counter,
+the optimizers, the replay buffer and every RNG continue where they were; the envs start new episodes (the
+episodes in progress at the checkpoint end there, also in the replay buffer).
+"""
+
+from __future__ import annotations
+
+import datetime
+import difflib
+import functools
+import importlib
+import inspect
+import json
+import os
+import platform
+import random
+import re
+import shutil
+import sys
+import types
+import typing
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+import yaml
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
+from stable_baselines3.common.logger import CSVOutputFormat, Logger, TensorBoardOutputFormat, configure
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecTransposeImage
+
+from vmbrl3_sb3.io import atomic_save_npz, atomic_write, atomic_write_bytes
+
+RUN_FORMAT = "vmbrl3-run-1"
+CHECKPOINT_FORMAT = "vmbrl3-train-checkpoint-1"
+CONFIG = "config.yml"
+FINAL_MODEL = "final_model.zip"
+CHECKPOINTS = "checkpoints"
+LATEST = "latest.json"
+
+#: ``vmbrl3 train`` settings and their defaults (``hyperparams`` are the ``-p key=value`` overrides).
+DEFAULTS: dict[str, Any] = {
+    "env": None,
+    "pretrained": None,
+    "variant": None,
+    "size": None,
+    "encoder": None,
+    "steps": 250_000,
+    "seed": 0,
+    "n_envs": 1,
+    "log_dir": "runs",
+    "eval_freq": 10_000,
+    "eval_episodes": 5,
+    "checkpoint_freq": 25_000,
+    "device": "auto",
+    "hyperparams": {},
+}
+#: Settings a resumed run may change (``log_dir``: the run folder may have moved); the others must match config.yml.
+RESUMABLE_CHANGES = ("steps", "device", "log_dir")
+#: Agent arguments that flags set, not ``-p``.
+NOT_HYPERPARAMS = {"env": "--env", "seed": "--seed", "device": "--device", "tensorboard_log": "--log-dir",
+                   "policy": None, "_init_setup_model": None}  # fmt: skip
+SHORTCUT_FLAGS = ("pretrained", "variant", "size", "encoder")
+
+
+# ------------------------------------------------------------------------------------------ environments
+
+
+def _import_env(spec: str) -> Callable[..., gym.Env]:
+    """``module:attr`` -> a ``gym.Env`` class or factory; the current folder is importable (as ``python -m``)."""
+    module_name, _, attr = spec.partition(":")
+    if not module_name or not attr:
+        raise ValueError(f"env import path {spec!r} must look like 'package.module:EnvClass'")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        if os.getcwd() in sys.path or "" in sys.path:
+            raise ValueError(f"cannot import {module_name!r} for --env {spec}: {err}") from err
+        sys.path.insert(0, os.getcwd())
+        return _import_env(spec)
+    try:
+        return functools.reduce(getattr, attr.split("."), module)
+    except AttributeError as err:
+        raise ValueError(f"--env {spec}: {module_name} has no {attr!r}") from err
+
+
+def make_env(env_id: str, render_mode: str | None = None) -> gym.Env:
+    """A registered id (``DMC-cheetah-run``) or any ``gym.Env`` class/factory by import path (``pkg.mod:MyEnv``).
+
+    ``render_mode="rgb_array"`` is passed where the env takes it (for videos).
+    """
+    kwargs = {} if render_mode is None else {"render_mode": render_mode}
+    if ":" not in env_id:
+        import wrappers
+
+        return wrappers.make(env_id, **kwargs)
+    factory = _import_env(env_id)
+    try:
+        accepted = inspect.signature(factory).parameters
+    except (TypeError, ValueError):
+        accepted = {}
+    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in accepted.values())
+    env = factory(**{k: v for k, v in kwargs.items() if k in accepted or takes_any})
+    if not isinstance(env, gym.Env):
+        raise ValueError(f"--env {env_id} made a {type(env).__name__}, not a gymnasium.Env")
+    return env
+
+
+def action_repeat_of(env: gym.Env) -> int:
+    """Simulator frames per agent step (``env.action_repeat``, else 1)."""
+    return int(getattr(env.unwrapped, "action_repeat", getattr(env, "action_repeat", 1)))
+
+
+class AnySuccess(gym.Wrapper):
+    """``info["is_success"]``: whether ``info["success"]`` (Meta-world) was true at any step of the episode.
+
+    SB3's ``EvalCallback`` reads ``is_success`` at the episode's end and records a success rate.
+    """
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict]:
+        self._success = False
+        return self.env.reset(**kwargs)
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if "success" in info:
+            self._success = self._success or bool(info["success"])
+            info = {**info, "is_success": self._success}
+        return obs, reward, terminated, truncated, info
+
+
+def _monitored_env(env_id: str) -> gym.Env:
+    return Monitor(AnySuccess(make_env(env_id)))
+
+
+def make_vec_env(env_id: str, n_envs: int = 1) -> VecEnv:
+    """``n_envs`` monitored copies: ``DummyVecEnv`` for one, ``SubprocVecEnv`` (one process each) for more."""
+    if n_envs < 1:
+        raise ValueError(f"--n-envs must be at least 1, got {n_envs}")
+    factories = [functools.partial(_monitored_env, env_id) for _ in range(n_envs)]
+    if n_envs == 1:
+        return DummyVecEnv(factories)
+    try:
+        return SubprocVecEnv(factories)
+    except (EOFError, ConnectionError, OSError) as err:
+        raise ValueError(
+            f"--n-envs {n_envs}: {env_id} cannot be vectorised: its worker processes died while starting "
+            f"({type(err).__name__}: {err}). The env must be buildable in a fresh process (a registered id or an "
+            "importable class, no state from the parent process); run with --n-envs 1, or see the workers' errors "
+            "above."
+        ) from err
+
+
+# ------------------------------------------------------------------------------------------ hyperparameters
+
+
+def _agent_parameters() -> dict[str, inspect.Parameter]:
+    from vmbrl3_sb3.vmbrl3 import VMBRL3
+
+    params = dict(inspect.signature(VMBRL3.__init__).parameters)
+    params.pop("self")
+    return params
+
+
+def _allowed_types(annotation: Any) -> tuple[type, ...]:
+    """The plain (YAML) types an annotation admits; () when it names none (anything goes)."""
+    if isinstance(annotation, str):
+        from vmbrl3_sb3 import vmbrl3
+
+        try:
+            annotation = eval(annotation, vars(vmbrl3))  # noqa: S307 (the agent's own annotations)
+        except Exception:  # noqa: BLE001 (an annotation that does not evaluate constrains nothing here)
+            return ()
+    union = typing.get_origin(annotation) in (typing.Union, types.UnionType)
+    allowed = []
+    for arg in typing.get_args(annotation) if union else (annotation,):
+        arg = typing.get_origin(arg) or arg
+        if arg is Path:
+            arg = str
+        if arg in (type(None), bool, int, float, str, dict, list):
+            allowed.append(arg)
+    return tuple(allowed)
+
+
+def _type_name(types_: tuple[type, ...]) -> str:
+    return " or ".join("null" if t is type(None) else t.__name__ for t in types_)
+
+
+def check_hyperparam(key: str, value: Any, source: str = "-p") -> Any:
+    """``value`` checked (and int -> float converted) against the agent's argument ``key``; ValueError if not."""
+    params = _agent_parameters()
+    if key in NOT_HYPERPARAMS:
+        flag = NOT_HYPERPARAMS[key]
+        raise ValueError(f"{source} {key}: set by {flag}, not a hyperparameter" if flag else
+                         f"{source} {key}: not settable")  # fmt: skip
+    if key not in params:
+        valid = [k for k in params if k not in NOT_HYPERPARAMS]
+        nearest = difflib.get_close_matches(key, valid, n=3, cutoff=0.0)
+        raise ValueError(f"{source} {key}: unknown hyperparameter; nearest valid keys: {', '.join(nearest)}")
+    allowed = _allowed_types(params[key].annotation)
+    if not allowed:
+        return value
+    is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if float in allowed and (is_number or isinstance(value, str)):
+        try:
+            return float(value)
+        except ValueError:
+            pass
+    if int in allowed and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if any(isinstance(value, t) for t in allowed if t not in (int, float)):
+        return value
+    raise ValueError(f"{source} {key}: expected {_type_name(allowed)}, got {type(value).__name__} {value!r}")
+
+
+def parse_hyperparams(items: Sequence[str]) -> dict[str, Any]:
+    """``["key=value", ...]`` -> checked dict; values are YAML (``1e-4``, ``true``, ``{a: 1}``, ``null``)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"-p {item!r}: expected key=value, e.g. -p learning_rate=1e-4")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else None
+        except yaml.YAMLError as err:
+            raise ValueError(f"-p {item}: the value is not valid YAML ({str(err).splitlines()[0]})") from err
+        out[key] = check_hyperparam(key, value)
+    return out
+
+
+def agent_arguments(env_id: str, settings: dict[str, Any]) -> dict[str, Any]:
+    """The agent's arguments: the zoo's, then ``-p`` overrides, then the shortcut flags (``--size`` etc.)."""
+    from vmbrl3_sb3.zoo import hyperparams
+
+    overrides = dict(settings["hyperparams"])
+    for key in SHORTCUT_FLAGS:
+        value = settings.get(key)
+        if value is None:
+            continue
+        if key in overrides and overrides[key] != value:
+            raise ValueError(f"--{key} {value} and -p {key}={overrides[key]} disagree; give one")
+        overrides[key] = value
+    zoo = {key: check_hyperparam(key, value, source=f"zoo_configs/vmbrl3.yml ({env_id}):")
+           for key, value in hyperparams(env_id).items()}  # fmt: skip
+    merged = {**zoo, **overrides}
+    pretrained = merged.get("pretrained")
+    if merged.get("variant") == "scratch" or pretrained is None or str(pretrained).lower() == "none":
+        merged["pretrained"] = None
+    return merged
+
+
+def _plain(value: Any) -> Any:
+    """A YAML-safe copy (tuples to lists, subclasses of plain types to them, anything else to its string)."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if value is None:
+        return None
+    for kind in (bool, int, float, str):
+        if isinstance(value, kind):
+            return kind(value)
+    return str(value)
+
+
+# ------------------------------------------------------------------------------------------ run folder
+
+
+def run_name(env_id: str, variant: str, seed: int) -> str:
+    """``<env>_<variant>_s<seed>``, the env made file-name safe (``tests.envs:DotEnv`` -> ``tests.envs-DotEnv``)."""
+    return f"{re.sub(r'[^A-Za-z0-9._-]+', '-', env_id)}_{variant}_s{seed}"
+
+
+def read_config(run_dir: str | Path) -> dict[str, Any]:
+    """The ``config.yml`` of a run folder."""
+    path = Path(run_dir) / CONFIG
+    if not path.is_file():
+        raise FileNotFoundError(f"{run_dir} is not a vmbrl3 train run folder (no {CONFIG} in it)")
+    with open(path) as f:
+        config = yaml.safe_load(f)
+    if not isinstance(config, dict) or config.get("format") != RUN_FORMAT:
+        raise ValueError(f"{path} is not a vmbrl3 run config (format {RUN_FORMAT})")
+    return config
+
+
+def find_config(model_path: str | Path) -> dict[str, Any] | None:
+    """The config.yml of the run a model file belongs to (its folder or up to two folders above), if any."""
+    for folder in list(Path(model_path).resolve().parents)[:3]:
+        if (folder / CONFIG).is_file():
+            return read_config(folder)
+    return None
+
+
+def _write_config(run_dir: Path, config: dict[str, Any]) -> None:
+    text = yaml.safe_dump(_plain(config), sort_keys=False, default_flow_style=False, width=120)
+    atomic_write_bytes(run_dir / CONFIG, text.encode())
+
+
+def _versions() -> dict[str, str]:
+    import stable_baselines3
+
+    import vmbrl3_sb3
+
+    return {"vmbrl3_sb3": vmbrl3_sb3.__version__, "stable_baselines3": stable_baselines3.__version__,
+            "torch": torch.__version__, "gymnasium": gym.__version__, "numpy": np.__version__,
+            "python": platform.python_version()}  # fmt: skip
+
+
+def _new_config(settings: dict[str, Any], agent: dict[str, Any], env: gym.Env, command: str | None) -> dict[str, Any]:
+    from vmbrl3_sb3.zoo import resolve_pretrained, sha256_of
+
+    pretrained = None
+    if agent["pretrained"] is not None:
+        path = resolve_pretrained(agent["pretrained"]).resolve()
+        pretrained = {"name": str(agent["pretrained"]), "path": str(path), "sha256": sha256_of(path)}
+    full = {k: p.default for k, p in _agent_parameters().items()
+            if k not in NOT_HYPERPARAMS and p.default is not inspect.Parameter.empty}  # fmt: skip
+    full.update(agent)
+    if pretrained is not None:
+        full["pretrained"] = pretrained["path"]
+    return {
+        "format": RUN_FORMAT,
+        "env": settings["env"],
+        "variant": full["variant"],
+        "seed": settings["seed"],
+        "action_repeat": action_repeat_of(env),
+        "observation_shape": list(env.observation_space.shape),
+        "action_shape": list(env.action_space.shape),
+        "command": command,
+        "created": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+        "settings": settings,
+        "pretrained": pretrained,
+        "agent": full,
+        "versions": _versions(),
+        "resumed": [],
+    }
+
+
+# ------------------------------------------------------------------------------------------ checkpoints
+
+
+def _rng_state(model: Any) -> dict[str, Any]:
+    np_state = np.random.get_state(legacy=False)
+    np_state["state"]["key"] = np_state["state"]["key"].tolist()
+    cuda = [s.tolist() for s in torch.cuda.get_rng_state_all()] if torch.cuda.is_available() else []
+    return {"torch": torch.get_rng_state().tolist(), "cuda": cuda, "numpy": np_state, "python": list(random.getstate()),
+            "action_space": model.action_space.np_random.bit_generator.state}  # fmt: skip
+
+
+def _set_rng_state(model: Any, state: dict[str, Any]) -> None:
+    torch.set_rng_state(torch.tensor(state["torch"], dtype=torch.uint8))
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([torch.tensor(s, dtype=torch.uint8) for s in state["cuda"]])
+    np_state = state["numpy"]
+    np_state["state"]["key"] = np.asarray(np_state["state"]["key"], dtype=np.uint32)
+    np.random.set_state(np_state)
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    model.action_space.np_random.bit_generator.state = state["action_space"]
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    """The newest complete checkpoint folder of a run (the one ``latest.json`` names), or None."""
+    pointer = Path(run_dir) / CHECKPOINTS / LATEST
+    if not pointer.is_file():
+        return None
+    folder = pointer.parent / json.loads(pointer.read_text())["dir"]
+    missing = [name for name in ("model.zip", "replay.npz", "state.json") if not (folder / name).is_file()]
+    if missing:
+        raise FileNotFoundError(f"checkpoint {folder} named by {pointer} lacks {', '.join(missing)}")
+    return folder
+
+
+def _prune_checkpoints(run_dir: Path, keep: Path | None) -> None:
+    """Delete every checkpoint folder but ``keep`` (older ones, and half-written ones of a killed run)."""
+    for folder in (run_dir / CHECKPOINTS).glob("step_*"):
+        if folder.is_dir() and (keep is None or folder.name != keep.name):
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+def _csv_format(logger: Logger) -> CSVOutputFormat | None:
+    return next((f for f in logger.output_formats if isinstance(f, CSVOutputFormat)), None)
+
+
+def _csv_rows(logger: Logger) -> int:
+    csv = _csv_format(logger)
+    if csv is None:
+        return 0
+    csv.file.flush()
+    return max(0, len(Path(csv.file.name).read_text().splitlines()) - 1)
+
+
+def save_checkpoint(model: Any, run_dir: Path, evaluation: RunEvalCallback | None) -> Path:
+    """Write a complete resumable state into ``checkpoints/step_<N>/``, then point ``latest.json`` at it."""
+    step = int(model.num_timesteps)
+    folder = run_dir / CHECKPOINTS / f"step_{step:09d}"
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write(folder / "model.zip", model.save)
+    model.save_replay_buffer(folder / "replay.npz")
+    state = {
+        "format": CHECKPOINT_FORMAT,
+        "num_timesteps": step,
+        "n_updates": int(model._n_updates),
+        "rng": _rng_state(model),
+        "evaluation": evaluation.position() if evaluation is not None else None,
+        "logger": {"csv_rows": _csv_rows(model.logger)},
+    }
+    atomic_write_bytes(folder / "state.json", json.dumps(state).encode())
+    pointer = {"dir": folder.name, "num_timesteps": step, "files": ["model.zip", "replay.npz", "state.json"]}
+    atomic_write_bytes(run_dir / CHECKPOINTS / LATEST, json.dumps(pointer, indent=1).encode())
+    _prune_checkpoints(run_dir, folder)
+    return folder
+
+
+class CheckpointEveryCallback(BaseCallback):
+    """A complete checkpoint (:func:`save_checkpoint`) at the first rollout start at or after every ``freq`` steps."""
+
+    def __init__(self, run_dir: Path, freq: int, evaluation: RunEvalCallback | None) -> None:
+        super().__init__()
+        self.run_dir, self.freq, self.evaluation = run_dir, freq, evaluation
+        self.next_step = freq
+
+    def _init_callback(self) -> None:
+        self.next_step = (self.model.num_timesteps // self.freq + 1) * self.freq
+
+    def _on_rollout_start(self) -> None:
+        step = self.model.num_timesteps
+        if step >= self.next_step:
+            save_checkpoint(self.model, self.run_dir, self.evaluation)
+            self.next_step = (step // self.freq + 1) * self.freq
+
+    def _on_step(self) -> bool:
+        return True
+
+
+class RunEvalCallback(EvalCallback):
+    """SB3's ``EvalCallback`` writing ``evaluations.npz`` atomically, each evaluation's episodes seeded afresh.
+
+    Evaluation ``k`` resets the eval env with ``seed + k``, so the episodes do not depend on what ran before
+    (a resumed run evaluates as an uninterrupted one).
+    """
+
+    def __init__(self, eval_env: VecEnv, run_dir: Path, seed: int, **kwargs: Any) -> None:
+        super().__init__(eval_env, log_path=str(run_dir / ".evaluations"), warn=False, **kwargs)
+        self.out, self.seed = run_dir / "evaluations.npz", seed
+
+    def _on_step(self) -> bool:
+        due = self.eval_freq > 0 and self.n_calls % self.eval_freq == 0
+        if due:
+            self.eval_env.seed(self.seed + len(self.evaluations_timesteps))
+            Path(self.log_path).parent.mkdir(parents=True, exist_ok=True)
+        keep_going = super()._on_step()
+        if due:
+            self.write()
+        return keep_going
+
+    def write(self) -> None:
+        """``evaluations.npz`` with SB3's keys, atomically (SB3's own file in ``.evaluations/`` is removed)."""
+        arrays = {"timesteps": np.asarray(self.evaluations_timesteps, dtype=np.int64),
+                  "results": np.asarray(self.evaluations_results, dtype=np.float64),
+                  "ep_lengths": np.asarray(self.evaluations_length, dtype=np.int64)}  # fmt: skip
+        if self.evaluations_successes:
+            arrays["successes"] = np.asarray(self.evaluations_successes, dtype=bool)
+        atomic_save_npz(self.out, **arrays)
+        shutil.rmtree(Path(self.log_path).parent, ignore_errors=True)
+
+    def position(self) -> dict[str, Any]:
+        """What a checkpoint keeps: the evaluations so far and the call counter."""
+        return {"n_calls": self.n_calls, "timesteps": self.evaluations_timesteps,
+                "results": self.evaluations_results, "ep_lengths": self.evaluations_length,
+                "successes": self.evaluations_successes, "best_mean_reward": float(self.best_mean_reward),
+                "last_mean_reward": float(self.last_mean_reward)}  # fmt: skip
+
+    def restore(self, position: dict[str, Any]) -> None:
+        """Continue from :meth:`position`, rewriting ``evaluations.npz`` to match it."""
+        self.n_calls = int(position["n_calls"])
+        self.evaluations_timesteps = list(position["timesteps"])
+        self.evaluations_results = [list(r) for r in position["results"]]
+        self.evaluations_length = [list(r) for r in position["ep_lengths"]]
+        self.evaluations_successes = [list(r) for r in position["successes"]]
+        self.best_mean_reward = float(position["best_mean_reward"])
+        self.last_mean_reward = float(position["last_mean_reward"])
+        if self.evaluations_timesteps:
+            self.write()
+        else:
+            self.out.unlink(missing_ok=True)
+
+
+class ImaginationCallback(BaseCallback):
+    """After each evaluation: the imagination strip (:mod:`vmbrl3_sb3.imagine`) as a tensorboard image and PNG."""
+
+    def __init__(self, env_id: str, run_dir: Path, seed: int, context: int = 5, horizon: int = 15) -> None:
+        super().__init__()
+        self.env_id, self.run_dir, self.seed = env_id, run_dir, seed
+        self.context, self.horizon = context, horizon
+        self.env: gym.Env | None = None
+
+    def _on_step(self) -> bool:
+        from vmbrl3_sb3.imagine import imagination_strip, write_png
+
+        if self.env is None:
+            self.env = make_env(self.env_id)
+        try:
+            image = imagination_strip(self.model, self.env, self.context, self.horizon, seed=self.seed)
+        except ValueError as err:
+            print(f"imagination strip skipped: {err}", file=sys.stderr)
+            return True
+        write_png(self.run_dir / "imagination.png", image)
+        for fmt in self.logger.output_formats:
+            if isinstance(fmt, TensorBoardOutputFormat):
+                fmt.writer.add_image("eval/imagination", image, self.model.num_timesteps, dataformats="HWC")
+                fmt.writer.flush()
+        return True
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
+
+
+# ------------------------------------------------------------------------------------------ logging
+
+
+class _ContinuedCSV(CSVOutputFormat):
+    """SB3's CSV output continuing a ``progress.csv`` from its first ``rows`` rows (those before the checkpoint)."""
+
+    def __init__(self, filename: str, kept: list[str]) -> None:
+        super().__init__(filename)
+        self.file.write("".join(kept))
+        self.file.flush()
+        self.keys = kept[0].rstrip("\n").split(",") if kept else []
+
+
+def make_logger(run_dir: Path, csv_rows: int | None = None) -> Logger:
+    """stdout, ``progress.csv`` and tensorboard in ``run_dir``; with ``csv_rows`` the CSV keeps that many old rows."""
+    if csv_rows is None:
+        return configure(str(run_dir), ["stdout", "csv", "tensorboard"])
+    path = run_dir / "progress.csv"
+    lines = path.read_text().splitlines(keepends=True) if path.is_file() else []
+    kept = lines[: 1 + csv_rows] if lines and csv_rows > 0 else []
+    logger = configure(str(run_dir), ["stdout", "tensorboard"])
+    logger.output_formats.insert(1, _ContinuedCSV(str(path), kept))
+    return logger
+
+
+def _clear_outputs(run_dir: Path) -> None:
+    """Remove what a killed run left before its first checkpoint, before starting it over."""
+    for path in [run_dir / "evaluations.npz", run_dir / "progress.csv", run_dir / FINAL_MODEL,
+                 *run_dir.glob("events.out.tfevents.*")]:  # fmt: skip
+        path.unlink(missing_ok=True)
+    _prune_checkpoints(run_dir, None)
+
+
+# ------------------------------------------------------------------------------------------ the run
+
+
+def _settings(options: dict[str, Any]) -> dict[str, Any]:
+    settings = {**DEFAULTS, **options}
+    if not settings["env"]:
+        raise ValueError("vmbrl3 train needs --env ID (or --resume RUN_DIR)")
+    for key in ("steps", "eval_episodes"):
+        if int(settings[key]) < 1:
+            raise ValueError(f"--{key.replace('_', '-')} must be positive, got {settings[key]}")
+    for key in ("eval_freq", "checkpoint_freq"):
+        if int(settings[key]) < 0:
+            raise ValueError(f"--{key.replace('_', '-')} must be 0 (off) or positive, got {settings[key]}")
+    return settings
+
+
+def _check_same(options: dict[str, Any], config: dict[str, Any], run_dir: Path) -> dict[str, Any]:
+    """The run's settings with the allowed changes of ``options``; a ValueError for any other difference."""
+    stored = dict(config["settings"])
+    for key, value in options.items():
+        if key not in RESUMABLE_CHANGES and key in stored and stored[key] != value:
+            flag = "-p" if key == "hyperparams" else f"--{key.replace('_', '-')}"
+            raise ValueError(f"--resume {run_dir}: the run was started with {flag} {stored[key]!r}, not {value!r}; "
+                             "drop the flag or start another run")  # fmt: skip
+    stored.update({k: options[k] for k in RESUMABLE_CHANGES if k in options})
+    return stored
+
+
+def locate_run(options: dict[str, Any], resume: str | bool | None) -> tuple[Path, dict[str, Any] | None]:
+    """The run folder and its existing config (None for a new run)."""
+    if isinstance(resume, str):
+        run_dir = Path(resume)
+        return run_dir, read_config(run_dir)
+    settings = _settings(options)
+    variant = agent_arguments(settings["env"], settings).get("variant", "vmbrl3")
+    run_dir = Path(settings["log_dir"]) / run_name(settings["env"], variant, settings["seed"])
+    if not (run_dir / CONFIG).is_file():
+        return run_dir, None
+    if not resume:
+        raise ValueError(f"run folder {run_dir} exists: pass --resume to continue it, or another --seed/--log-dir")
+    return run_dir, read_config(run_dir)
+
+
+def train(
+    options: dict[str, Any], resume: str | bool | None = None, progress: bool | None = None, command: str | None = None
+) -> Path:
+    """Run ``vmbrl3 train``: ``options`` are the flags given (keys of :data:`DEFAULTS`); returns the run folder.
+
+    :param resume: a run folder, or True to continue the run these options name (a new run if there is none).
+    :param progress: show a progress bar (default: when stdout is a terminal).
+    :param command: the command line, recorded in config.yml.
+    """
+    from vmbrl3_sb3.vmbrl3 import VMBRL3
+
+    run_dir, config = locate_run(options, resume)
+    checkpoint = latest_checkpoint(run_dir) if config is not None else None
+    if config is not None:
+        settings = _check_same(options, config, run_dir)
+        settings["log_dir"] = str(run_dir.parent)
+        config["settings"] = settings
+        if checkpoint is None:
+            print(f"{run_dir} has no complete checkpoint yet: starting it over", file=sys.stderr)
+            _clear_outputs(run_dir)
+    else:
+        settings = _settings(options)
+    env_id, seed, n_envs = settings["env"], int(settings["seed"]), int(settings["n_envs"])
+    agent = agent_arguments(env_id, settings)
+
+    probe = make_env(env_id)
+    try:
+        if config is None or checkpoint is None:
+            fresh = _new_config(settings, agent, probe, command)
+            if config is not None:
+                fresh["created"] = config["created"]
+            config = fresh
+    finally:
+        probe.close()
+    run_dir.mkdir(parents=True, exist_ok=True)
+
+    env = make_vec_env(env_id, n_envs)
+    eval_env = VecTransposeImage(DummyVecEnv([functools.partial(_monitored_env, env_id)]))
+    evaluation = None
+    try:
+        if checkpoint is None:
+            kwargs = {**agent, "pretrained": config["pretrained"]["path"] if config["pretrained"] else None}
+            model = VMBRL3.from_zoo(env_id, env=env, seed=seed, device=settings["device"], **kwargs)
+            state = None
+            model.set_logger(make_logger(run_dir))
+        else:
+            model = VMBRL3.load(checkpoint / "model.zip", env=env, device=settings["device"])
+            model.load_replay_buffer(checkpoint / "replay.npz")
+            _end_open_episodes(model.replay_buffer)
+            state = json.loads((checkpoint / "state.json").read_text())
+            _set_rng_state(model, state["rng"])
+            model.env.seed(seed + model.num_timesteps)
+            model.set_logger(make_logger(run_dir, state["logger"]["csv_rows"]))
+            config["resumed"].append({"from": model.num_timesteps, "at": datetime.datetime.now().astimezone()
+                                      .isoformat(timespec="seconds")})  # fmt: skip
+        _write_config(run_dir, config)
+
+        callbacks: list[BaseCallback] = []
+        if settings["eval_freq"] > 0:
+            imagination = ImaginationCallback(env_id, run_dir, seed)
+            evaluation = RunEvalCallback(
+                eval_env, run_dir, seed + 10_000, callback_after_eval=imagination,
+                n_eval_episodes=int(settings["eval_episodes"]), eval_freq=max(1, settings["eval_freq"] // n_envs),
+                deterministic=True, verbose=1,
+            )  # fmt: skip
+            if state is not None and state["evaluation"] is not None:
+                evaluation.restore(state["evaluation"])
+            callbacks.append(evaluation)
+        if settings["checkpoint_freq"] > 0:
+            callbacks.append(CheckpointEveryCallback(run_dir, int(settings["checkpoint_freq"]), evaluation))
+
+        remaining = int(settings["steps"]) - int(model.num_timesteps)
+        if remaining > 0:
+            if progress is None:
+                progress = sys.stdout.isatty()
+            try:
+                model.learn(remaining, callback=CallbackList(callbacks), reset_num_timesteps=checkpoint is None,
+                            progress_bar=progress)  # fmt: skip
+            except KeyboardInterrupt:
+                done = latest_checkpoint(run_dir)
+                where = f"from step {done.name.removeprefix('step_').lstrip('0') or 0}" if done else "from the start"
+                print(f"\ninterrupted; `vmbrl3 train --resume {run_dir}` continues {where}", file=sys.stderr)
+                raise
+        else:
+            print(f"{run_dir} has already run {model.num_timesteps} of {settings['steps']} steps; raise --steps to "
+                  "train on", file=sys.stderr)  # fmt: skip
+        atomic_write(run_dir / FINAL_MODEL, model.save)
+        if settings["checkpoint_freq"] > 0 and remaining > 0:
+            save_checkpoint(model, run_dir, evaluation)
+        print(f"final model: {run_dir / FINAL_MODEL} ({model.num_timesteps} steps)")
+        return run_dir
+    finally:
+        if evaluation is not None and evaluation.callback is not None:
+            evaluation.callback.close()
+        env.close()
+        eval_env.close()
+
+
+def _end_open_episodes(buffer: Any) -> None:
+    """End the episodes the replay buffer holds as in progress: the envs start new ones after a resume."""
+    end = getattr(buffer, "end_episodes", None)
+    if end is not None:
+        end()
+    elif hasattr(buffer, "_in_episode"):
+        buffer._in_episode[:] = False
+
+
+__all__ = [
+    "DEFAULTS", "AnySuccess", "CheckpointEveryCallback", "ImaginationCallback", "RunEvalCallback", "agent_arguments",
+    "check_hyperparam", "find_config", "latest_checkpoint", "make_env", "make_logger", "make_vec_env",
+    "parse_hyperparams", "read_config", "run_name", "save_checkpoint", "train",
+]  # fmt: skip
