@@ -87,8 +87,7 @@ def test_collect_then_pretrain(metaworld_dir: Path, tmp_path: Path) -> None:
     assert data["split"]["val_videos"] == 2  # both cameras of the held-out rollout
     assert "vmbrl3_sb3.pretrain" in info["command"] and "--steps 3" in info["command"]
     assert (tmp_path / "logs" / "mae_recon.png").is_file()
-    has_decode = hasattr(make_encoder("conv_mae", get_preset("tiny")), "decode")
-    assert (tmp_path / "logs" / "open_loop.png").is_file() == has_decode
+    assert (tmp_path / "logs" / "open_loop.png").is_file()
     assert any(p.name.startswith("events.out.tfevents") for p in (tmp_path / "logs").iterdir())
     # stage 2 alone from the stage-1-and-2 checkpoint
     out2 = tmp_path / "stage2.safetensors"

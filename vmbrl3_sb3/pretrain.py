@@ -512,10 +512,7 @@ class Pretrainer:
 
     def _open_loop_png(self, windows: torch.Tensor) -> None:
         """Per window: observed frames, the decoder's view of their tokens, frames decoded from predicted tokens."""
-        decode = getattr(self.encoder, "decode", None)
-        if decode is None:
-            self.log("note: the encoder has no decode(tokens); skipping the open-loop prediction strip")
-            return
+        decode = self.encoder.decode
         tokens = self._tokens_of(windows)
         context = min(5, tokens.shape[1] - 1)
         pred = self.wm.open_loop(tokens, context)

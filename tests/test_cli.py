@@ -1,0 +1,307 @@
+"""The ``vmbrl3`` command end to end on tiny settings, in-process, with DotEnv (tests/envs.py, no MuJoCo)."""
+
+import csv
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import cv2
+import matplotlib.image
+import numpy as np
+import pytest
+import yaml
+from envs import DotEnv
+
+from vmbrl3_sb3.cli import main
+from vmbrl3_sb3.zoo import ZOO_DIR, sha256_of
+
+DOT = "tests.envs:DotEnv"
+RUN = "tests.envs-DotEnv_vmbrl3_s0"
+TINY = ["--size", "tiny", "--no-progress", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
+        "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32", "-p", "buffer_size=5000"]  # fmt: skip
+SCHEDULE = ["--eval-freq", "50", "--eval-episodes", "1", "--checkpoint-freq", "100"]
+
+
+class BigDotEnv(DotEnv):
+    """DotEnv with 96x96 frames: a model trained on 64x64 ones does not fit it."""
+
+    def __init__(self) -> None:
+        super().__init__(size=96)
+
+
+@pytest.fixture(scope="module")
+def zoo(tmp_path_factory, tiny_checkpoint):
+    """A zoo folder ($VMBRL3_ZOO) with one present checkpoint (tiny-test) and one missing one."""
+    folder = tmp_path_factory.mktemp("zoo")
+    shutil.copy(ZOO_DIR / "vmbrl3.yml", folder / "vmbrl3.yml")
+    (folder / "pretrained").mkdir()
+    shutil.copy(tiny_checkpoint, folder / "pretrained" / "tiny-test.safetensors")
+    registry = {
+        "tiny-test": {"file": "tiny-test.safetensors", "sha256": sha256_of(tiny_checkpoint), "size": "tiny",
+                      "description": "random tiny weights for tests", "commands": ["vmbrl3 pretrain --size tiny"]},
+        "absent-small": {"file": "absent-small.safetensors", "size": "small", "description": "never built",
+                         "commands": ["vmbrl3 collect metaworld --out data/mw",
+                                      "vmbrl3 pretrain --data data/mw --out absent-small.safetensors"]},
+    }  # fmt: skip
+    (folder / "pretrained.yml").write_text(yaml.safe_dump(registry))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("VMBRL3_ZOO", str(folder))
+        mp.setenv("VMBRL3_HOME", str(folder / "home"))
+        yield folder
+
+
+@pytest.fixture(scope="module")
+def run(zoo, tmp_path_factory):
+    """A finished 150-step run: evaluations at 50, 100, 150, a checkpoint at 100 then the final one at 150."""
+    log_dir = tmp_path_factory.mktemp("runs")
+    args = ["train", "--env", DOT, "--pretrained", "tiny-test", *TINY, *SCHEDULE, "--steps", "150"]
+    assert main([*args, "--log-dir", str(log_dir)]) == 0
+    return log_dir / RUN
+
+
+def _error(capsys, argv, match):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("vmbrl3: error: ") and "Traceback" not in err, err
+    assert match in err.splitlines()[0], err
+    return err
+
+
+def _timesteps(path):
+    with np.load(path) as data:
+        return data["timesteps"].tolist()
+
+
+# ---------------------------------------------------------------------------------------------- train
+
+
+def test_train_writes_the_run_folder(run, zoo):
+    from vmbrl3_sb3 import VMBRL3
+
+    config = yaml.safe_load((run / "config.yml").read_text())
+    assert config["env"] == DOT and config["variant"] == "vmbrl3" and config["seed"] == 0
+    assert config["action_repeat"] == 1 and config["observation_shape"] == [64, 64, 3]
+    pretrained = Path(config["pretrained"]["path"])
+    assert pretrained == zoo / "pretrained" / "tiny-test.safetensors"
+    assert config["pretrained"]["sha256"] == sha256_of(pretrained)
+    agent = config["agent"]
+    assert agent["size"] == "tiny" and agent["batch_size"] == 4 and agent["learning_starts"] == 100
+    assert agent["gamma"] == 0.99 and agent["imagination_horizon"] == 15  # zoo and constructor defaults recorded
+    assert config["settings"]["hyperparams"]["batch_length"] == 16
+
+    with np.load(run / "evaluations.npz") as evaluations:
+        assert evaluations["timesteps"].tolist() == [50, 100, 150]
+        assert evaluations["results"].shape == evaluations["ep_lengths"].shape == (3, 1)
+        assert (evaluations["ep_lengths"] == 50).all()
+    rows = list(csv.DictReader((run / "progress.csv").open()))
+    assert rows and {"eval/mean_reward", "time/total_timesteps"} <= set(rows[0])
+    assert list(run.glob("events.out.tfevents.*"))
+    assert matplotlib.image.imread(run / "imagination.png").shape == (128, 20 * 64, 3)
+
+    latest = json.loads((run / "checkpoints" / "latest.json").read_text())
+    assert latest["num_timesteps"] == 150
+    folder = run / "checkpoints" / latest["dir"]
+    assert sorted(p.name for p in folder.iterdir()) == ["model.zip", "replay.npz", "state.json"]
+    assert [p.name for p in (run / "checkpoints").glob("step_*")] == [latest["dir"]]  # older ones pruned
+    state = json.loads((folder / "state.json").read_text())
+    assert state["num_timesteps"] == 150 and {"torch", "numpy", "python", "action_space"} <= set(state["rng"])
+    assert state["evaluation"]["timesteps"] == [50, 100, 150] and state["logger"]["csv_rows"] == len(rows)
+
+    model = VMBRL3.load(run / "final_model.zip")
+    assert model.num_timesteps == 150 and model._n_updates > 0
+
+
+def test_resume_continues_the_step_counter(run, tmp_path):
+    from vmbrl3_sb3 import VMBRL3
+
+    log_dir = tmp_path / "runs"
+    shutil.copytree(run.parent, log_dir)
+    resumed = log_dir / RUN
+    before = VMBRL3.load(resumed / "final_model.zip")
+    half_written = resumed / "checkpoints" / "step_000000999"  # a killed write: never named by latest.json
+    half_written.mkdir()
+    (half_written / "model.zip").write_bytes(b"partial")
+    args = ["train", "--env", DOT, "--pretrained", "tiny-test", *TINY, *SCHEDULE, "--log-dir", str(log_dir)]
+    assert main([*args, "--resume", "--steps", "200"]) == 0
+
+    model = VMBRL3.load(resumed / "final_model.zip")
+    assert model.num_timesteps == 200 and model._n_updates > before._n_updates
+    assert _timesteps(resumed / "evaluations.npz") == [50, 100, 150, 200]
+    config = yaml.safe_load((resumed / "config.yml").read_text())
+    assert config["resumed"][0]["from"] == 150 and config["settings"]["steps"] == 200
+    steps = [int(r["time/total_timesteps"]) for r in csv.DictReader((resumed / "progress.csv").open())]
+    assert steps == sorted(steps) and steps[-1] == 200
+    assert [p.name for p in (resumed / "checkpoints").glob("step_*")] == ["step_000000200"]
+
+
+def test_resume_of_a_run_folder_refuses_other_settings(run, capsys):
+    _error(capsys, ["train", "--resume", str(run), "--seed", "3"], "started with --seed 0, not 3")
+    _error(capsys, ["train", "--env", DOT, "--pretrained", "tiny-test", *TINY, "--log-dir", str(run.parent)],
+           "exists: pass --resume")  # fmt: skip
+
+
+def test_several_envs_run_in_subprocesses(tmp_path, capsys, monkeypatch):
+    from vmbrl3_sb3 import VMBRL3
+
+    args = ["train", "--env", DOT, "--pretrained", "none", *TINY, "--steps", "20", "--eval-freq", "0",
+            "--checkpoint-freq", "0", "--log-dir", str(tmp_path)]  # fmt: skip
+    assert main([*args, "--n-envs", "2"]) == 0
+    model = VMBRL3.load(tmp_path / RUN / "final_model.zip")
+    assert model.num_timesteps == 20 and model.n_envs == 2
+
+    def workers_die(factories):
+        raise EOFError
+
+    monkeypatch.setattr("vmbrl3_sb3.training.SubprocVecEnv", workers_die)
+    _error(capsys, [*args, "--seed", "1", "--n-envs", "2"], f"--n-envs 2: {DOT} cannot be vectorised")
+
+
+# ---------------------------------------------------------------------------------------------- eval, plot, imagine
+
+
+def test_eval_writes_video_and_json(run, tmp_path):
+    video, result = tmp_path / "agent.mp4", tmp_path / "agent.json"
+    argv = ["eval", "--model", str(run), "--episodes", "2", "--deterministic", "--video", str(video)]
+    assert main([*argv, "--json", str(result)]) == 0
+    data = json.loads(result.read_text())
+    assert data["env"] == DOT and data["lengths"] == [50, 50] and data["success_rate"] is None
+    assert data["mean_return"] == pytest.approx(np.mean(data["returns"]))
+    assert data["std_return"] == pytest.approx(np.std(data["returns"]))
+    capture, frames = cv2.VideoCapture(str(video)), []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        frames.append(frame)
+    assert len(frames) == 2 * 51 and frames[0].shape == (256, 256, 3)  # reset frame + 50 steps, upscaled 4x
+
+
+def test_plot_curves_and_table(run, tmp_path):
+    runs = []
+    for name, variant, seed in [("a", "vmbrl3", 0), ("b", "vmbrl3", 1), ("c", "scratch", 0)]:
+        shutil.copytree(run, tmp_path / name)
+        config = yaml.safe_load((tmp_path / name / "config.yml").read_text())
+        config.update(variant=variant, seed=seed, action_repeat=2)
+        (tmp_path / name / "config.yml").write_text(yaml.safe_dump(config))
+        runs.append(str(tmp_path / name))
+    out = tmp_path / "curves.png"
+    assert main(["plot", *runs, "--out", str(out), "--table"]) == 0
+    assert matplotlib.image.imread(out).shape == (400, 600, 4)
+    table = (tmp_path / "curves.md").read_text()
+    assert "| tests.envs:DotEnv | vmbrl3 | return | 2 |" in table and "| scratch |" in table
+    assert "interquartile mean" in table
+
+
+def test_bootstrap_band_and_iqm():
+    from vmbrl3_sb3.plotting import bootstrap_band, interquartile_mean
+
+    assert interquartile_mean([1, 2, 3, 4, 5, 6, 7, 100]) == pytest.approx(4.5)
+    assert interquartile_mean([2.0]) == 2.0
+    values = np.array([[0.0, 1.0], [2.0, 3.0], [4.0, 5.0]])
+    low, high = bootstrap_band(values)
+    assert (low <= values.mean(0)).all() and (values.mean(0) <= high).all() and (low < high).all()
+    np.testing.assert_array_equal(bootstrap_band(values)[0], low)
+    same = bootstrap_band(np.ones((3, 4)))
+    np.testing.assert_array_equal(same[0], same[1])
+
+
+def test_imagine_writes_a_two_row_strip(run, tmp_path):
+    out = tmp_path / "strip.png"
+    argv = ["imagine", "--model", str(run / "final_model.zip"), "--out", str(out), "--context", "3"]
+    assert main([*argv, "--horizon", "4"]) == 0
+    image = matplotlib.image.imread(out)
+    assert image.shape == (2 * 64, 7 * 64, 3)
+    assert (image[64:, 3 * 64] == (1.0, 0.0, 0.0)).all()  # where imagination starts
+
+
+# ---------------------------------------------------------------------------------------------- zoo, help, errors
+
+
+def test_zoo_list_show_and_hyperparams(zoo, capsys):
+    assert main(["zoo", "list"]) == 0
+    out = capsys.readouterr().out
+    table = out.split("\n\n")[0].splitlines()
+    rows = {line.split()[0]: line.split() for line in table}
+    assert rows["tiny-test"][1:4] == ["tiny", "yes", "tiny-test.safetensors"]
+    assert rows["absent-small"][1:3] == ["small", "no"]
+    assert "absent-small is missing; build it with:\n  vmbrl3 collect metaworld --out data/mw" in out
+    assert main(["zoo", "show", "tiny-test"]) == 0
+    assert f"present: {zoo / 'pretrained' / 'tiny-test.safetensors'}" in capsys.readouterr().out
+    assert main(["zoo", "show", "absent-small"]) == 0
+    assert "missing; build it with:\n  vmbrl3 collect" in capsys.readouterr().out
+    assert main(["zoo", "hyperparams", "DMC-cheetah-run"]) == 0
+    merged = yaml.safe_load(capsys.readouterr().out)
+    assert merged["pretrained"] == "metaworld-small" and merged["concat_embed"] is True
+    assert main(["zoo", "hyperparams", "MW-drawer-open"]) == 0
+    assert yaml.safe_load(capsys.readouterr().out)["concat_embed"] is False
+    _error(capsys, ["zoo", "show", "tiny-tset"], "no pre-trained checkpoint 'tiny-tset' in the zoo; nearest: tiny-test")
+
+
+def test_vmbrl3_help_in_a_subprocess():
+    done = subprocess.run(["vmbrl3", "--help"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    for command in ("collect", "pretrain", "train", "eval", "plot", "imagine", "zoo"):
+        assert command in done.stdout
+
+
+@pytest.mark.parametrize("command", ["collect", "pretrain", "train", "eval", "plot", "imagine", "zoo"])
+def test_each_command_has_help_with_examples(command, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main([command, "--help"])
+    assert exit_.value.code == 0
+    out = capsys.readouterr().out
+    assert "examples:" in out and f"vmbrl3 {command}" in out
+
+
+def test_hyperparameters_are_parsed_as_yaml_and_checked():
+    from vmbrl3_sb3.training import parse_hyperparams
+
+    parsed = parse_hyperparams(["learning_rate=1e-4", "freeze_pretrained=false", "batch_size=8", "gamma=1",
+                                "policy_kwargs={}", "pretrained=null"])  # fmt: skip
+    assert parsed == {"learning_rate": 1e-4, "freeze_pretrained": False, "batch_size": 8, "gamma": 1.0,
+                      "policy_kwargs": {}, "pretrained": None}  # fmt: skip
+    assert isinstance(parsed["gamma"], float)
+    with pytest.raises(ValueError, match=r"batch_size: expected int, got float 4\.5"):
+        parse_hyperparams(["batch_size=4.5"])
+    with pytest.raises(ValueError, match="expected bool, got int 1"):
+        parse_hyperparams(["freeze_pretrained=1"])
+    with pytest.raises(ValueError, match="set by --seed"):
+        parse_hyperparams(["seed=1"])
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["train", "--env", "DMC-chetah-run", "--size", "tiny"],
+     "Unknown env id 'DMC-chetah-run'. Did you mean: DMC-cheetah-run"),
+    (["train", "--env", "no_such_module:Env"], "cannot import 'no_such_module'"),
+    (["train", "--env", DOT, "-p", "lerning_rate=1e-3"],
+     "lerning_rate: unknown hyperparameter; nearest valid keys: learning_rate"),
+    (["train", "--env", DOT, "-p", "batch_size=abc"], "-p batch_size: expected int, got str 'abc'"),
+    (["train", "--env", DOT, "-p", "batch_size"], "expected key=value"),
+    (["train", "--env", DOT, "--pretrained", "no-such-ckpt"], "unknown pre-trained checkpoint 'no-such-ckpt'"),
+    (["train", "--resume", "."], "is not a vmbrl3 train run folder"),
+    (["eval", "--model", "missing.zip"], "no model at missing.zip"),
+    (["imagine", "--model", "missing.zip", "--env", DOT, "--out", "x.png"], "no model at missing.zip"),
+    (["plot", ".", "--out", "x.png"], "is not a vmbrl3 train run folder"),
+])  # fmt: skip
+def test_user_errors_are_one_line(argv, match, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent))
+    err = _error(capsys, argv, match)
+    assert len(err.strip().splitlines()) == 1, err
+
+
+def test_missing_checkpoint_and_other_frame_size_errors(zoo, run, capsys, tmp_path):
+    err = _error(capsys, ["train", "--env", DOT, "--pretrained", "absent-small", "--log-dir", str(tmp_path)],
+                 "pre-trained checkpoint 'absent-small'")  # fmt: skip
+    assert "vmbrl3 pretrain --data data/mw --out absent-small.safetensors" in err  # how to build it, below
+    _error(capsys, ["eval", "--model", str(run), "--env", "test_cli:BigDotEnv"],
+           "was trained on 64x64 observations, but test_cli:BigDotEnv gives 96x96")  # fmt: skip
+
+
+def test_debug_shows_the_traceback():
+    with pytest.raises(FileNotFoundError, match="no model at"):
+        main(["--debug", "eval", "--model", "missing.zip"])
+    with pytest.raises(FileNotFoundError):
+        main(["eval", "--model", "missing.zip", "--debug"])
+

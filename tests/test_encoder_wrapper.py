@@ -1,0 +1,50 @@
+"""The pre-trained-encoder observation wrappers feed SB3's model-free agents."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from envs import DotEnv
+from stable_baselines3 import SAC
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from vmbrl3_sb3.checkpoint import load_pretrained
+from vmbrl3_sb3.nets.encoders import make_encoder
+from vmbrl3_sb3.presets import get_preset
+from wrappers.encoder import MAEFeatures, VecMAEFeatures
+
+
+def _reference_encoder(path):
+    ckpt = load_pretrained(path)
+    encoder = make_encoder("conv_mae", get_preset("tiny"))
+    encoder.load_state_dict(ckpt.encoder)
+    return encoder.eval()
+
+
+def test_features_are_the_checkpoints_pooled_tokens(tiny_checkpoint):
+    env = MAEFeatures(DotEnv(), tiny_checkpoint)
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.shape == (32,) and obs.shape == (32,) and obs.dtype == np.float32
+    frame = DotEnv().reset(seed=0)[0]
+    with torch.no_grad():
+        expected = _reference_encoder(tiny_checkpoint).features(
+            torch.as_tensor(frame).permute(2, 0, 1)[None]).mean(1)[0].numpy()
+    np.testing.assert_allclose(obs, expected, rtol=1e-5, atol=1e-5)
+    tokens = MAEFeatures(DotEnv(), tiny_checkpoint, output="tokens")
+    assert tokens.reset(seed=0)[0].shape == (64, 32)
+
+
+def test_sac_learns_steps_on_pretrained_features(tiny_checkpoint):
+    venv = VecMAEFeatures(DummyVecEnv([DotEnv, DotEnv]), tiny_checkpoint)
+    model = SAC("MlpPolicy", venv, learning_starts=100, batch_size=32, seed=0, buffer_size=2000)
+    model.learn(300)
+    assert model.num_timesteps == 300 and model.replay_buffer.observations.shape[-1] == 32
+    assert np.isfinite(model.replay_buffer.observations[: model.replay_buffer.pos]).all()
+
+
+def test_wrong_frames_are_a_clear_error(tiny_checkpoint):
+    with pytest.raises(ValueError, match="make the env with size=64"):
+        MAEFeatures(DotEnv(size=32), tiny_checkpoint)
+    with pytest.raises(ValueError, match="output must be one of"):
+        MAEFeatures(DotEnv(), tiny_checkpoint, output="cls")
+    assert isinstance(gym.make("DMC-cheetah-run").observation_space, gym.spaces.Box)
