@@ -208,10 +208,12 @@ def plot(results: dict, path: Path) -> None:
         ax.bar(x + offset, medians, 0.27, yerr=errors, label=label[name], color=color, capsize=3)
     for i, env_id in enumerate(ids):
         top = max(max(results[env_id]["rounds"][f"{n}_steps_per_s"]) for n in ("toolkit", "library", "bare"))
-        ax.text(i, top * 1.03, f"toolkit/bare {results[env_id]['ratio']:.2f}", ha="center", fontsize=8)
+        r = results[env_id]
+        ax.text(i, top * 1.03, f"toolkit/bare {r['ratio']:.2f}\ntoolkit/library {r['ratio_to_library']:.2f}",
+                ha="center", fontsize=8)  # fmt: skip
     ax.set_xticks(x, ids)
     ax.set_ylabel("agent steps / s (64x64, repeat 2)")
-    ax.set_ylim(0, ax.get_ylim()[1] * 1.1)
+    ax.set_ylim(0, ax.get_ylim()[1] * 1.15)
     ax.legend(frameon=False, fontsize=8)
     ax.set_title("Pixel env throughput: toolkit vs bare MuJoCo loop", fontsize=9)
     fig.tight_layout()
@@ -247,8 +249,10 @@ def main() -> None:
     write_json(args.out / "env_throughput.json", report)
     plot(results, args.out / "env_throughput.png")
     for env_id, r in results.items():
-        print(f"{env_id}: toolkit {r['toolkit_steps_per_s']} steps/s, library {r['library_steps_per_s']}, "
-              f"bare {r['bare_steps_per_s']}; toolkit/bare {r['ratio']}, toolkit/library {r['ratio_to_library']}")
+        print(
+            f"{env_id}: toolkit {r['toolkit_steps_per_s']} steps/s, library {r['library_steps_per_s']}, "
+            f"bare {r['bare_steps_per_s']}; toolkit/bare {r['ratio']}, toolkit/library {r['ratio_to_library']}"
+        )
 
 
 if __name__ == "__main__":

@@ -52,7 +52,9 @@ def test_shapes(kind: str) -> None:
     assert mask.shape == (4, n_tok) and mask.dtype == torch.bool
     assert int(mask.sum()) == (4 * 48 if kind in MAE_KINDS else 0)
     loss, metrics = enc.loss(images, ratio)
-    assert loss.dim() == 0 and metrics["mae_loss"] == pytest.approx(loss.item())
+    decode_term = metrics.get("mae_decode_loss", 0.0)
+    assert ("mae_decode_loss" in metrics) == (ratio > 0)
+    assert loss.dim() == 0 and metrics["mae_loss"] + decode_term == pytest.approx(loss.item(), rel=1e-5)
     with pytest.raises(ValueError, match="shape"):
         enc(images[:, :, :32, :32])
 
@@ -164,3 +166,21 @@ def test_decode_of_features_matches_reconstruction_at_mask_zero(kind):
     recon, _ = encoder.reconstruct(images, 0.0)
     assert decoded.shape == (3, 3, 64, 64) and decoded.min() >= 0 and decoded.max() <= 1
     torch.testing.assert_close(decoded, recon)
+
+
+def test_decoder_learns_to_decode_full_tokens():
+    """The masked loss also trains the decoder on mask-0 tokens, so decode(features(x)) approaches x."""
+    torch.manual_seed(0)
+    encoder = make_encoder("conv_mae", PRESETS["tiny"])
+    images = torch.zeros(8, 3, 64, 64)
+    for i in range(8):
+        images[i, i % 3, 8 * i : 8 * i + 16, 8:40] = 255.0
+    before = (encoder.decode(encoder.features(images)) - images / 255).pow(2).mean()
+    opt = torch.optim.Adam(encoder.parameters(), lr=2e-3)
+    for _ in range(150):
+        loss, _ = encoder.loss(images, 0.75)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = (encoder.decode(encoder.features(images)) - images / 255).pow(2).mean()
+    assert after < 0.3 * before, (before, after)

@@ -81,9 +81,7 @@ def test_without_any_backend_import_works_and_making_an_env_says_what_to_install
     if probe_osmesa():
         pytest.skip("OSMesa is installed here")
     result = run_python(
-        "import wrappers\n"
-        "assert wrappers.GL_BACKEND is None\n"
-        "wrappers.make('DMC-cartpole-balance')\n",
+        "import wrappers\nassert wrappers.GL_BACKEND is None\nwrappers.make('DMC-cartpole-balance')\n",
         unset=("DISPLAY", "WAYLAND_DISPLAY"),
         __EGL_VENDOR_LIBRARY_FILENAMES="/nonexistent.json",
     )

@@ -632,6 +632,9 @@ def train(
         settings = _check_same(options, config, run_dir)
         settings["log_dir"] = str(run_dir.parent)
         config["settings"] = settings
+        if checkpoint is None and (run_dir / FINAL_MODEL).is_file():
+            raise ValueError(f"--resume {run_dir}: the run has finished and kept no checkpoint (--checkpoint-freq 0), "
+                             "so it cannot go on; start another run")  # fmt: skip
         if checkpoint is None:
             print(f"{run_dir} has no complete checkpoint yet: starting it over", file=sys.stderr)
             _clear_outputs(run_dir)
@@ -705,6 +708,7 @@ def train(
         if settings["checkpoint_freq"] > 0 and remaining > 0:
             save_checkpoint(model, run_dir, evaluation)
         print(f"final model: {run_dir / FINAL_MODEL} ({model.num_timesteps} steps)")
+        model.logger.close()
         return run_dir
     finally:
         if evaluation is not None and evaluation.callback is not None:

@@ -158,7 +158,11 @@ class MaskedAutoencoder(Encoder):
     def loss(
         self, images: Tensor, mask_ratio: float, generator: torch.Generator | None = None
     ) -> tuple[Tensor, dict[str, float]]:
-        """MSE on normalized pixels, averaged over masked patches (m > 0) or all patches (m = 0)."""
+        """MSE on normalized pixels, averaged over masked patches (m > 0) or all patches (m = 0).
+
+        With m > 0 a second term trains the decoder alone to decode full mask-0 tokens of a quarter of the
+        batch (:meth:`decode` then shows what the world model imagines); it does not touch the encoder.
+        """
         latent, _, ids_restore, pixels = self._encode(images, mask_ratio, generator)
         hidden = self._decode_hidden(latent, ids_restore)
         target = self.patchify(pixels)
@@ -168,7 +172,18 @@ class MaskedAutoencoder(Encoder):
             hidden = torch.gather(hidden, 1, ids_masked.unsqueeze(-1).expand(-1, -1, hidden.shape[-1]))
             target = torch.gather(target, 1, ids_masked.unsqueeze(-1).expand(-1, -1, target.shape[-1]))
         loss = (self.decoder_pred(hidden) - target).pow(2).mean()
-        return loss, {"mae_loss": loss.item()}
+        metrics = {"mae_loss": loss.item()}
+        if ids_restore is not None:
+            # The world model predicts mask-0 tokens; teach the decoder to read those too (a quarter of
+            # the batch, encoder detached) so that imagined tokens decode into images.
+            k = max(1, images.shape[0] // 4)
+            with torch.no_grad():
+                full, _, _, full_pixels = self._encode(images[:k], 0.0, None)
+            decode_loss = (self.decoder_pred(self._decode_hidden(full, None)) - self.patchify(full_pixels)).pow(2)
+            decode_loss = decode_loss.mean()
+            loss = loss + decode_loss
+            metrics["mae_decode_loss"] = decode_loss.item()
+        return loss, metrics
 
     @torch.no_grad()
     def decode(self, tokens: Tensor) -> Tensor:
