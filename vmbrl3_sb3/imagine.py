@@ -3,9 +3,9 @@
 The agent acts in the env for ``context + horizon`` steps, recording frames and actions. The first
 ``context`` frames are filtered by the world model (``WorldModel.observe``); from the last posterior state
 the task-conditional prior rolls forward with the recorded actions (``rssm.imagine_step``), its
-representation predictor gives the tokens of each imagined frame, and the MAE decoder turns them into
-pixels. Top row: the observed frames; bottom row: the model's reconstruction of the context frames, then
-its imagined frames (a red line marks where imagination starts).
+representation predictor gives the tokens of each imagined frame, and the encoder's decoder
+(``encoder.decode``) turns them into pixels. Top row: the observed frames; bottom row: the model's
+reconstruction of the context frames, then its imagined frames (a red line marks where imagination starts).
 """
 
 from __future__ import annotations
@@ -19,17 +19,6 @@ import torch
 
 from vmbrl3_sb3.io import atomic_write_bytes
 from vmbrl3_sb3.nets.rssm import State
-
-
-def decode_tokens(encoder: Any, tokens: torch.Tensor) -> torch.Tensor:
-    """Tokens (N, L, D) -> images in [0, 1] (N, 3, H, W) through the encoder's decoder (``encoder.decode``)."""
-    decode = getattr(encoder, "decode", None)
-    if decode is not None:
-        return decode(tokens)
-    if hasattr(encoder, "decoder_pred"):
-        hidden = encoder._decode_hidden(tokens, None)
-        return encoder.denormalize(encoder.unpatchify(encoder.decoder_pred(hidden)))
-    return encoder.denormalize(encoder._decode(tokens))
 
 
 def rollout(model: Any, env: gym.Env, steps: int, seed: int | None = 0,
@@ -78,7 +67,7 @@ def imagine(model: Any, frames: np.ndarray, actions: np.ndarray, context: int) -
         state = tc.rssm.imagine_step(state, prev[:, t])
         feats.append(state.feat())
     predicted = torch.cat([tc.representation(posterior.feat()), tc.representation(torch.stack(feats, 1))], 1)
-    images = decode_tokens(policy.encoder, predicted[0])
+    images = policy.encoder.decode(predicted[0])
     return (images.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
 
 
@@ -131,4 +120,4 @@ def run_imagine(model_path: str | Path, env_id: str | None, out: str | Path, con
     return path
 
 
-__all__ = ["decode_tokens", "imagination_strip", "imagine", "make_strip", "rollout", "run_imagine", "write_png"]
+__all__ = ["imagination_strip", "imagine", "make_strip", "rollout", "run_imagine", "write_png"]

@@ -1,0 +1,86 @@
+"""Zoo resolution of pre-trained checkpoints (every branch) and hyperparameters per env id."""
+
+import shutil
+
+import pytest
+import yaml
+from envs import DotEnv
+
+from vmbrl3_sb3 import VMBRL3
+from vmbrl3_sb3.zoo import hyperparams, locate, registry, resolve_pretrained, sha256_of
+
+
+@pytest.fixture
+def zoo(tmp_path, monkeypatch, tiny_checkpoint):
+    """A zoo folder with one shipped checkpoint, a URL-only one and a broken one; an empty cache."""
+    folder = tmp_path / "zoo"
+    (folder / "pretrained").mkdir(parents=True)
+    shutil.copy(tiny_checkpoint, folder / "pretrained" / "tiny.safetensors")
+    remote = tmp_path / "remote" / "remote.safetensors"
+    remote.parent.mkdir()
+    shutil.copy(tiny_checkpoint, remote)
+    sha = sha256_of(tiny_checkpoint)
+    entries = {
+        "tiny-shipped": {"file": "tiny.safetensors", "sha256": sha, "size": "tiny",
+                         "commands": ["vmbrl3 pretrain --size tiny ..."]},
+        "tiny-remote": {"file": "remote.safetensors", "sha256": sha, "size": "tiny", "url": remote.as_uri()},
+        "tiny-bad-sha": {"file": "tiny.safetensors", "sha256": "0" * 64, "size": "tiny",
+                         "commands": ["vmbrl3 pretrain --size tiny --out bad"]},
+        "tiny-missing": {"file": "nowhere.safetensors", "sha256": sha, "size": "tiny",
+                         "commands": ["vmbrl3 collect metaworld --out data", "vmbrl3 pretrain --data data"]},
+    }
+    (folder / "pretrained.yml").write_text(yaml.safe_dump(entries))
+    shutil.copy("zoo_configs/vmbrl3.yml", folder / "vmbrl3.yml")
+    monkeypatch.setenv("VMBRL3_ZOO", str(folder))
+    monkeypatch.setenv("VMBRL3_HOME", str(tmp_path / "cache"))
+    return folder
+
+
+def test_shipped_then_cache_then_url(zoo, tmp_path):
+    assert resolve_pretrained("tiny-shipped") == zoo / "pretrained" / "tiny.safetensors"
+    cached = tmp_path / "cache" / "pretrained" / "tiny.safetensors"
+    cached.parent.mkdir(parents=True)
+    shutil.copy(zoo / "pretrained" / "tiny.safetensors", cached)
+    assert resolve_pretrained("tiny-shipped") == cached  # the cache comes first
+    assert locate("tiny-remote") is None
+    downloaded = resolve_pretrained("tiny-remote")  # file:// URL, into the cache, sha checked
+    assert downloaded == tmp_path / "cache" / "pretrained" / "remote.safetensors" and downloaded.is_file()
+    assert locate("tiny-remote") == downloaded
+
+
+def test_unknown_missing_and_bad_sha_are_clear_errors(zoo):
+    with pytest.raises(ValueError, match="the zoo knows: tiny-bad-sha, tiny-missing, tiny-remote, tiny-shipped"):
+        resolve_pretrained("tiny-shiped")
+    with pytest.raises(FileNotFoundError, match="vmbrl3 collect metaworld --out data"):
+        resolve_pretrained("tiny-missing")
+    with pytest.raises(ValueError, match="refusing to load"):
+        resolve_pretrained("tiny-bad-sha")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        resolve_pretrained("nothing/here.safetensors")
+
+
+def test_agent_loads_by_name_and_checks_the_config(zoo):
+    model = VMBRL3(DotEnv(), size="tiny", pretrained="tiny-shipped", learning_starts=100, batch_size=4,
+                   batch_length=16, pretrain_gradient_steps=1, mae_batch_size=16, buffer_size=3000)
+    assert model.frozen
+    model.learn(110)
+    assert model._n_updates >= 1
+    with pytest.raises(ValueError, match="does not fit this agent"):
+        VMBRL3(DotEnv(), size="tiny", encoder="mae", pretrained="tiny-shipped")
+
+
+def test_hyperparams_merge_default_group_and_env():
+    dmc, mw = hyperparams("DMC-cheetah-run"), hyperparams("MW-drawer-open")
+    assert dmc["batch_size"] == 16 and dmc["concat_embed"] is True and mw["concat_embed"] is False
+    assert hyperparams("tests.envs:DotEnv")["size"] == "small"
+
+
+def test_from_zoo_applies_overrides(zoo):
+    model = VMBRL3.from_zoo("MW-drawer-open", env=DotEnv(), size="tiny", pretrained="none", buffer_size=2000)
+    assert model.size == "tiny" and model.pretrained is None and not model.policy.world_model.concat_embed
+
+
+def test_shipped_registry_entries_are_complete():
+    for name, entry in registry().items():
+        for key in ("file", "sha256", "size", "encoder", "description", "data", "held_out_tasks", "commands"):
+            assert key in entry, (name, key)
