@@ -10,6 +10,7 @@ import cv2
 import matplotlib.image
 import numpy as np
 import pytest
+import torch
 import yaml
 from envs import DotEnv
 
@@ -133,6 +134,12 @@ def test_resume_continues_the_step_counter(run, tmp_path):
     steps = [int(r["time/total_timesteps"]) for r in csv.DictReader((resumed / "progress.csv").open())]
     assert steps == sorted(steps) and steps[-1] == 200
     assert [p.name for p in (resumed / "checkpoints").glob("step_*")] == ["step_000000200"]
+
+    twin = tmp_path / "twin"  # resuming the same checkpoint again (by its folder) gives the same agent
+    shutil.copytree(run, twin)
+    assert main(["train", "--resume", str(twin), "--steps", "200", "--no-progress"]) == 0
+    state, twin_state = model.policy.state_dict(), VMBRL3.load(twin / "final_model.zip").policy.state_dict()
+    assert all(torch.equal(value, twin_state[key]) for key, value in state.items() if torch.is_tensor(value))
 
 
 def test_resume_of_a_run_folder_refuses_other_settings(run, capsys):
@@ -305,3 +312,17 @@ def test_debug_shows_the_traceback():
     with pytest.raises(FileNotFoundError):
         main(["eval", "--model", "missing.zip", "--debug"])
 
+
+
+def test_collect_then_pretrain_through_the_cli(tmp_path):
+    from vmbrl3_sb3.checkpoint import load_pretrained
+
+    videos, out = tmp_path / "videos", tmp_path / "tiny.safetensors"
+    assert main(["collect", "dmc", "--out", str(videos), "--tasks", "cheetah-run", "--episodes-per-task", "2",
+                 "--max-frames", "24", "--no-progress"]) == 0  # fmt: skip
+    assert len(list(videos.glob("**/*.npz"))) == 2
+    assert main(["pretrain", "--data", str(videos), "--out", str(out), "--size", "tiny", "--steps", "2",
+                 "--batch-size1", "8", "--batch-size2", "2", "--seq-len", "4", "--eval-every", "0",
+                 "--log-dir", str(tmp_path / "logs")]) == 0  # fmt: skip
+    checkpoint = load_pretrained(out)
+    assert checkpoint.config["size"] == "tiny" and checkpoint.task_agnostic

@@ -15,6 +15,7 @@ import torch
 from torch import Tensor, nn
 from torch.profiler import record_function
 
+from vmbrl3_sb3.health import NumericalGuard
 from vmbrl3_sb3.nets.common import mlp
 from vmbrl3_sb3.nets.distributions import ACTION_DISTS, ActionDistribution, make_action_dist
 
@@ -100,6 +101,7 @@ class ActorCritic(nn.Module):
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=actor_lr, eps=eps)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=critic_lr, eps=eps)
         self.updates = 0
+        self._guard = NumericalGuard()
 
     def policy(self, feat: Tensor) -> ActionDistribution:
         """Action distribution for features (..., F), over actions (..., A)."""
@@ -115,7 +117,14 @@ class ActorCritic(nn.Module):
         """Critic's value (...) of features (..., F)."""
         return self.critic(feat).squeeze(-1)
 
-    def train_step(self, start: Any, imagine: ImagineFn, reward_fn: HeadFn, cont_fn: HeadFn | None) -> dict[str, float]:
+    def train_step(
+        self,
+        start: Any,
+        imagine: ImagineFn,
+        reward_fn: HeadFn,
+        cont_fn: HeadFn | None,
+        guard: NumericalGuard | None = None,
+    ) -> dict[str, float]:
         """One actor and one critic update on rollouts imagined from ``start``.
 
         :param start: N detached start states, passed through to ``imagine``.
@@ -125,8 +134,11 @@ class ActorCritic(nn.Module):
         :param cont_fn: feats (H+1, N, F) -> continuation probabilities (H+1, N); ``None``
             means no terminations. To use the replay's true ``1 - is_terminal`` for the start
             states (DreamerV2), let ``cont_fn`` put it at index 0.
+        :param guard: skips the actor or critic step when its loss or gradients are not finite
+            (and counts it); a private one by default.
         :return: scalar metrics.
         """
+        guard = guard if guard is not None else self._guard
         entropies: list[Tensor] = []
 
         def policy_fn(feat: Tensor) -> Tensor:
@@ -154,47 +166,29 @@ class ActorCritic(nn.Module):
         entropy = torch.stack(entropies, 0)
         actor_loss = -(weight[:-1] * (target + self.entropy_coef * entropy)).mean()
         with record_function("actor_update"):
-            self.actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward(inputs=list(self.actor.parameters()))
-            actor_grad_norm = nn.utils.clip_grad_norm_(self.actor.parameters(), self.grad_clip)
-            self.actor_optimizer.step()
+            actor_grad_norm = guard.step(
+                "actor", self.actor_optimizer, actor_loss, self.actor.parameters(), self.grad_clip, inputs_only=True
+            )
 
         # The critic's value head is a unit-variance normal: -log_prob = 0.5 * error^2 + const.
         with record_function("critic_update"):
             value = self.value(feats[:-1].detach())
             critic_loss = (weight[:-1] * 0.5 * (value - target.detach()).square()).mean()
-            self.critic_optimizer.zero_grad(set_to_none=True)
-            critic_loss.backward(inputs=list(self.critic.parameters()))
-            critic_grad_norm = nn.utils.clip_grad_norm_(self.critic.parameters(), self.grad_clip)
-            self.critic_optimizer.step()
+            critic_grad_norm = guard.step(
+                "critic", self.critic_optimizer, critic_loss, self.critic.parameters(), self.grad_clip, inputs_only=True
+            )
 
         self.updates += 1
         if self.updates % self.target_update_interval == 0:
             self.update_target()
 
-        names = (
-            "actor_loss",
-            "critic_loss",
-            "actor_entropy",
-            "imagined_reward_mean",
-            "value_mean",
-            "target_mean",
-            "actor_grad_norm",
-            "critic_grad_norm",
-        )
+        names = ("actor_loss", "critic_loss", "actor_entropy", "imagined_reward_mean", "value_mean", "target_mean")
         values = torch.stack(
-            [
-                actor_loss,
-                critic_loss,
-                entropy.mean(),
-                reward.mean(),
-                value.mean(),
-                target.mean(),
-                actor_grad_norm,
-                critic_grad_norm,
-            ]
+            [actor_loss, critic_loss, entropy.mean(), reward.mean(), value.mean(), target.mean()]
         ).detach()
-        return dict(zip(names, values.tolist(), strict=True))
+        metrics = dict(zip(names, values.tolist(), strict=True))
+        metrics.update(actor_grad_norm=actor_grad_norm, critic_grad_norm=critic_grad_norm)
+        return metrics
 
     @torch.no_grad()
     def update_target(self) -> None:

@@ -155,13 +155,13 @@ def _run_zoo(args: argparse.Namespace) -> None:
     from vmbrl3_sb3 import zoo
 
     if args.zoo_command == "hyperparams":
-        if ":" not in args.env_id and zoo.env_group(args.env_id) is None:
+        if ":" not in args.env_id:
             import gymnasium as gym
 
             import wrappers
 
             if args.env_id not in gym.registry:
-                wrappers.make(args.env_id)
+                wrappers.make(args.env_id)  # the error names the nearest ids
         print(f"# {args.env_id}: zoo_configs/vmbrl3.yml default + group + own entry")
         print(yaml.safe_dump(zoo.hyperparams(args.env_id), sort_keys=False), end="")
         return

@@ -144,7 +144,8 @@ class VMBRL3Policy(BasePolicy):
         :param deterministic: take the mode of the actor (and of the latents) instead of sampling.
         :return: actions rescaled to the action space, (n_envs, *action_shape) or unbatched, and the new state.
         """
-        self.set_training_mode(False)
+        if self.training:  # walking every module each step costs ~1 ms
+            self.set_training_mode(False)
         obs, vectorized = self.obs_to_tensor(observation)
         n_envs = obs.shape[0]
         if state is None:

@@ -393,6 +393,12 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
     return folder
 
 
+def latest_step(run_dir: str | Path) -> int | None:
+    """The step of the newest complete checkpoint, or None."""
+    pointer = Path(run_dir) / CHECKPOINTS / LATEST
+    return int(json.loads(pointer.read_text())["num_timesteps"]) if pointer.is_file() else None
+
+
 def _prune_checkpoints(run_dir: Path, keep: Path | None) -> None:
     """Delete every checkpoint folder but ``keep`` (older ones, and half-written ones of a killed run)."""
     for folder in (run_dir / CHECKPOINTS).glob("step_*"):
@@ -624,8 +630,6 @@ def train(
     :param progress: show a progress bar (default: when stdout is a terminal).
     :param command: the command line, recorded in config.yml.
     """
-    from vmbrl3_sb3.vmbrl3 import VMBRL3
-
     run_dir, config = locate_run(options, resume)
     checkpoint = latest_checkpoint(run_dir) if config is not None else None
     if config is not None:
@@ -640,81 +644,98 @@ def train(
             _clear_outputs(run_dir)
     else:
         settings = _settings(options)
-    env_id, seed, n_envs = settings["env"], int(settings["seed"]), int(settings["n_envs"])
-    agent = agent_arguments(env_id, settings)
-
-    probe = make_env(env_id)
+    agent = agent_arguments(settings["env"], settings)
+    probe = make_env(settings["env"])
     try:
-        if config is None or checkpoint is None:
-            fresh = _new_config(settings, agent, probe, command)
-            if config is not None:
-                fresh["created"] = config["created"]
-            config = fresh
+        if checkpoint is None:
+            created = config["created"] if config is not None else None
+            config = _new_config(settings, agent, probe, command)
+            config["created"] = created or config["created"]
     finally:
         probe.close()
     run_dir.mkdir(parents=True, exist_ok=True)
 
-    env = make_vec_env(env_id, n_envs)
-    eval_env = VecTransposeImage(DummyVecEnv([functools.partial(_monitored_env, env_id)]))
-    evaluation = None
+    env = make_vec_env(settings["env"], int(settings["n_envs"]))
+    eval_env = VecTransposeImage(DummyVecEnv([functools.partial(_monitored_env, settings["env"])]))
+    callbacks: list[BaseCallback] = []
     try:
-        if checkpoint is None:
-            kwargs = {**agent, "pretrained": config["pretrained"]["path"] if config["pretrained"] else None}
-            model = VMBRL3.from_zoo(env_id, env=env, seed=seed, device=settings["device"], **kwargs)
-            state = None
-            model.set_logger(make_logger(run_dir))
-        else:
-            model = VMBRL3.load(checkpoint / "model.zip", env=env, device=settings["device"])
-            model.load_replay_buffer(checkpoint / "replay.npz")
-            _end_open_episodes(model.replay_buffer)
-            state = json.loads((checkpoint / "state.json").read_text())
-            _set_rng_state(model, state["rng"])
-            model.env.seed(seed + model.num_timesteps)
-            model.set_logger(make_logger(run_dir, state["logger"]["csv_rows"]))
-            config["resumed"].append({"from": model.num_timesteps, "at": datetime.datetime.now().astimezone()
-                                      .isoformat(timespec="seconds")})  # fmt: skip
+        model, state = _model(run_dir, env, settings, agent, config, checkpoint)
         _write_config(run_dir, config)
-
-        callbacks: list[BaseCallback] = []
-        if settings["eval_freq"] > 0:
-            imagination = ImaginationCallback(env_id, run_dir, seed)
-            evaluation = RunEvalCallback(
-                eval_env, run_dir, seed + 10_000, callback_after_eval=imagination,
-                n_eval_episodes=int(settings["eval_episodes"]), eval_freq=max(1, settings["eval_freq"] // n_envs),
-                deterministic=True, verbose=1,
-            )  # fmt: skip
-            if state is not None and state["evaluation"] is not None:
-                evaluation.restore(state["evaluation"])
-            callbacks.append(evaluation)
-        if settings["checkpoint_freq"] > 0:
-            callbacks.append(CheckpointEveryCallback(run_dir, int(settings["checkpoint_freq"]), evaluation))
-
-        remaining = int(settings["steps"]) - int(model.num_timesteps)
-        if remaining > 0:
-            if progress is None:
-                progress = sys.stdout.isatty()
-            try:
-                model.learn(remaining, callback=CallbackList(callbacks), reset_num_timesteps=checkpoint is None,
-                            progress_bar=progress)  # fmt: skip
-            except KeyboardInterrupt:
-                done = latest_checkpoint(run_dir)
-                where = f"from step {done.name.removeprefix('step_').lstrip('0') or 0}" if done else "from the start"
-                print(f"\ninterrupted; `vmbrl3 train --resume {run_dir}` continues {where}", file=sys.stderr)
-                raise
-        else:
-            print(f"{run_dir} has already run {model.num_timesteps} of {settings['steps']} steps; raise --steps to "
-                  "train on", file=sys.stderr)  # fmt: skip
+        callbacks = _callbacks(run_dir, eval_env, settings, state)
+        _learn(model, run_dir, int(settings["steps"]), CallbackList(callbacks), resumed=checkpoint is not None,
+               progress=sys.stdout.isatty() if progress is None else progress)  # fmt: skip
+        evaluation = next((c for c in callbacks if isinstance(c, RunEvalCallback)), None)
         atomic_write(run_dir / FINAL_MODEL, model.save)
-        if settings["checkpoint_freq"] > 0 and remaining > 0:
+        if settings["checkpoint_freq"] > 0 and latest_step(run_dir) != model.num_timesteps:
             save_checkpoint(model, run_dir, evaluation)
         print(f"final model: {run_dir / FINAL_MODEL} ({model.num_timesteps} steps)")
         model.logger.close()
         return run_dir
     finally:
-        if evaluation is not None and evaluation.callback is not None:
-            evaluation.callback.close()
+        for callback in callbacks:
+            if isinstance(callback, RunEvalCallback) and isinstance(callback.callback, ImaginationCallback):
+                callback.callback.close()
         env.close()
         eval_env.close()
+
+
+def _model(run_dir: Path, env: VecEnv, settings: dict[str, Any], agent: dict[str, Any], config: dict[str, Any],
+           checkpoint: Path | None) -> tuple[Any, dict[str, Any] | None]:  # fmt: skip
+    """A new agent, or the agent of ``checkpoint`` with its replay buffer, RNG states and logger position."""
+    from vmbrl3_sb3.vmbrl3 import VMBRL3
+
+    seed = int(settings["seed"])
+    if checkpoint is None:
+        kwargs = {**agent, "pretrained": config["pretrained"]["path"] if config["pretrained"] else None}
+        model = VMBRL3.from_zoo(settings["env"], env=env, seed=seed, device=settings["device"], **kwargs)
+        model.set_logger(make_logger(run_dir))
+        return model, None
+    model = VMBRL3.load(checkpoint / "model.zip", env=env, device=settings["device"])
+    model.load_replay_buffer(checkpoint / "replay.npz")
+    _end_open_episodes(model.replay_buffer)
+    state = json.loads((checkpoint / "state.json").read_text())
+    _set_rng_state(model, state["rng"])
+    model.env.seed(seed + model.num_timesteps)  # new episodes, seeded by where the run is
+    model.set_logger(make_logger(run_dir, state["logger"]["csv_rows"]))
+    now = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
+    config["resumed"].append({"from": model.num_timesteps, "at": now})
+    return model, state
+
+
+def _callbacks(run_dir: Path, eval_env: VecEnv, settings: dict[str, Any],
+               state: dict[str, Any] | None) -> list[BaseCallback]:  # fmt: skip
+    """Evaluations (with the imagination strip after each) and checkpoints, continuing from ``state``."""
+    callbacks: list[BaseCallback] = []
+    evaluation = None
+    if settings["eval_freq"] > 0:
+        seed = int(settings["seed"])
+        evaluation = RunEvalCallback(
+            eval_env, run_dir, seed + 10_000, callback_after_eval=ImaginationCallback(settings["env"], run_dir, seed),
+            n_eval_episodes=int(settings["eval_episodes"]),
+            eval_freq=max(1, int(settings["eval_freq"]) // int(settings["n_envs"])), deterministic=True, verbose=1,
+        )  # fmt: skip
+        if state is not None and state["evaluation"] is not None:
+            evaluation.restore(state["evaluation"])
+        callbacks.append(evaluation)
+    if settings["checkpoint_freq"] > 0:
+        callbacks.append(CheckpointEveryCallback(run_dir, int(settings["checkpoint_freq"]), evaluation))
+    return callbacks
+
+
+def _learn(model: Any, run_dir: Path, steps: int, callback: BaseCallback, resumed: bool, progress: bool) -> None:
+    """``learn`` up to ``steps`` in all; on Ctrl-C say where ``--resume`` would go on from."""
+    remaining = steps - int(model.num_timesteps)
+    if remaining <= 0:
+        print(f"{run_dir} has already run {model.num_timesteps} of {steps} steps; raise --steps to train on",
+              file=sys.stderr)  # fmt: skip
+        return
+    try:
+        model.learn(remaining, callback=callback, reset_num_timesteps=not resumed, progress_bar=progress)
+    except KeyboardInterrupt:
+        step = latest_step(run_dir)
+        where = f"from step {step}" if step is not None else "from the start"
+        print(f"\ninterrupted; `vmbrl3 train --resume {run_dir}` continues {where}", file=sys.stderr)
+        raise
 
 
 def _end_open_episodes(buffer: Any) -> None:
@@ -728,6 +749,6 @@ def _end_open_episodes(buffer: Any) -> None:
 
 __all__ = [
     "DEFAULTS", "AnySuccess", "CheckpointEveryCallback", "ImaginationCallback", "RunEvalCallback", "agent_arguments",
-    "check_hyperparam", "find_config", "latest_checkpoint", "make_env", "make_logger", "make_vec_env",
+    "check_hyperparam", "find_config", "latest_checkpoint", "latest_step", "make_env", "make_logger", "make_vec_env",
     "parse_hyperparams", "read_config", "run_name", "save_checkpoint", "train",
 ]  # fmt: skip

@@ -13,6 +13,7 @@ SB3 supplies the rest: the rollout loop, callbacks, logger, progress bar and the
 
 from __future__ import annotations
 
+import io
 import warnings
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
@@ -27,8 +28,10 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from torch.profiler import record_function
 
 import wrappers
+from vmbrl3_sb3 import safe_zip
 from vmbrl3_sb3.buffers import SequenceReplayBuffer
 from vmbrl3_sb3.checkpoint import check_config, load_pretrained, model_config
+from vmbrl3_sb3.health import NumericalGuard
 from vmbrl3_sb3.policies import VMBRL3Policy
 from vmbrl3_sb3.presets import get_preset
 from vmbrl3_sb3.world_model import VARIANTS, TaskAgnosticModel
@@ -224,6 +227,7 @@ class VMBRL3(OffPolicyAlgorithm):
         )
         self._rollout_state: tuple[np.ndarray, ...] | None = None
         self._rollout_starts: np.ndarray | None = None
+        self.guard = NumericalGuard()
         if _init_setup_model:
             self._setup_model()
             if self.pretrained is not None:
@@ -270,7 +274,7 @@ class VMBRL3(OffPolicyAlgorithm):
             return 1
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_rollout_state", "_rollout_starts"]
+        return [*super()._excluded_save_params(), "_rollout_state", "_rollout_starts", "guard"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return [
@@ -330,7 +334,8 @@ class VMBRL3(OffPolicyAlgorithm):
         for _ in range(gradient_steps):
             for key, value in self._update(batch_size).items():
                 totals[key] = totals.get(key, 0.0) + value
-        self._n_updates += gradient_steps
+            self._n_updates += 1
+            self.guard.end_update(self.logger)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for key, value in totals.items():
             self.logger.record(f"train/{key}", value / gradient_steps)
@@ -347,8 +352,8 @@ class VMBRL3(OffPolicyAlgorithm):
             pick = torch.randperm(frames.shape[0], device=frames.device)[: self.mae_batch_size]
             encoder_loss, encoder_metrics = policy.encoder.loss(frames[pick], self.mask_ratio)
             metrics.update(encoder_metrics)
-            metrics["encoder_grad_norm"] = _step(
-                policy.encoder_optimizer, encoder_loss, policy.encoder.parameters(), self.grad_clip
+            metrics["encoder_grad_norm"] = self.guard.step(
+                "encoder", policy.encoder_optimizer, encoder_loss, policy.encoder.parameters(), self.grad_clip
             )
         with torch.no_grad(), record_function("features"):
             tokens = policy.encoder.features(batch.obs)
@@ -367,8 +372,8 @@ class VMBRL3(OffPolicyAlgorithm):
                 frozen=self.frozen,
             )
             metrics.update(model_metrics)
-            metrics["model_grad_norm"] = _step(
-                policy.model_optimizer, model_loss, policy.model_parameters(), self.grad_clip
+            metrics["model_grad_norm"] = self.guard.step(
+                "world_model", policy.model_optimizer, model_loss, policy.model_parameters(), self.grad_clip
             )
 
         tc = wm.task_conditional
@@ -378,6 +383,7 @@ class VMBRL3(OffPolicyAlgorithm):
                 wm.imagine,
                 tc.predict_reward,
                 tc.predict_continuation if tc.continuation is not None else None,
+                guard=self.guard,
             )
         metrics.update(behavior_metrics)
         return metrics
@@ -398,6 +404,28 @@ class VMBRL3(OffPolicyAlgorithm):
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps,
                              progress_bar)
 
+    # -- saving and loading ---------------------------------------------------------------------------
+    def save(self, path, exclude=None, include=None) -> None:  # type: ignore[override]
+        """SB3's zip plus a pickle-free copy of every pickled value, written atomically."""
+        buffer = io.BytesIO()
+        super().save(buffer, exclude, include)
+        safe_zip.write_safe_zip(path, buffer.getvalue(), self)
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfVMBRL3],
+        path,
+        env: GymEnv | None = None,
+        device: torch.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfVMBRL3:
+        """SB3's load with every pickled value rebuilt from JSON: loading a zip never runs code in it."""
+        buffer, objects = safe_zip.prepare_load(path, custom_objects)
+        return super().load(buffer, env, device, objects, print_system_info, force_reset, **kwargs)
+
     # -- replay buffer --------------------------------------------------------------------------------
     def save_replay_buffer(self, path: str | Path) -> None:  # type: ignore[override]
         """Save the replay buffer as ``.npz`` (no pickle), atomically."""
@@ -406,16 +434,6 @@ class VMBRL3(OffPolicyAlgorithm):
     def load_replay_buffer(self, path: str | Path, truncate_last_traj: bool = True) -> None:  # type: ignore[override]
         """Load a buffer saved by :meth:`save_replay_buffer`."""
         self.replay_buffer = SequenceReplayBuffer.load(path, device=self.device)
-
-
-def _step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params, clip: float) -> float:
-    """Zero, backprop, clip and step; returns the gradient norm before clipping."""
-    params = [p for p in params if p.requires_grad]
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    norm = torch.nn.utils.clip_grad_norm_(params, clip)
-    optimizer.step()
-    return float(norm)
 
 
 __all__ = ["VMBRL3", "check_env_spaces"]
