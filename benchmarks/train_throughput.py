@@ -159,7 +159,7 @@ def plot(results: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(results), figsize=(4.5 * len(results), 3.6), squeeze=False)
-    for ax, res in zip(axes[0], results):
+    for ax, res in zip(axes[0], results, strict=True):
         parts = ["encoder_update", "features", "world_model_update", "behavior_update"]
         ax.bar(parts, [res["profile_seconds"][p] for p in parts], color="tab:blue")
         ax.set_title(f"{res['preset']}: {res['seconds_per_update']:.2f} s/update, "

@@ -139,7 +139,7 @@ def test_load_task_agnostic_stacks_or_initialises_the_naive_model():
     pretrained = TaskAgnosticModel(L, D, TINY)
     stacked = WorldModel(L, D, A, TINY)
     stacked.load_task_agnostic(pretrained)
-    for (name, a), b in zip(pretrained.state_dict().items(), stacked.task_agnostic.state_dict().values()):
+    for (name, a), b in zip(pretrained.state_dict().items(), stacked.task_agnostic.state_dict().values(), strict=True):
         assert torch.equal(a, b), name
     rep_src = pretrained.representation.state_dict()
     for key, value in stacked.task_conditional.representation.state_dict().items():

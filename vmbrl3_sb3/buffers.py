@@ -186,6 +186,10 @@ class SequenceReplayBuffer(BaseBuffer):
         self.full = bool((self._written >= self.buffer_size).all())
         self.pos = 0 if self.full else self.size()
 
+    def end_episodes(self) -> None:
+        """Mark every env's episode as ended: the next ``add`` of each env starts a new one (after a resume)."""
+        self._in_episode[:] = False
+
     def reset(self) -> None:
         """Drop all stored data, episode counters and in-progress episodes (the RNG keeps its state)."""
         super().reset()

@@ -692,7 +692,7 @@ def _model(run_dir: Path, env: VecEnv, settings: dict[str, Any], agent: dict[str
         return model, None
     model = VMBRL3.load(checkpoint / "model.zip", env=env, device=settings["device"])
     model.load_replay_buffer(checkpoint / "replay.npz")
-    _end_open_episodes(model.replay_buffer)
+    model.replay_buffer.end_episodes()  # the envs start new episodes after a resume
     state = json.loads((checkpoint / "state.json").read_text())
     _set_rng_state(model, state["rng"])
     model.env.seed(seed + model.num_timesteps)  # new episodes, seeded by where the run is
@@ -736,15 +736,6 @@ def _learn(model: Any, run_dir: Path, steps: int, callback: BaseCallback, resume
         where = f"from step {step}" if step is not None else "from the start"
         print(f"\ninterrupted; `vmbrl3 train --resume {run_dir}` continues {where}", file=sys.stderr)
         raise
-
-
-def _end_open_episodes(buffer: Any) -> None:
-    """End the episodes the replay buffer holds as in progress: the envs start new ones after a resume."""
-    end = getattr(buffer, "end_episodes", None)
-    if end is not None:
-        end()
-    elif hasattr(buffer, "_in_episode"):
-        buffer._in_episode[:] = False
 
 
 __all__ = [
