@@ -1,8 +1,9 @@
-"""Test settings: few threads (2-core CI machines), headless rendering chosen by ``wrappers``."""
+"""Test settings: one torch thread (2-core machines whose host steals time: 2 threads that wait on each
+other run many times slower than 1), headless rendering chosen by ``wrappers``."""
 
 import os
 
-os.environ.setdefault("OMP_NUM_THREADS", "2")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch  # noqa: E402
 
