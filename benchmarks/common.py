@@ -12,6 +12,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from vmbrl3_sb3.io import atomic_write
+
 ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "MUJOCO_GL", "PYOPENGL_PLATFORM", "LP_NUM_THREADS")
 """Environment variables that change benchmark results; recorded when set."""
 
@@ -144,10 +146,5 @@ def write_json(path: str | os.PathLike, data: Any) -> Path:
     Returns:
         The path written.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(data, indent=2, default=_to_json) + "\n"  # fails before any file is touched
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # same folder: os.replace is atomic
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
+    return atomic_write(path, lambda f: f.write(text.encode()))

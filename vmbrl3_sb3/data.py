@@ -611,35 +611,6 @@ class VideoFolder:
         }  # fmt: skip
 
 
-class FrameDataset(Dataset):
-    """Every frame of the chosen videos: item k -> (3, H, W) uint8 tensor.
-
-    :param folder: the videos.
-    :param indices: which videos (default all), e.g. one side of :meth:`VideoFolder.split`.
-    """
-
-    def __init__(self, folder: VideoFolder, indices: Sequence[int] | None = None) -> None:
-        self.folder = folder
-        self.indices = list(range(len(folder)) if indices is None else indices)
-        if not self.indices:
-            raise ValueError(f"no videos selected from {folder.root}")
-        self.starts = np.concatenate([[0], np.cumsum([folder.videos[i].length for i in self.indices])])
-
-    def __len__(self) -> int:
-        return int(self.starts[-1])
-
-    def locate(self, item: int) -> tuple[int, int]:
-        """(video index in the folder, frame index) of item ``item``."""
-        if not 0 <= item < len(self):
-            raise IndexError(item)
-        j = int(np.searchsorted(self.starts, item, side="right")) - 1
-        return self.indices[j], item - int(self.starts[j])
-
-    def __getitem__(self, item: int) -> torch.Tensor:
-        video, t = self.locate(item)
-        return torch.from_numpy(np.array(self.folder.frames(video)[t])).permute(2, 0, 1)
-
-
 class SequenceDataset(Dataset):
     """Every window of ``seq_len`` consecutive frames inside one video: item k -> (T, 3, H, W) uint8.
 
@@ -680,6 +651,20 @@ class SequenceDataset(Dataset):
 
 
 # ------------------------------------------------------------------------------------------------------ CLI
+
+
+class FrameDataset(SequenceDataset):
+    """Every frame of the chosen videos: item k -> (3, H, W) uint8 tensor (windows of one frame).
+
+    :param folder: the videos.
+    :param indices: which videos (default all), e.g. one side of :meth:`VideoFolder.split`.
+    """
+
+    def __init__(self, folder: VideoFolder, indices: Sequence[int] | None = None) -> None:
+        super().__init__(folder, 1, indices)
+
+    def __getitem__(self, item: int) -> torch.Tensor:
+        return super().__getitem__(item)[0]
 
 
 def _names(text: str) -> list[str]:

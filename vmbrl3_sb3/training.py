@@ -13,10 +13,20 @@ A run lives in ``LOG_DIR/<env>_<variant>_s<seed>/``::
     final_model.zip
 
 Every file is written atomically, and ``latest.json`` only after all files of its checkpoint, so a run
-killed at any moment resumes (``--resume``) from its newest complete checkpoint. A checkpoint is taken
-between rollouts (after the updates of the last one), so on resume the step counter, the update counter,
-the optimizers, the replay buffer and every RNG continue where they were; the envs start new episodes (the
-episodes in progress at the checkpoint end there, also in the replay buffer).
+killed at any moment resumes (``--resume``) from its newest complete checkpoint.
+
+Exact resume: a checkpoint is taken between rollouts (after the updates of the last one) at an episode
+boundary: the first rollout start at or after each multiple of ``--checkpoint-freq`` at which every env has
+just finished an episode (with one env: the first episode end after the multiple that is also a rollout end;
+fixed-length episodes whose length ``train_freq`` divides end exactly there). Every reset of training env
+``i`` is seeded from ``(seed, i, episode index)`` (:class:`SeededEpisodes`), and a checkpoint keeps the
+networks, optimizers, replay buffer (with its RNG), step/update/episode counters, the numerical guard's
+counters, the logger's position and pending values, and the torch/numpy/python/action-space RNG states. So
+a run resumed from step N resets its envs into the same episodes and computes the same losses and weights
+as an uninterrupted one (on the CPU, with a fixed seed). When no episode boundary comes within a whole
+``--checkpoint-freq`` after the multiple (episodes of varying length), and at the end of a run, the
+checkpoint is taken where the run is: resuming from it ends the episodes in progress (also in the replay
+buffer) and starts new ones, so it continues deterministically but not as the uninterrupted run would.
 """
 
 from __future__ import annotations
@@ -148,15 +158,50 @@ class AnySuccess(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
-def _monitored_env(env_id: str) -> gym.Env:
-    return Monitor(AnySuccess(make_env(env_id)))
+class SeededEpisodes(gym.Wrapper):
+    """Seeds every reset from ``(seed, index, episode)``, ignoring the seed passed to ``reset``.
+
+    ``next_episode`` is the index of the episode the next reset starts; a checkpoint stores it, so a resumed
+    run resets its envs as the uninterrupted run did (SB3's ``DummyVecEnv`` auto-resets without a seed).
+    """
+
+    def __init__(self, env: gym.Env, seed: int, index: int) -> None:
+        super().__init__(env)
+        self.base_seed, self.index, self.next_episode = int(seed), int(index), 0
+
+    def episode_seed(self, episode: int) -> int:
+        """The reset seed of episode ``episode``."""
+        return int(np.random.SeedSequence([self.base_seed, self.index, episode]).generate_state(1)[0])
+
+    def set_next_episode(self, episode: int) -> None:
+        """Make the next reset start episode ``episode``."""
+        self.next_episode = int(episode)
+
+    def get_next_episode(self) -> int:
+        """The index of the episode the next reset starts."""
+        return self.next_episode
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
+        seed = self.episode_seed(self.next_episode)
+        self.next_episode += 1
+        return self.env.reset(seed=seed, options=options)
 
 
-def make_vec_env(env_id: str, n_envs: int = 1) -> VecEnv:
-    """``n_envs`` monitored copies: ``DummyVecEnv`` for one, ``SubprocVecEnv`` (one process each) for more."""
+def _monitored_env(env_id: str, seed: int | None = None, index: int = 0) -> gym.Env:
+    env: gym.Env = AnySuccess(make_env(env_id))
+    if seed is not None:
+        env = SeededEpisodes(env, seed, index)
+    return Monitor(env)
+
+
+def make_vec_env(env_id: str, n_envs: int = 1, seed: int | None = None) -> VecEnv:
+    """``n_envs`` monitored copies: ``DummyVecEnv`` for one, ``SubprocVecEnv`` (one process each) for more.
+
+    With ``seed``, every reset of env ``i`` is seeded from ``(seed, i, episode index)`` (:class:`SeededEpisodes`).
+    """
     if n_envs < 1:
         raise ValueError(f"--n-envs must be at least 1, got {n_envs}")
-    factories = [functools.partial(_monitored_env, env_id) for _ in range(n_envs)]
+    factories = [functools.partial(_monitored_env, env_id, seed, i) for i in range(n_envs)]
     if n_envs == 1:
         return DummyVecEnv(factories)
     try:
@@ -381,6 +426,50 @@ def _set_rng_state(model: Any, state: dict[str, Any]) -> None:
     model.action_space.np_random.bit_generator.state = state["action_space"]
 
 
+def _guard_state(guard: Any) -> dict[str, Any]:
+    return {"updates": guard.updates, "consecutive": guard.consecutive, "total_skips": guard.total_skips,
+            "skips": dict(guard.skips), "streak": dict(guard._streak), "last_reason": guard._last_reason}  # fmt: skip
+
+
+def _set_guard_state(guard: Any, state: dict[str, Any]) -> None:
+    guard.updates, guard.consecutive = int(state["updates"]), int(state["consecutive"])
+    guard.total_skips, guard._last_reason = int(state["total_skips"]), str(state["last_reason"])
+    guard.skips.clear()
+    guard.skips.update(state["skips"])
+    guard._streak.clear()
+    guard._streak.update(state["streak"])
+
+
+def _pending_logs(logger: Logger) -> dict[str, Any]:
+    """The values recorded since the logger's last dump (plain ones only), to be dumped after a resume."""
+    plain = (bool, int, float, str, np.generic)
+    keys = [k for k, v in logger.name_to_value.items() if isinstance(v, plain)]
+    return {"values": {k: _plain(logger.name_to_value[k]) for k in keys},
+            "counts": {k: int(logger.name_to_count[k]) for k in keys if k in logger.name_to_count},
+            "excluded": {k: _plain(logger.name_to_excluded[k]) for k in keys if k in logger.name_to_excluded}}
+
+
+def _set_pending_logs(logger: Logger, pending: dict[str, Any]) -> None:
+    logger.name_to_value.update(pending["values"])
+    logger.name_to_count.update(pending["counts"])
+    logger.name_to_excluded.update({k: tuple(v) if isinstance(v, list) else v
+                                    for k, v in pending["excluded"].items()})  # fmt: skip
+
+
+def _next_episodes(env: VecEnv) -> list[int] | None:
+    """Each training env's next episode index (:class:`SeededEpisodes`), or None when they are not wrapped."""
+    try:
+        return [int(n) for n in env.env_method("get_next_episode")]
+    except AttributeError:
+        return None
+
+
+def at_episode_boundary(model: Any) -> bool:
+    """Whether every env has just finished an episode (true before the first step of ``learn``, too)."""
+    starts = model._rollout_starts
+    return starts is None or bool(np.all(starts))
+
+
 def latest_checkpoint(run_dir: str | Path) -> Path | None:
     """The newest complete checkpoint folder of a run (the one ``latest.json`` names), or None."""
     pointer = Path(run_dir) / CHECKPOINTS / LATEST
@@ -429,9 +518,13 @@ def save_checkpoint(model: Any, run_dir: Path, evaluation: RunEvalCallback | Non
         "format": CHECKPOINT_FORMAT,
         "num_timesteps": step,
         "n_updates": int(model._n_updates),
+        "episode_num": int(model._episode_num),
+        "at_episode_boundary": at_episode_boundary(model),
+        "next_episodes": _next_episodes(model.env),
+        "guard": _guard_state(model.guard),
         "rng": _rng_state(model),
         "evaluation": evaluation.position() if evaluation is not None else None,
-        "logger": {"csv_rows": _csv_rows(model.logger)},
+        "logger": {"csv_rows": _csv_rows(model.logger), "pending": _pending_logs(model.logger)},
     }
     atomic_write_bytes(folder / "state.json", json.dumps(state).encode())
     pointer = {"dir": folder.name, "num_timesteps": step, "files": ["model.zip", "replay.npz", "state.json"]}
@@ -441,7 +534,11 @@ def save_checkpoint(model: Any, run_dir: Path, evaluation: RunEvalCallback | Non
 
 
 class CheckpointEveryCallback(BaseCallback):
-    """A complete checkpoint (:func:`save_checkpoint`) at the first rollout start at or after every ``freq`` steps."""
+    """A complete checkpoint (:func:`save_checkpoint`) at the first episode boundary at or after every ``freq`` steps.
+
+    The boundary is a rollout start at which every env has just finished an episode, so that resuming is
+    exact; when none comes within ``freq`` steps after the multiple, the checkpoint is taken there anyway.
+    """
 
     def __init__(self, run_dir: Path, freq: int, evaluation: RunEvalCallback | None) -> None:
         super().__init__()
@@ -453,7 +550,7 @@ class CheckpointEveryCallback(BaseCallback):
 
     def _on_rollout_start(self) -> None:
         step = self.model.num_timesteps
-        if step >= self.next_step:
+        if step >= self.next_step and (at_episode_boundary(self.model) or step >= self.next_step + self.freq):
             save_checkpoint(self.model, self.run_dir, self.evaluation)
             self.next_step = (step // self.freq + 1) * self.freq
 
@@ -655,7 +752,7 @@ def train(
         probe.close()
     run_dir.mkdir(parents=True, exist_ok=True)
 
-    env = make_vec_env(settings["env"], int(settings["n_envs"]))
+    env = make_vec_env(settings["env"], int(settings["n_envs"]), seed=int(settings["seed"]))
     eval_env = VecTransposeImage(DummyVecEnv([functools.partial(_monitored_env, settings["env"])]))
     callbacks: list[BaseCallback] = []
     try:
@@ -692,11 +789,22 @@ def _model(run_dir: Path, env: VecEnv, settings: dict[str, Any], agent: dict[str
         return model, None
     model = VMBRL3.load(checkpoint / "model.zip", env=env, device=settings["device"])
     model.load_replay_buffer(checkpoint / "replay.npz")
-    model.replay_buffer.end_episodes()  # the envs start new episodes after a resume
+    model.replay_buffer.end_episodes()  # the envs start new episodes after a resume (a no-op at a boundary)
     state = json.loads((checkpoint / "state.json").read_text())
     _set_rng_state(model, state["rng"])
-    model.env.seed(seed + model.num_timesteps)  # new episodes, seeded by where the run is
+    if state.get("guard") is not None:
+        _set_guard_state(model.guard, state["guard"])
+    next_episodes = state.get("next_episodes")
+    if next_episodes is not None and len(next_episodes) == env.num_envs:
+        # At a boundary each env's current episode (already reset) is started again, as the uninterrupted run has it.
+        again = 1 if state.get("at_episode_boundary") else 0
+        for i, episode in enumerate(next_episodes):
+            env.env_method("set_next_episode", max(0, int(episode) - again), indices=[i])
+    else:
+        model.env.seed(seed + model.num_timesteps)  # new episodes, seeded by where the run is
     model.set_logger(make_logger(run_dir, state["logger"]["csv_rows"]))
+    if "pending" in state["logger"]:
+        _set_pending_logs(model.logger, state["logger"]["pending"])
     now = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
     config["resumed"].append({"from": model.num_timesteps, "at": now})
     return model, state
