@@ -6,14 +6,13 @@ matmuls, convolutions, attention; forward and backward), and this machine's fp32
 ``flop_efficiency = FLOPs / seconds / matmul peak``. Also the per-step ``predict`` latency (batch 1).
 The replay buffer holds random frames: speed does not depend on the pixels.
 
-    OMP_NUM_THREADS=2 python benchmarks/train_throughput.py --presets tiny small paper
+    OMP_NUM_THREADS=2 python -m benchmarks.train_throughput --presets tiny small paper
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -26,9 +25,7 @@ from gymnasium import spaces  # noqa: E402
 from torch.profiler import ProfilerActivity, profile  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import StealMeter, command_line, machine_info, write_json  # noqa: E402
-
+from benchmarks.common import StealMeter, command_line, machine_info, write_json  # noqa: E402
 from vmbrl3_sb3 import VMBRL3  # noqa: E402
 
 PARTS = ("sample", "encoder_update", "features", "world_model_update", "task_agnostic", "task_conditional_scan",
