@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import argparse
 import difflib
+import errno
+import os
 import shlex
 import sys
 from collections.abc import Callable, Sequence
@@ -300,6 +302,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.debug:
             raise
         print(f"vmbrl3: error: {_message(err)}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        if args.debug or err.errno != errno.ENOSPC:
+            raise
+        where = f" ({err.filename})" if err.filename else ""
+        print(f"vmbrl3: error: {err.strerror}{where}; free space and run again (vmbrl3 train --resume continues "
+              "from the newest checkpoint)" if err.strerror == os.strerror(errno.ENOSPC) else
+              f"vmbrl3: error: {err.strerror}", file=sys.stderr)  # fmt: skip
         return 2
     except KeyboardInterrupt:
         if args.debug:

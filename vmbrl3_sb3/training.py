@@ -24,15 +24,16 @@ networks, optimizers, replay buffer (with its RNG), step/update/episode counters
 counters, the logger's position and pending values, and the torch/numpy/python/action-space RNG states. So
 a run resumed from step N resets its envs into the same episodes and computes the same losses and weights
 as an uninterrupted one (on the CPU, with a fixed seed). When no episode boundary comes within a whole
-``--checkpoint-freq`` after the multiple (episodes of varying length), and at the end of a run, the
-checkpoint is taken where the run is: resuming from it ends the episodes in progress (also in the replay
-buffer) and starts new ones, so it continues deterministically but not as the uninterrupted run would.
+``--checkpoint-freq`` after the multiple (episodes of varying length), and at the end of a run that stops
+mid-episode, the checkpoint is taken where the run is: resuming from it ends the episodes in progress (also in
+the replay buffer) and starts new ones, so it continues deterministically but not as the uninterrupted run would.
 """
 
 from __future__ import annotations
 
 import datetime
 import difflib
+import errno
 import functools
 import importlib
 import inspect
@@ -378,7 +379,13 @@ def _new_config(settings: dict[str, Any], agent: dict[str, Any], env: gym.Env, c
 
     pretrained = None
     if agent["pretrained"] is not None:
-        path = resolve_pretrained(agent["pretrained"]).resolve()
+        try:
+            path = resolve_pretrained(agent["pretrained"]).resolve()
+        except FileNotFoundError as err:
+            if "does not exist" not in str(err):
+                raise
+            raise FileNotFoundError(f"--pretrained: {err}; give an existing .safetensors file, a zoo name "
+                                    "(vmbrl3 zoo list) or --pretrained none") from err  # fmt: skip
         pretrained = {"name": str(agent["pretrained"]), "path": str(path), "sha256": sha256_of(path)}
     full = {k: p.default for k, p in _agent_parameters().items()
             if k not in NOT_HYPERPARAMS and p.default is not inspect.Parameter.empty}  # fmt: skip
@@ -511,6 +518,32 @@ def save_checkpoint(model: Any, run_dir: Path, evaluation: RunEvalCallback | Non
     """Write a complete resumable state into ``checkpoints/step_<N>/``, then point ``latest.json`` at it."""
     step = int(model.num_timesteps)
     folder = run_dir / CHECKPOINTS / f"step_{step:09d}"
+    try:
+        return _write_checkpoint(model, run_dir, folder, step, evaluation)
+    except OSError as err:
+        if err.errno != errno.ENOSPC:
+            raise
+        if latest_step(run_dir) != step:
+            shutil.rmtree(folder, ignore_errors=True)  # the half-written one; frees its space
+        kept = latest_step(run_dir)
+        if kept is None:
+            old = "no earlier checkpoint exists: free space and start the run again"
+        else:
+            old = (f"the previous checkpoint (step {kept}, {run_dir / CHECKPOINTS / LATEST}) is intact: free space, "
+                   f"then `vmbrl3 train --resume {run_dir}` continues from it")
+        raise OSError(errno.ENOSPC, f"disk full while writing checkpoint {folder} (step {step}) on "
+                                    f"{_mount_of(run_dir)}; {old}") from err  # fmt: skip
+
+
+def _mount_of(path: Path) -> str:
+    """The mount point holding ``path`` (where space must be freed)."""
+    path = path.resolve()
+    while not path.is_mount() and path != path.parent:
+        path = path.parent
+    return str(path)
+
+
+def _write_checkpoint(model: Any, run_dir: Path, folder: Path, step: int, evaluation: RunEvalCallback | None) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     atomic_write(folder / "model.zip", model.save)
     model.save_replay_buffer(folder / "replay.npz")
@@ -649,10 +682,11 @@ class _ContinuedCSV(CSVOutputFormat):
     """SB3's CSV output continuing a ``progress.csv`` from its first ``rows`` rows (those before the checkpoint)."""
 
     def __init__(self, filename: str, kept: list[str]) -> None:
-        super().__init__(filename)
-        self.file.write("".join(kept))
-        self.file.flush()
+        atomic_write_bytes(filename, "".join(kept).encode())  # a kill now leaves the old rows or the kept ones
+        self.file = open(filename, "r+")  # noqa: SIM115 (closed by close(), as SB3's)
+        self.file.seek(0, os.SEEK_END)
         self.keys = kept[0].rstrip("\n").split(",") if kept else []
+        self.separator, self.quotechar = ",", '"'
 
 
 def make_logger(run_dir: Path, csv_rows: int | None = None) -> Logger:
@@ -665,6 +699,13 @@ def make_logger(run_dir: Path, csv_rows: int | None = None) -> Logger:
     logger = configure(str(run_dir), ["stdout", "tensorboard"])
     logger.output_formats.insert(1, _ContinuedCSV(str(path), kept))
     return logger
+
+
+def _remove_temp_files(run_dir: Path) -> None:
+    """Remove the temp files of atomic writes a killed run left (``.<name>.<hex>.tmp``, never a complete file)."""
+    for path in run_dir.rglob(".*.tmp"):
+        if path.is_file():
+            path.unlink(missing_ok=True)
 
 
 def _clear_outputs(run_dir: Path) -> None:
@@ -684,7 +725,9 @@ def _settings(options: dict[str, Any]) -> dict[str, Any]:
         raise ValueError("vmbrl3 train needs --env ID (or --resume RUN_DIR)")
     for key in ("steps", "eval_episodes"):
         if int(settings[key]) < 1:
-            raise ValueError(f"--{key.replace('_', '-')} must be positive, got {settings[key]}")
+            flag = f"--{key.replace('_', '-')}"
+            raise ValueError(f"{flag} must be a positive number, got {settings[key]}; pass e.g. {flag} 100000"
+                             if key == "steps" else f"{flag} must be positive, got {settings[key]}; pass e.g. {flag} 5")
     for key in ("eval_freq", "checkpoint_freq"):
         if int(settings[key]) < 0:
             raise ValueError(f"--{key.replace('_', '-')} must be 0 (off) or positive, got {settings[key]}")
@@ -730,6 +773,7 @@ def train(
     run_dir, config = locate_run(options, resume)
     checkpoint = latest_checkpoint(run_dir) if config is not None else None
     if config is not None:
+        _remove_temp_files(run_dir)
         settings = _check_same(options, config, run_dir)
         settings["log_dir"] = str(run_dir.parent)
         config["settings"] = settings
@@ -744,19 +788,25 @@ def train(
     agent = agent_arguments(settings["env"], settings)
     probe = make_env(settings["env"])
     try:
+        _check_spaces(settings["env"], probe)
         if checkpoint is None:
             created = config["created"] if config is not None else None
             config = _new_config(settings, agent, probe, command)
             config["created"] = created or config["created"]
     finally:
         probe.close()
-    run_dir.mkdir(parents=True, exist_ok=True)
-
+    created = not run_dir.exists()
     env = make_vec_env(settings["env"], int(settings["n_envs"]), seed=int(settings["seed"]))
     eval_env = VecTransposeImage(DummyVecEnv([functools.partial(_monitored_env, settings["env"])]))
     callbacks: list[BaseCallback] = []
     try:
-        model, state = _model(run_dir, env, settings, agent, config, checkpoint)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            model, state = _model(run_dir, env, settings, agent, config, checkpoint)
+        except BaseException:
+            if created:  # nothing of the run was written yet: leave no empty run folder behind
+                shutil.rmtree(run_dir, ignore_errors=True)
+            raise
         _write_config(run_dir, config)
         callbacks = _callbacks(run_dir, eval_env, settings, state)
         _learn(model, run_dir, int(settings["steps"]), CallbackList(callbacks), resumed=checkpoint is not None,
@@ -774,6 +824,16 @@ def train(
                 callback.callback.close()
         env.close()
         eval_env.close()
+
+
+def _check_spaces(env_id: str, env: gym.Env) -> None:
+    """The agent's space checks, before any vectorised env is built, naming the env."""
+    from vmbrl3_sb3.vmbrl3 import check_env_spaces
+
+    try:
+        check_env_spaces(env.observation_space, env.action_space)
+    except ValueError as err:
+        raise ValueError(f"--env {env_id}: {err}") from err
 
 
 def _model(run_dir: Path, env: VecEnv, settings: dict[str, Any], agent: dict[str, Any], config: dict[str, Any],

@@ -1,0 +1,253 @@
+"""Bad input, one test per row of the README's "Bad input" table: each error names the problem and the fix."""
+
+import errno
+import json
+import os
+import shutil
+import zipfile
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import yaml
+from envs import DotEnv
+from gymnasium import spaces
+
+from vmbrl3_sb3.cli import main
+from vmbrl3_sb3.io import atomic_save_npz
+from vmbrl3_sb3.zoo import ZOO_DIR, sha256_of
+
+ROOT = Path(__file__).resolve().parent.parent
+DOT = "tests.envs:DotEnv"
+RUN = "tests.envs-DotEnv_vmbrl3_s0"
+TINY = ["--size", "tiny", "--no-progress", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
+        "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32", "-p", "buffer_size=5000",
+        "--eval-freq", "0"]  # fmt: skip
+
+
+class BigDot(DotEnv):
+    """96x96 frames: a model or checkpoint of 64x64 ones does not fit."""
+
+    def __init__(self) -> None:
+        super().__init__(size=96)
+
+
+class DiscreteDot(DotEnv):
+    """DotEnv with a discrete action space."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.action_space = spaces.Discrete(3)
+
+
+class StateEnv(gym.Env):
+    """A vector-observation env."""
+
+    observation_space = spaces.Box(-1, 1, (4,), np.float32)
+    action_space = spaces.Box(-1, 1, (1,), np.float32)
+
+
+class NanDot(DotEnv):
+    """DotEnv whose 130th step (over all episodes) returns a NaN reward."""
+
+    steps = 0
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        NanDot.steps += 1
+        return obs, float("nan") if NanDot.steps == 130 else reward, terminated, truncated, info
+
+
+@pytest.fixture(autouse=True)
+def _in_repo(monkeypatch):
+    monkeypatch.chdir(ROOT)
+    monkeypatch.syspath_prepend(str(ROOT))
+
+
+@pytest.fixture
+def zoo(tmp_path, monkeypatch, tiny_checkpoint):
+    """A zoo with a good, a missing and a corrupted (sha mismatch) tiny checkpoint."""
+    folder = tmp_path / "zoo"
+    (folder / "pretrained").mkdir(parents=True)
+    shutil.copy(ZOO_DIR / "vmbrl3.yml", folder / "vmbrl3.yml")
+    shutil.copy(tiny_checkpoint, folder / "pretrained" / "tiny.safetensors")
+    build = ["vmbrl3 collect metaworld --out data/mw", "vmbrl3 pretrain --data data/mw --out tiny.safetensors"]
+    entries = {"tiny-ok": {"file": "tiny.safetensors", "sha256": sha256_of(tiny_checkpoint), "size": "tiny"},
+               "tiny-missing": {"file": "nowhere.safetensors", "size": "tiny", "commands": build},
+               "tiny-bad-sha": {"file": "tiny.safetensors", "sha256": "0" * 64, "size": "tiny", "commands": build}}
+    (folder / "pretrained.yml").write_text(yaml.safe_dump(entries))
+    monkeypatch.setenv("VMBRL3_ZOO", str(folder))
+    monkeypatch.setenv("VMBRL3_HOME", str(tmp_path / "home"))
+    return folder
+
+
+def _error(capsys, argv, problem, fix, first_line=True):
+    """Run ``vmbrl3 ARGV``: exit 2, one ``vmbrl3: error:`` message naming the problem and the fix."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    message = err[err.index("vmbrl3: error: "):]
+    assert "Traceback" not in err, err
+    line = message.splitlines()[0]
+    assert problem in line, message
+    assert fix in (line if first_line else message), message
+    return message
+
+
+def _train(tmp_path, *args):
+    return ["train", *TINY, "--log-dir", str(tmp_path / "runs"), *args]
+
+
+def test_unknown_env_id(capsys, tmp_path):
+    _error(capsys, _train(tmp_path, "--env", "DMC-chetah-run"), "Unknown env id 'DMC-chetah-run'",
+           "Did you mean: DMC-cheetah-run")  # fmt: skip
+    _error(capsys, _train(tmp_path, "--env", "tests.envs:NoSuchEnv"), "has no 'NoSuchEnv'", "tests.envs")
+    assert not any((tmp_path / "runs").glob("*"))  # no run folder left behind
+
+
+def test_image_env_of_another_size_than_the_checkpoint(capsys, tmp_path, tiny_checkpoint):
+    argv = _train(tmp_path, "--env", "test_bad_input:BigDot", "--pretrained", str(tiny_checkpoint))
+    _error(capsys, argv, "image_size: checkpoint 64 vs agent 96", "use a checkpoint pre-trained for these")
+    assert not any((tmp_path / "runs").glob("*"))  # no run folder left behind
+
+
+def test_discrete_action_space(capsys, tmp_path):
+    _error(capsys, _train(tmp_path, "--env", "test_bad_input:DiscreteDot", "--pretrained", "none"),
+           "needs a continuous (Box) action space, got Discrete(3)", "an algorithm for discrete actions")  # fmt: skip
+
+
+def test_non_image_observation_space(capsys, tmp_path):
+    _error(capsys, _train(tmp_path, "--env", "test_bad_input:StateEnv", "--pretrained", "none"),
+           "it needs uint8 RGB image observations (H, W, 3), got Box(-1.0, 1.0, (4,), float32)",
+           "wrap yours, e.g. gymnasium.wrappers.AddRenderObservation")  # fmt: skip
+    _error(capsys, _train(tmp_path, "--env", "tests.envs:DotEnv", "--pretrained", "none", "-p", "buffer_size=1"),
+           "buffer_size=1 leaves fewer than 2 frames", "buffer_size")  # fmt: skip
+
+
+def test_total_timesteps_not_positive(capsys, tmp_path):
+    from vmbrl3_sb3 import VMBRL3
+
+    for steps in ("0", "-5"):
+        _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", steps),
+               f"--steps must be a positive number, got {steps}", "pass e.g. --steps 100000")  # fmt: skip
+    model = VMBRL3(DotEnv(), size="tiny", buffer_size=1000)
+    for bad in (0, -1, 2.5):
+        with pytest.raises(ValueError, match=r"total_timesteps must be a positive integer, got"):
+            model.learn(bad)
+
+
+def test_pretrained_unknown_missing_sha_mismatch_preset_mismatch(capsys, tmp_path, zoo):
+    base = _train(tmp_path, "--env", DOT)
+    _error(capsys, [*base, "--pretrained", "tiny-okk"], "unknown pre-trained checkpoint 'tiny-okk'",
+           "Pass a registry name or a path to a .safetensors file")  # fmt: skip
+    _error(capsys, [*base, "--pretrained", str(tmp_path / "gone.safetensors")], "gone.safetensors does not exist",
+           "give an existing .safetensors file, a zoo name (vmbrl3 zoo list) or --pretrained none")  # fmt: skip
+    _error(capsys, [*base, "--pretrained", "tiny-missing"], "pre-trained checkpoint 'tiny-missing'",
+           "vmbrl3 pretrain --data data/mw --out tiny.safetensors", first_line=False)  # fmt: skip
+    _error(capsys, [*base, "--pretrained", "tiny-bad-sha"], "but the registry says 0000",
+           "Delete the file and rebuild it with", )  # fmt: skip
+    _error(capsys, [*base, "--size", "small", "--pretrained", "tiny-ok"], "size: checkpoint 'tiny' vs agent 'small'",
+           "Create the agent with the checkpoint's settings")  # fmt: skip
+    assert not any((tmp_path / "runs").glob("*"))  # no run folder left behind
+
+
+def _pretrain(data, tmp_path, *args):
+    return ["pretrain", "--data", str(data), "--out", str(tmp_path / "out.safetensors"), "--size", "tiny",
+            "--steps", "1", "--log-dir", str(tmp_path / "logs"), *args]  # fmt: skip
+
+
+def test_empty_missing_or_unreadable_video_folder(capsys, tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    _error(capsys, _pretrain(empty, tmp_path), f"in {empty}", "make some with: vmbrl3 collect")
+    _error(capsys, _pretrain(tmp_path / "nope", tmp_path), "does not exist", "make one with: vmbrl3 collect")
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "a.mp4").write_bytes(b"not a video")
+    (broken / "b.npz").write_bytes(b"PK\x03\x04 truncated")
+    with pytest.warns(UserWarning, match="a.mp4"):
+        _error(capsys, _pretrain(broken, tmp_path), f"no usable videos (.npz, .mp4, .avi, .webm) in {broken}",
+               "make some with: vmbrl3 collect")  # fmt: skip
+    assert not (tmp_path / "out.safetensors").exists()
+
+
+def test_video_shorter_than_the_sequence_length(capsys, tmp_path):
+    data = tmp_path / "short"
+    atomic_save_npz(data / "a.npz", frames=np.zeros((6, 64, 64, 3), np.uint8))
+    with pytest.warns(UserWarning, match="shorter than seq_len=8: .*a.npz"):
+        _error(capsys, _pretrain(data, tmp_path, "--seq-len", "8"), "no video in", "use a shorter --seq-len")
+
+
+def test_hyperparameter_override_unknown_key_or_wrong_type(capsys, tmp_path):
+    base = _train(tmp_path, "--env", DOT)
+    _error(capsys, [*base, "-p", "lerning_rate=1e-3"], "-p lerning_rate: unknown hyperparameter",
+           "nearest valid keys: learning_rate")  # fmt: skip
+    _error(capsys, [*base, "-p", "batch_size=abc"], "-p batch_size: expected int, got str 'abc'", "expected int")
+    _error(capsys, [*base, "-p", "batch_size"], "-p 'batch_size': expected key=value", "e.g. -p learning_rate=1e-4")
+    _error(capsys, [*base, "-p", "seed=3"], "-p seed: set by --seed", "--seed")
+
+
+def test_several_envs_with_a_non_vectorisable_env(capsys, tmp_path, monkeypatch):
+    def workers_die(factories):
+        raise EOFError
+
+    monkeypatch.setattr("vmbrl3_sb3.training.SubprocVecEnv", workers_die)
+    _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--n-envs", "2"),
+           f"--n-envs 2: {DOT} cannot be vectorised", "run with --n-envs 1")  # fmt: skip
+    _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--n-envs", "0"),
+           "--n-envs must be at least 1, got 0", "at least 1")  # fmt: skip
+
+
+def test_non_finite_reward_stops_with_the_checkpoint_intact(capsys, tmp_path):
+    NanDot.steps = 0
+    argv = _train(tmp_path, "--env", "test_bad_input:NanDot", "--pretrained", "none", "--steps", "200",
+                  "--checkpoint-freq", "100")  # fmt: skip
+    _error(capsys, argv, "the environment returned a non-finite reward [nan] at step 130", "fix the env's reward")
+    run = tmp_path / "runs" / "test_bad_input-NanDot_vmbrl3_s0"
+    latest = json.loads((run / "checkpoints" / "latest.json").read_text())
+    assert latest["num_timesteps"] == 100
+    with zipfile.ZipFile(run / "checkpoints" / latest["dir"] / "model.zip") as zf:
+        assert zf.testzip() is None
+    from vmbrl3_sb3 import VMBRL3
+
+    model = VMBRL3.load(run / "checkpoints" / latest["dir"] / "model.zip")
+    assert all(np.isfinite(p.detach().numpy()).all() for p in model.policy.parameters())
+
+    # the same run folder: a model for 64x64 frames evaluated on a 96x96 env
+    _error(capsys, ["eval", "--model", str(run), "--env", "test_bad_input:BigDot"],
+           "was trained on 64x64 observations, but test_bad_input:BigDot gives 96x96",
+           "use the env (and frame size) it was trained on")  # fmt: skip
+
+
+def test_disk_full_while_saving_keeps_the_previous_checkpoint(capsys, tmp_path, monkeypatch):
+    import vmbrl3_sb3.io
+
+    real_replace = os.replace
+
+    def replace(src, dst):
+        if "step_000000100" in str(dst):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(dst))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(vmbrl3_sb3.io.os, "replace", replace)
+    argv = _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", "150", "--checkpoint-freq", "50")
+    run = tmp_path / "runs" / RUN
+    message = _error(capsys, argv, f"disk full while writing checkpoint {run / 'checkpoints' / 'step_000000100'}",
+                     "continues from it")  # fmt: skip
+    assert "(step 50, " in message and f"vmbrl3 train --resume {run}" in message and "free space" in message
+    assert json.loads((run / "checkpoints" / "latest.json").read_text())["num_timesteps"] == 50
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.json", "step_000000050"]
+    with zipfile.ZipFile(run / "checkpoints" / "step_000000050" / "model.zip") as zf:
+        assert zf.testzip() is None
+    monkeypatch.setattr(vmbrl3_sb3.io.os, "replace", real_replace)
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    assert json.loads((run / "checkpoints" / "latest.json").read_text())["num_timesteps"] == 150
+
+
+def test_disk_full_anywhere_else_is_one_line(capsys, tmp_path, monkeypatch):
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp_path / "runs" / RUN / "config.yml"))
+
+    monkeypatch.setattr("vmbrl3_sb3.training._write_config", full)
+    _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", "10"),
+           "No space left on device", "free space and run again")  # fmt: skip
