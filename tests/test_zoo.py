@@ -84,3 +84,19 @@ def test_shipped_registry_entries_are_complete():
     for name, entry in registry().items():
         for key in ("file", "sha256", "size", "encoder", "description", "data", "held_out_tasks", "commands"):
             assert key in entry, (name, key)
+
+
+def test_the_shipped_checkpoint_loads_by_name():
+    from vmbrl3_sb3.checkpoint import load_pretrained
+
+    path = resolve_pretrained("metaworld-small")
+    entry = registry()["metaworld-small"]
+    assert sha256_of(path) == entry["sha256"] and path.stat().st_size <= 25_000_000
+    ckpt = load_pretrained(path)
+    assert ckpt.config["size"] == "small" and ckpt.config["encoder"] == "conv_mae"
+    assert set(entry["held_out_tasks"]) >= {"drawer-open", "lever-pull", "door-open", "button-press-topdown",
+                                            "window-open", "hammer"}
+    model = VMBRL3.from_zoo("MW-drawer-open", env=DotEnv(), buffer_size=1000)
+    assert model.frozen and model.pretrained == "metaworld-small"
+    for key, value in ckpt.task_agnostic.items():
+        assert (model.policy.world_model.task_agnostic.state_dict()[key] == value).all(), key
