@@ -83,7 +83,7 @@ def _descendants(pid: int) -> list[int]:
 def tree_memory(pid: int) -> dict[str, Any] | None:
     """RSS of ``pid`` and of all its descendants (MiB), its own RSS and high-water mark; None when it is gone."""
     main = _status(pid)
-    if not main.get("VmRSS"):  # gone, a zombie, or not yet exec'd
+    if main.get("VmRSS", 0) < 10 * 1024:  # gone, a zombie, or not yet exec'd (the interpreter alone is more)
         return None
     children = [_status(c).get("VmRSS", 0) for c in _descendants(pid)]
     return {"rss_mib": round((main["VmRSS"] + sum(children)) / 1024, 2), "rss_main_mib": round(main["VmRSS"] / 1024, 2),
@@ -200,8 +200,14 @@ def check_files(run_dir: Path, partial_csv_ok: bool) -> dict[str, Any]:
         missing = [f for f in pointer.get("files", []) if not (folder / f).is_file()]
         if missing:
             problems.append(f"checkpoints/latest.json names {folder.name}, which lacks {missing}")
-    return {"ok": not problems, "files_checked": checked, "problems": problems, "temp_files": temp, "notes": notes,
-            "unchecked": sorted({Path(u).name.split(".")[0] + "..." if "tfevents" in u else u for u in unchecked})}
+    return {
+        "ok": not problems,
+        "files_checked": checked,
+        "problems": problems,
+        "temp_files": temp,
+        "notes": notes,
+        "unchecked": sorted({Path(u).name.split(".")[0] + "..." if "tfevents" in u else u for u in unchecked}),
+    }
 
 
 def monotonic_steps(steps: list[int]) -> bool:
@@ -222,17 +228,42 @@ def slope_mib_per_h(samples: list[dict[str, Any]]) -> float | None:
     return float(np.polyfit(t, y, 1)[0])
 
 
-def pooled_slope(groups: list[list[dict[str, Any]]]) -> float | None:
-    """The slope shared by all groups, each with its own intercept (least squares on per-group demeaned data)."""
-    num = den = 0.0
+def pooled_slope(groups: list[list[dict[str, Any]]], key: str = "rss_mib") -> tuple[float | None, float | None]:
+    """The slope (MiB/h) shared by all groups, each with its own intercept, and its standard error.
+
+    Least squares on per-group demeaned data (groups of fewer than 3 points are left out).
+    """
+    ts, ys = [], []
     for group in groups:
         if len(group) < 3:
             continue
         t = np.array([s["t_s"] for s in group]) / 3600
-        y = np.array([s["rss_mib"] for s in group])
-        t, y = t - t.mean(), y - y.mean()
-        num, den = num + float(t @ y), den + float(t @ t)
-    return num / den if den > 0 else None
+        y = np.array([s[key] for s in group], dtype=float)
+        ts.append(t - t.mean())
+        ys.append(y - y.mean())
+    if not ts:
+        return None, None
+    t, y = np.concatenate(ts), np.concatenate(ys)
+    den = float(t @ t)
+    if den <= 0:
+        return None, None
+    slope = float(t @ y) / den
+    dof = len(t) - len(ts) - 1
+    se = float(np.sqrt(float(((y - slope * t) ** 2).sum()) / dof / den)) if dof > 0 else None
+    return slope, se
+
+
+def minute_extremes(group: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per whole minute of wall time: the lowest and the highest RSS sample (the RSS between updates, their peaks)."""
+    buckets: dict[int, list[dict[str, Any]]] = {}
+    for s in group:
+        buckets.setdefault(int(s["t_s"] // 60), []).append(s)
+    return [{"t_s": float(np.mean([s["t_s"] for s in b])), "rss_min": min(s["rss_mib"] for s in b),
+             "rss_max": max(s["rss_mib"] for s in b)} for b in buckets.values() if len(b) >= 2]  # fmt: skip
+
+
+def _r(value: float | None, digits: int = 2) -> float | None:
+    return None if value is None else round(value, digits)
 
 
 # ------------------------------------------------------------------------------------------ the soak
@@ -471,10 +502,14 @@ class Soak:
                                   and r["resumed_list_grew"] and r["temp_files_removed"] and r["progressed"]
                                   and r.get("csv_steps_monotonic"))  # fmt: skip
         files = check_files(self.run_dir, partial_csv_ok=exit_code not in (0, 130)) if self.run_dir else None
-        return {"exit_code": exit_code, "expected_exit_code": 130, "files": files,
-                "checkpoint_step": checkpoint_step(self.run_dir) if self.run_dir else None,
-                "replay_fill_of_checkpoint": checkpoint_fill(self.run_dir) if self.run_dir else None,
-                "csv_steps_monotonic": monotonic_steps(csv_steps(self.run_dir)) if self.run_dir else None}
+        return {
+            "exit_code": exit_code,
+            "expected_exit_code": 130,
+            "files": files,
+            "checkpoint_step": checkpoint_step(self.run_dir) if self.run_dir else None,
+            "replay_fill_of_checkpoint": checkpoint_fill(self.run_dir) if self.run_dir else None,
+            "csv_steps_monotonic": monotonic_steps(csv_steps(self.run_dir)) if self.run_dir else None,
+        }
 
     # -------------------------------------------------------------- the report
 
@@ -495,16 +530,26 @@ class Soak:
                 "rss_max_mib": max((s["rss_mib"] for s in own), default=None),
                 "slope_mib_per_h": None if slope is None else round(slope, 2),
             })  # fmt: skip
-        pooled = pooled_slope(used)
+        pooled, se = pooled_slope(used)
+        minutes = [minute_extremes(group) for group in used]
+        low, low_se = pooled_slope(minutes, "rss_min")
+        high, high_se = pooled_slope(minutes, "rss_max")
         flat = [s for group in used for s in group]
         naive = slope_mib_per_h(flat)
         median = float(np.median([s["rss_mib"] for s in flat])) if flat else None
         limit = None if median is None else self.args.flat_percent / 100 * median
         return {
-            "slope_mib_per_h": None if pooled is None else round(pooled, 2),
-            "slope_note": "pooled within-segment least-squares slope over samples taken at least --settle s after the "
-            "buffer was full and the process had loaded (each segment its own intercept: a restart reloads)",
-            "slope_across_segments_mib_per_h": None if naive is None else round(naive, 2),
+            "slope_mib_per_h": _r(pooled),
+            "slope_stderr_mib_per_h": _r(se),
+            "slope_note": "pooled within-segment least-squares slope over all samples taken at least --settle s after "
+            "the buffer was full and the process had loaded (each segment its own intercept: a restart reloads); "
+            "RSS swings within an update, so also the slopes of each minute's lowest (between updates) and highest "
+            "(update peaks) sample",
+            "slope_of_minute_min_mib_per_h": _r(low),
+            "slope_of_minute_min_stderr": _r(low_se),
+            "slope_of_minute_max_mib_per_h": _r(high),
+            "slope_of_minute_max_stderr": _r(high_se),
+            "slope_across_segments_mib_per_h": _r(naive),
             "segments": per_segment,
             "samples_after_full": len(flat),
             "median_rss_after_full_mib": None if median is None else round(median, 1),
@@ -567,13 +612,13 @@ def main() -> int:
     a("--kills", type=int, default=5, help="SIGKILLs at random moments, each followed by --resume")
     a("--out", type=Path, default=RESULTS / "soak.json", help="the JSON report (the PNG goes beside it)")
     a("--sample-every", type=float, default=60.0, help="seconds between the samples flagged 'minute'")
-    a("--fine-every", type=float, default=10.0, help="seconds between all RSS samples")
+    a("--fine-every", type=float, default=5.0, help="seconds between all RSS samples")
     a("--seed", type=int, default=0, help="the kill moments' seed and the training seed")
     a("--buffer-size", type=int, default=2000, help="replay capacity (frames): small, so that it fills early")
     a("--learning-starts", type=int, default=500, help="random prefill steps before the first update")
     a("--train-freq", type=int, default=25, help="env steps per update (a divisor of the episode length)")
     a("--pretrain-gradient-steps", type=int, default=10, help="updates at once when training starts")
-    a("--checkpoint-freq", type=int, default=1000, help="env steps between checkpoints")
+    a("--checkpoint-freq", type=int, default=500, help="env steps between checkpoints")
     a("-p", dest="hyperparams", action="append", default=[], metavar="KEY=VALUE", help="more -p for vmbrl3 train")
     a("--settle", type=float, default=60.0, help="seconds after a (re)start / buffer full left out of the slopes")
     a("--resume-timeout", type=float, default=300.0, help="seconds a resume may take to load its checkpoint")
@@ -621,11 +666,12 @@ def main() -> int:
         "the start (not the default 100: ~5 min at 3 s/update), then one update per 25 steps, so ~70 updates "
         "(~4-6 min at 3-5 s/update on 2 slow cores) to step 2000, plus what the kills take back; train_freq 25 "
         "divides the 500-step DMC episodes (and DotEnv's 50), so checkpoints land on episode boundaries; "
-        "checkpoint_freq 1000 (a divisor of buffer_size, so the checkpoint at step 2000 marks the buffer full) "
-        "gives one every ~2-3.5 min once training; kill k aims at a random moment in the middle half of the k-th of "
-        "kills+1 equal slices, delayed until a new checkpoint exists since the last resume (then by a random 0-3 "
-        "fine sample intervals); the step of a sample is the newest of progress.csv's (a row per 4 episodes) and "
-        "latest.json's, so the buffer counts as full from the first sample that proves it",
+        "checkpoint_freq 500 (one per episode; a divisor of buffer_size, so the checkpoint at step 2000 marks the "
+        "buffer full) gives one every ~1-2 min once training (model.zip ~60 MB + replay.npz ~25 MB: a few s), so "
+        "a kill takes back ~1 min of training on average; kill k aims at a random moment in the middle half of the "
+        "k-th of kills+1 equal slices, delayed until a new checkpoint exists since the last resume (then by a "
+        "random 0-3 fine sample intervals); the step of a sample is the newest of progress.csv's (a row per 4 "
+        "episodes) and latest.json's, so the buffer counts as full from the first sample that proves it",
     }  # fmt: skip
     report = {
         "benchmark": "soak",
@@ -636,12 +682,14 @@ def main() -> int:
         "SIGKILL at --kills random moments, each followed by --resume and checks (the process starts, resumes from "
         "the checkpoint latest.json named, config.yml's resumed list grows, kill temp files removed, steps go on; "
         "every file of the run folder parses after each kill and at the end); RSS slope once the buffer is full",
-        "machine": machine_info(packages=("torch", "numpy", "mujoco", "dm-control", "gymnasium",
-                                          "stable-baselines3")),  # fmt: skip
+        "machine": machine_info(
+            packages=("torch", "numpy", "mujoco", "dm-control", "gymnasium", "stable-baselines3")
+        ),  # fmt: skip
         **steal.as_dict(),
         "training_cpu_seconds": round(child_cpu, 1),
-        "others_cpu_fraction_without_training": None if steal.others_fraction is None else
-        round(max(0.0, steal.others_fraction - child_cpu / (wall * cpus)), 4),  # fmt: skip
+        "others_cpu_fraction_without_training": None
+        if steal.others_fraction is None
+        else round(max(0.0, steal.others_fraction - child_cpu / (wall * cpus)), 4),  # fmt: skip
         "seconds": round(wall, 1),
         "settings": settings,
         "all_passed": all(checks.values()),
@@ -663,10 +711,12 @@ def main() -> int:
         report["work_dir"] = None
         write_json(out, report)
     slope = memory["slope_mib_per_h"]
-    print(f"soak: {wall / 60:.1f} min, {len(soak.kills)}/{args.kills} kills passed: "
-          f"{sum(k['passed'] for k in soak.kills)}; RSS peak {memory['peak_rss_mib']} MiB, slope after full "
-          f"{slope} MiB/h (flat: {memory['flat']}); final exit {final['exit_code']}; all passed: "
-          f"{report['all_passed']}; {out}" + ("" if report["work_dir"] is None else f"; run kept in {work}"))
+    print(
+        f"soak: {wall / 60:.1f} min, {len(soak.kills)}/{args.kills} kills passed: "
+        f"{sum(k['passed'] for k in soak.kills)}; RSS peak {memory['peak_rss_mib']} MiB, slope after full "
+        f"{slope} MiB/h (flat: {memory['flat']}); final exit {final['exit_code']}; all passed: "
+        f"{report['all_passed']}; {out}" + ("" if report["work_dir"] is None else f"; run kept in {work}")
+    )
     return 130 if interrupted else 0 if report["all_passed"] else 1
 
 
