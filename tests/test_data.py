@@ -11,16 +11,8 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from vmbrl3_sb3.data import (
-    FrameDataset,
-    SequenceDataset,
-    VideoFolder,
-    add_collect_arguments,
-    collect_dmc,
-    collect_metaworld,
-    run_collect,
-    scripted_actions,
-)
+from vmbrl3_sb3.collect import add_collect_arguments, collect_dmc, collect_metaworld, run_collect, scripted_actions
+from vmbrl3_sb3.data import FrameDataset, SequenceDataset, VideoFolder
 from vmbrl3_sb3.io import atomic_save_npz
 
 CAMERAS = ["corner2", "topview"]

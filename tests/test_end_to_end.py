@@ -4,7 +4,7 @@ import pytest
 import yaml
 
 from vmbrl3_sb3 import VMBRL3
-from vmbrl3_sb3.data import collect_metaworld
+from vmbrl3_sb3.collect import collect_metaworld
 from vmbrl3_sb3.pretrain import main as pretrain_main
 from vmbrl3_sb3.zoo import resolve_pretrained, sha256_of
 

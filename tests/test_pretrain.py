@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from vmbrl3_sb3.checkpoint import load_pretrained
-from vmbrl3_sb3.data import collect_metaworld
+from vmbrl3_sb3.collect import collect_metaworld
 from vmbrl3_sb3.io import atomic_save_npz
 from vmbrl3_sb3.nets.encoders import make_encoder
 from vmbrl3_sb3.presets import get_preset

@@ -197,13 +197,13 @@ def _run_zoo(args: argparse.Namespace) -> None:
 
 
 def _add_collect(p: argparse.ArgumentParser) -> None:
-    from vmbrl3_sb3.data import add_collect_arguments
+    from vmbrl3_sb3.collect import add_collect_arguments
 
     add_collect_arguments(p)
 
 
 def _run_collect(args: argparse.Namespace) -> None:
-    from vmbrl3_sb3.data import run_collect
+    from vmbrl3_sb3.collect import run_collect
 
     run_collect(args)
 
