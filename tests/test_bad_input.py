@@ -191,7 +191,7 @@ def test_several_envs_with_a_non_vectorisable_env(capsys, tmp_path, monkeypatch)
     def workers_die(factories):
         raise EOFError
 
-    monkeypatch.setattr("vmbrl3_sb3.training.SubprocVecEnv", workers_die)
+    monkeypatch.setattr("vmbrl3_sb3.envs.SubprocVecEnv", workers_die)
     _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--n-envs", "2"),
            f"--n-envs 2: {DOT} cannot be vectorised", "run with --n-envs 1")  # fmt: skip
     _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--n-envs", "0"),

@@ -160,7 +160,7 @@ def test_several_envs_run_in_subprocesses(tmp_path, capsys, monkeypatch):
     def workers_die(factories):
         raise EOFError
 
-    monkeypatch.setattr("vmbrl3_sb3.training.SubprocVecEnv", workers_die)
+    monkeypatch.setattr("vmbrl3_sb3.envs.SubprocVecEnv", workers_die)
     _error(capsys, [*args, "--seed", "1", "--n-envs", "2"], f"--n-envs 2: {DOT} cannot be vectorised")
 
 

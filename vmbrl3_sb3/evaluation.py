@@ -20,8 +20,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from vmbrl3_sb3.envs import make_env
 from vmbrl3_sb3.io import atomic_write_bytes
-from vmbrl3_sb3.training import FINAL_MODEL, find_config, latest_checkpoint, make_env
+from vmbrl3_sb3.training import FINAL_MODEL, find_config, latest_checkpoint
 
 VIDEO_SIZE = 256
 

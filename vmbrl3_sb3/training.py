@@ -35,7 +35,6 @@ import datetime
 import difflib
 import errno
 import functools
-import importlib
 import inspect
 import json
 import os
@@ -46,7 +45,7 @@ import shutil
 import sys
 import types
 import typing
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -56,9 +55,9 @@ import torch
 import yaml
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
 from stable_baselines3.common.logger import CSVOutputFormat, Logger, TensorBoardOutputFormat, configure
-from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecTransposeImage
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecTransposeImage
 
+from vmbrl3_sb3.envs import action_repeat_of, make_env, make_vec_env, monitored_env
 from vmbrl3_sb3.io import atomic_save_npz, atomic_write, atomic_write_bytes
 
 RUN_FORMAT = "vmbrl3-run-1"
@@ -91,129 +90,6 @@ RESUMABLE_CHANGES = ("steps", "device", "log_dir")
 NOT_HYPERPARAMS = {"env": "--env", "seed": "--seed", "device": "--device", "tensorboard_log": "--log-dir",
                    "policy": None, "_init_setup_model": None}  # fmt: skip
 SHORTCUT_FLAGS = ("pretrained", "variant", "size", "encoder")
-
-
-# ------------------------------------------------------------------------------------------ environments
-
-
-def _import_env(spec: str) -> Callable[..., gym.Env]:
-    """``module:attr`` -> a ``gym.Env`` class or factory; the current folder is importable (as ``python -m``)."""
-    module_name, _, attr = spec.partition(":")
-    if not module_name or not attr:
-        raise ValueError(f"env import path {spec!r} must look like 'package.module:EnvClass'")
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as err:
-        if os.getcwd() in sys.path or "" in sys.path:
-            raise ValueError(f"cannot import {module_name!r} for --env {spec}: {err}") from err
-        sys.path.insert(0, os.getcwd())
-        return _import_env(spec)
-    try:
-        return functools.reduce(getattr, attr.split("."), module)
-    except AttributeError as err:
-        raise ValueError(f"--env {spec}: {module_name} has no {attr!r}") from err
-
-
-def make_env(env_id: str, render_mode: str | None = None) -> gym.Env:
-    """A registered id (``DMC-cheetah-run``) or any ``gym.Env`` class/factory by import path (``pkg.mod:MyEnv``).
-
-    ``render_mode="rgb_array"`` is passed where the env takes it (for videos).
-    """
-    kwargs = {} if render_mode is None else {"render_mode": render_mode}
-    if ":" not in env_id:
-        import wrappers
-
-        return wrappers.make(env_id, **kwargs)
-    factory = _import_env(env_id)
-    try:
-        accepted = inspect.signature(factory).parameters
-    except (TypeError, ValueError):
-        accepted = {}
-    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in accepted.values())
-    env = factory(**{k: v for k, v in kwargs.items() if k in accepted or takes_any})
-    if not isinstance(env, gym.Env):
-        raise ValueError(f"--env {env_id} made a {type(env).__name__}, not a gymnasium.Env")
-    return env
-
-
-def action_repeat_of(env: gym.Env) -> int:
-    """Simulator frames per agent step (``env.action_repeat``, else 1)."""
-    return int(getattr(env.unwrapped, "action_repeat", getattr(env, "action_repeat", 1)))
-
-
-class AnySuccess(gym.Wrapper):
-    """``info["is_success"]``: whether ``info["success"]`` (Meta-world) was true at any step of the episode.
-
-    SB3's ``EvalCallback`` reads ``is_success`` at the episode's end and records a success rate.
-    """
-
-    def reset(self, **kwargs: Any) -> tuple[Any, dict]:
-        self._success = False
-        return self.env.reset(**kwargs)
-
-    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict]:
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        if "success" in info:
-            self._success = self._success or bool(info["success"])
-            info = {**info, "is_success": self._success}
-        return obs, reward, terminated, truncated, info
-
-
-class SeededEpisodes(gym.Wrapper):
-    """Seeds every reset from ``(seed, index, episode)``, ignoring the seed passed to ``reset``.
-
-    ``next_episode`` is the index of the episode the next reset starts; a checkpoint stores it, so a resumed
-    run resets its envs as the uninterrupted run did (SB3's ``DummyVecEnv`` auto-resets without a seed).
-    """
-
-    def __init__(self, env: gym.Env, seed: int, index: int) -> None:
-        super().__init__(env)
-        self.base_seed, self.index, self.next_episode = int(seed), int(index), 0
-
-    def episode_seed(self, episode: int) -> int:
-        """The reset seed of episode ``episode``."""
-        return int(np.random.SeedSequence([self.base_seed, self.index, episode]).generate_state(1)[0])
-
-    def set_next_episode(self, episode: int) -> None:
-        """Make the next reset start episode ``episode``."""
-        self.next_episode = int(episode)
-
-    def get_next_episode(self) -> int:
-        """The index of the episode the next reset starts."""
-        return self.next_episode
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
-        seed = self.episode_seed(self.next_episode)
-        self.next_episode += 1
-        return self.env.reset(seed=seed, options=options)
-
-
-def _monitored_env(env_id: str, seed: int | None = None, index: int = 0) -> gym.Env:
-    env: gym.Env = AnySuccess(make_env(env_id))
-    if seed is not None:
-        env = SeededEpisodes(env, seed, index)
-    return Monitor(env)
-
-
-def make_vec_env(env_id: str, n_envs: int = 1, seed: int | None = None) -> VecEnv:
-    """``n_envs`` monitored copies: ``DummyVecEnv`` for one, ``SubprocVecEnv`` (one process each) for more.
-
-    With ``seed``, every reset of env ``i`` is seeded from ``(seed, i, episode index)`` (:class:`SeededEpisodes`).
-    """
-    if n_envs < 1:
-        raise ValueError(f"--n-envs must be at least 1, got {n_envs}")
-    factories = [functools.partial(_monitored_env, env_id, seed, i) for i in range(n_envs)]
-    if n_envs == 1:
-        return DummyVecEnv(factories)
-    try:
-        return SubprocVecEnv(factories)
-    except (EOFError, ConnectionError, OSError) as err:
-        raise ValueError(
-            f"--n-envs {n_envs}: {env_id} cannot be vectorised: its worker processes died while starting "
-            f"({type(err).__name__}: {err}). The env must be buildable in a fresh process (a registered id or an "
-            "importable class, no state from the parent process); run with --n-envs 1, or see the workers' errors "
-            "above."
-        ) from err
 
 
 # ------------------------------------------------------------------------------------------ hyperparameters
@@ -797,7 +673,7 @@ def train(
         probe.close()
     created = not run_dir.exists()
     env = make_vec_env(settings["env"], int(settings["n_envs"]), seed=int(settings["seed"]))
-    eval_env = VecTransposeImage(DummyVecEnv([functools.partial(_monitored_env, settings["env"])]))
+    eval_env = VecTransposeImage(DummyVecEnv([functools.partial(monitored_env, settings["env"])]))
     callbacks: list[BaseCallback] = []
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -907,7 +783,7 @@ def _learn(model: Any, run_dir: Path, steps: int, callback: BaseCallback, resume
 
 
 __all__ = [
-    "DEFAULTS", "AnySuccess", "CheckpointEveryCallback", "ImaginationCallback", "RunEvalCallback", "agent_arguments",
-    "check_hyperparam", "find_config", "latest_checkpoint", "latest_step", "make_env", "make_logger", "make_vec_env",
+    "DEFAULTS", "CheckpointEveryCallback", "ImaginationCallback", "RunEvalCallback", "agent_arguments",
+    "check_hyperparam", "find_config", "latest_checkpoint", "latest_step", "make_logger",
     "parse_hyperparams", "read_config", "run_name", "save_checkpoint", "train",
 ]  # fmt: skip
