@@ -140,3 +140,19 @@ def test_unknown_id_and_task_name_the_nearest():
         wrappers.DMCPixelEnv("cheetah", "rnu")
     with pytest.raises(gym.error.Error, match="ball_in_cup-catch"):
         wrappers.DMCPixelEnv("ball-in-cup", "catch")
+
+
+def test_one_render_per_agent_step(monkeypatch):
+    """Action repeat steps the physics `action_repeat` times but renders the agent's frame once."""
+    from wrappers.rendering import FrameRenderer
+
+    calls = []
+    original = FrameRenderer.render
+    monkeypatch.setattr(FrameRenderer, "render", lambda self, data: calls.append(1) or original(self, data))
+    env = wrappers.make("DMC-cheetah-run", action_repeat=4)
+    env.reset(seed=0)
+    calls.clear()
+    for _ in range(5):
+        *_, info = env.step(env.action_space.sample())
+    assert len(calls) == 5 and info["frames"] == 20
+    env.close()
