@@ -262,7 +262,7 @@ def test_each_command_has_help_with_examples(command, capsys):
 
 
 def test_hyperparameters_are_parsed_as_yaml_and_checked():
-    from vmbrl3_sb3.training import parse_hyperparams
+    from vmbrl3_sb3.hyperparams import parse_hyperparams
 
     parsed = parse_hyperparams(["learning_rate=1e-4", "freeze_pretrained=false", "batch_size=8", "gamma=1",
                                 "policy_kwargs={}", "pretrained=null"])  # fmt: skip

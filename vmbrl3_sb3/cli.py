@@ -72,7 +72,8 @@ def _add_train(p: argparse.ArgumentParser) -> None:
 
 
 def _run_train(args: argparse.Namespace) -> None:
-    from vmbrl3_sb3.training import DEFAULTS, parse_hyperparams, train
+    from vmbrl3_sb3.hyperparams import parse_hyperparams
+    from vmbrl3_sb3.training import DEFAULTS, train
 
     options = {key: value for key, value in vars(args).items() if key in DEFAULTS}
     if "hyperparams" in options:

@@ -32,7 +32,6 @@ the replay buffer) and starts new ones, so it continues deterministically but no
 from __future__ import annotations
 
 import datetime
-import difflib
 import errno
 import functools
 import inspect
@@ -43,9 +42,6 @@ import random
 import re
 import shutil
 import sys
-import types
-import typing
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +54,14 @@ from stable_baselines3.common.logger import CSVOutputFormat, Logger, TensorBoard
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecTransposeImage
 
 from vmbrl3_sb3.envs import action_repeat_of, make_env, make_vec_env, monitored_env
+from vmbrl3_sb3.hyperparams import (
+    NOT_HYPERPARAMS,
+    agent_arguments,
+    agent_parameters,
+    check_hyperparam,
+    parse_hyperparams,
+    yaml_safe,
+)
 from vmbrl3_sb3.io import atomic_save_npz, atomic_write, atomic_write_bytes
 
 RUN_FORMAT = "vmbrl3-run-1"
@@ -86,125 +90,7 @@ DEFAULTS: dict[str, Any] = {
 }
 #: Settings a resumed run may change (``log_dir``: the run folder may have moved); the others must match config.yml.
 RESUMABLE_CHANGES = ("steps", "device", "log_dir")
-#: Agent arguments that flags set, not ``-p``.
-NOT_HYPERPARAMS = {"env": "--env", "seed": "--seed", "device": "--device", "tensorboard_log": "--log-dir",
-                   "policy": None, "_init_setup_model": None}  # fmt: skip
-SHORTCUT_FLAGS = ("pretrained", "variant", "size", "encoder")
 
-
-# ------------------------------------------------------------------------------------------ hyperparameters
-
-
-def _agent_parameters() -> dict[str, inspect.Parameter]:
-    from vmbrl3_sb3.vmbrl3 import VMBRL3
-
-    params = dict(inspect.signature(VMBRL3.__init__).parameters)
-    params.pop("self")
-    return params
-
-
-def _allowed_types(annotation: Any) -> tuple[type, ...]:
-    """The plain (YAML) types an annotation admits; () when it names none (anything goes)."""
-    if isinstance(annotation, str):
-        from vmbrl3_sb3 import vmbrl3
-
-        try:
-            annotation = eval(annotation, vars(vmbrl3))  # noqa: S307 (the agent's own annotations)
-        except Exception:  # noqa: BLE001 (an annotation that does not evaluate constrains nothing here)
-            return ()
-    union = typing.get_origin(annotation) in (typing.Union, types.UnionType)
-    allowed = []
-    for arg in typing.get_args(annotation) if union else (annotation,):
-        arg = typing.get_origin(arg) or arg
-        if arg is Path:
-            arg = str
-        if arg in (type(None), bool, int, float, str, dict, list):
-            allowed.append(arg)
-    return tuple(allowed)
-
-
-def _type_name(types_: tuple[type, ...]) -> str:
-    return " or ".join("null" if t is type(None) else t.__name__ for t in types_)
-
-
-def check_hyperparam(key: str, value: Any, source: str = "-p") -> Any:
-    """``value`` checked (and int -> float converted) against the agent's argument ``key``; ValueError if not."""
-    params = _agent_parameters()
-    if key in NOT_HYPERPARAMS:
-        flag = NOT_HYPERPARAMS[key]
-        raise ValueError(f"{source} {key}: set by {flag}, not a hyperparameter" if flag else
-                         f"{source} {key}: not settable")  # fmt: skip
-    if key not in params:
-        valid = [k for k in params if k not in NOT_HYPERPARAMS]
-        nearest = difflib.get_close_matches(key, valid, n=3, cutoff=0.0)
-        raise ValueError(f"{source} {key}: unknown hyperparameter; nearest valid keys: {', '.join(nearest)}")
-    allowed = _allowed_types(params[key].annotation)
-    if not allowed:
-        return value
-    is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
-    if float in allowed and (is_number or isinstance(value, str)):
-        try:
-            return float(value)
-        except ValueError:
-            pass
-    if int in allowed and isinstance(value, int) and not isinstance(value, bool):
-        return value
-    if any(isinstance(value, t) for t in allowed if t not in (int, float)):
-        return value
-    raise ValueError(f"{source} {key}: expected {_type_name(allowed)}, got {type(value).__name__} {value!r}")
-
-
-def parse_hyperparams(items: Sequence[str]) -> dict[str, Any]:
-    """``["key=value", ...]`` -> checked dict; values are YAML (``1e-4``, ``true``, ``{a: 1}``, ``null``)."""
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, raw = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise ValueError(f"-p {item!r}: expected key=value, e.g. -p learning_rate=1e-4")
-        try:
-            value = yaml.safe_load(raw) if raw.strip() else None
-        except yaml.YAMLError as err:
-            raise ValueError(f"-p {item}: the value is not valid YAML ({str(err).splitlines()[0]})") from err
-        out[key] = check_hyperparam(key, value)
-    return out
-
-
-def agent_arguments(env_id: str, settings: dict[str, Any]) -> dict[str, Any]:
-    """The agent's arguments: the zoo's, then ``-p`` overrides, then the shortcut flags (``--size`` etc.)."""
-    from vmbrl3_sb3.zoo import hyperparams
-
-    overrides = dict(settings["hyperparams"])
-    for key in SHORTCUT_FLAGS:
-        value = settings.get(key)
-        if value is None:
-            continue
-        if key in overrides and overrides[key] != value:
-            raise ValueError(f"--{key} {value} and -p {key}={overrides[key]} disagree; give one")
-        overrides[key] = value
-    zoo = {key: check_hyperparam(key, value, source=f"zoo_configs/vmbrl3.yml ({env_id}):")
-           for key, value in hyperparams(env_id).items()}  # fmt: skip
-    merged = {**zoo, **overrides}
-    pretrained = merged.get("pretrained")
-    if merged.get("variant") == "scratch" or pretrained is None or str(pretrained).lower() == "none":
-        merged["pretrained"] = None
-    return merged
-
-
-def _plain(value: Any) -> Any:
-    """A YAML-safe copy (tuples to lists, subclasses of plain types to them, anything else to its string)."""
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if value is None:
-        return None
-    for kind in (bool, int, float, str):
-        if isinstance(value, kind):
-            return kind(value)
-    return str(value)
 
 
 # ------------------------------------------------------------------------------------------ run folder
@@ -236,7 +122,7 @@ def find_config(model_path: str | Path) -> dict[str, Any] | None:
 
 
 def _write_config(run_dir: Path, config: dict[str, Any]) -> None:
-    text = yaml.safe_dump(_plain(config), sort_keys=False, default_flow_style=False, width=120)
+    text = yaml.safe_dump(yaml_safe(config), sort_keys=False, default_flow_style=False, width=120)
     atomic_write_bytes(run_dir / CONFIG, text.encode())
 
 
@@ -263,7 +149,7 @@ def _new_config(settings: dict[str, Any], agent: dict[str, Any], env: gym.Env, c
             raise FileNotFoundError(f"--pretrained: {err}; give an existing .safetensors file, a zoo name "
                                     "(vmbrl3 zoo list) or --pretrained none") from err  # fmt: skip
         pretrained = {"name": str(agent["pretrained"]), "path": str(path), "sha256": sha256_of(path)}
-    full = {k: p.default for k, p in _agent_parameters().items()
+    full = {k: p.default for k, p in agent_parameters().items()
             if k not in NOT_HYPERPARAMS and p.default is not inspect.Parameter.empty}  # fmt: skip
     full.update(agent)
     if pretrained is not None:
@@ -327,9 +213,9 @@ def _pending_logs(logger: Logger) -> dict[str, Any]:
     """The values recorded since the logger's last dump (plain ones only), to be dumped after a resume."""
     plain = (bool, int, float, str, np.generic)
     keys = [k for k, v in logger.name_to_value.items() if isinstance(v, plain)]
-    return {"values": {k: _plain(logger.name_to_value[k]) for k in keys},
+    return {"values": {k: yaml_safe(logger.name_to_value[k]) for k in keys},
             "counts": {k: int(logger.name_to_count[k]) for k in keys if k in logger.name_to_count},
-            "excluded": {k: _plain(logger.name_to_excluded[k]) for k in keys if k in logger.name_to_excluded}}
+            "excluded": {k: yaml_safe(logger.name_to_excluded[k]) for k in keys if k in logger.name_to_excluded}}
 
 
 def _set_pending_logs(logger: Logger, pending: dict[str, Any]) -> None:
