@@ -2,8 +2,9 @@
 
 The bare loop does only what an agent step must: ``action_repeat`` x ``mj_step`` and one 64x64
 ``mujoco.Renderer`` render with the same fast settings (no shadows, reflections or anti-aliasing),
-on a copy of the same model started from the same state. The two are timed in alternating rounds,
-since the host is noisy; steal time and other processes' CPU use are recorded.
+on a copy of the same model started from the same state. The loops are timed in alternating rounds
+whose order rotates (no loop always runs first), since the host is noisy; steal time and other
+processes' CPU use are recorded.
 
 Run from the repository root::
 
@@ -152,8 +153,10 @@ def measure(env_id: str, rounds: int, steps: int) -> dict:
         env.reset(seed=i + 1)
         bare.sync(base)
         library.sync(base)
+        names = list(loops)
+        order = names[i % len(names) :] + names[: i % len(names)]  # rotated: no loop always runs first
         with StealMeter() as meter:
-            speeds = {name: steps_per_second(step, actions) for name, step in loops.items()}
+            speeds = {name: steps_per_second(loops[name], actions) for name in order}
         if i >= 0:
             for name, speed in speeds.items():
                 results[name].append(speed)

@@ -7,13 +7,14 @@ At ``--kills`` seeded random moments (each after a new checkpoint since the last
 with SIGKILL, the run folder is checked (no corrupt file), and the run is resumed with ``--resume``: the
 new process must start, continue from the checkpoint ``latest.json`` named at the kill (``config.yml``'s
 ``resumed`` list grows, ``from`` matches) and make progress (a newer checkpoint, ``progress.csv`` steps
-increasing). At the end the process gets SIGINT and the folder is checked again. The report gives the
-RSS slope (MiB/h, least squares) over the samples taken once the buffer is full, per segment between
-kills and pooled over the segments (each restart reloads, so the pooled slope is within segments).
+increasing). At the end the process gets SIGINT and the folder is checked again. The first ``--steady-minutes``
+run without a kill: the report's RSS slope (MiB/h, least squares) is over that phase's samples once the
+buffer is full (the ``flat`` check), and also per segment between kills and pooled over the segments
+(each restart reloads, so the pooled slope is within segments).
 
 Run from the repository root::
 
-    python -m benchmarks.soak --minutes 30 --env DMC-cheetah-run --kills 5
+    python -m benchmarks.soak --minutes 40 --steady-minutes 24 --env DMC-cheetah-run --kills 5
 """
 
 from __future__ import annotations
@@ -262,6 +263,15 @@ def minute_extremes(group: list[dict[str, Any]]) -> list[dict[str, Any]]:
              "rss_max": max(s["rss_mib"] for s in b)} for b in buckets.values() if len(b) >= 2]  # fmt: skip
 
 
+def _default_sigint() -> None:
+    """In the child before exec: SIGINT back to its default, so that Python turns it into Ctrl-C.
+
+    A soak started in the background by a non-interactive shell inherits SIGINT ignored (POSIX), and
+    Python keeps an ignored SIGINT ignored: the final SIGINT would then never reach the run.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _r(value: float | None, digits: int = 2) -> float | None:
     return None if value is None else round(value, digits)
 
@@ -284,9 +294,11 @@ class Soak:
         self.run_dir: Path | None = None
         self.proc: subprocess.Popen | None = None
         self.failure: str | None = None
-        # kill k aims at a random moment in the middle half of the k-th of kills+1 equal slices of the run
-        n = args.kills + 1
-        self.kill_targets = [self.duration * (k + self.rng.uniform(0.25, 0.75)) / n for k in range(args.kills)]
+        # the first --steady-minutes run uninterrupted (the RSS slope); kill k then aims at a random moment in
+        # the middle half of the k-th of kills+1 equal slices of the rest
+        self.steady = min(args.steady_minutes * 60.0, self.duration) if args.kills else self.duration
+        n, rest = args.kills + 1, self.duration - self.steady
+        self.kill_targets = [self.steady + rest * (k + self.rng.uniform(0.25, 0.75)) / n for k in range(args.kills)]
 
     # -------------------------------------------------------------- commands
 
@@ -317,7 +329,8 @@ class Soak:
         log = self.work / f"segment_{index}.log"
         with open(log, "wb") as out:
             self.proc = subprocess.Popen(cmd, cwd=ROOT, env=self.environment(), stdout=out, stderr=subprocess.STDOUT,
-                                         stdin=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+                                         stdin=subprocess.DEVNULL, start_new_session=True,
+                                         preexec_fn=_default_sigint)  # fmt: skip
         self.segments.append({"index": index, "pid": self.proc.pid, "start_s": self.now(), "end_s": None,
                               "resume_from": resume_from, "ready_s": None if resume_from is not None else self.now(),
                               "full_s": None, "log": str(log), "command": " ".join(cmd[1:])})  # fmt: skip
@@ -531,6 +544,9 @@ class Soak:
                 "slope_mib_per_h": None if slope is None else round(slope, 2),
             })  # fmt: skip
         pooled, se = pooled_slope(used)
+        steady = [x for x in used[0] if x["t_s"] <= self.steady] if used else []
+        steady_slope, steady_se = pooled_slope([steady])
+        steady_low, steady_low_se = pooled_slope([minute_extremes(steady)], "rss_min")
         minutes = [minute_extremes(group) for group in used]
         low, low_se = pooled_slope(minutes, "rss_min")
         high, high_se = pooled_slope(minutes, "rss_max")
@@ -539,6 +555,15 @@ class Soak:
         median = float(np.median([s["rss_mib"] for s in flat])) if flat else None
         limit = None if median is None else self.args.flat_percent / 100 * median
         return {
+            "steady_slope_mib_per_h": _r(steady_slope),
+            "steady_slope_stderr_mib_per_h": _r(steady_se),
+            "steady_slope_of_minute_min_mib_per_h": _r(steady_low),
+            "steady_slope_of_minute_min_stderr": _r(steady_low_se),
+            "steady_samples": len(steady),
+            "steady_from_s": steady[0]["t_s"] if steady else None,
+            "steady_to_s": steady[-1]["t_s"] if steady else None,
+            "steady_note": "least-squares slope over the first, uninterrupted segment's samples from --settle s after "
+            "the buffer was full to --steady-minutes (before any kill): the RSS trend the flat check judges",
             "slope_mib_per_h": _r(pooled),
             "slope_stderr_mib_per_h": _r(se),
             "slope_note": "pooled within-segment least-squares slope over all samples taken at least --settle s after "
@@ -556,8 +581,8 @@ class Soak:
             "peak_rss_mib": max((s["rss_mib"] for s in self.samples), default=None),
             "peak_hwm_main_mib": max((s["hwm_main_mib"] for s in self.samples), default=None),
             "flat_limit_mib_per_h": None if limit is None else round(limit, 1),
-            "flat": None if pooled is None or limit is None else abs(pooled) <= limit,
-            "flat_note": f"flat: |slope| <= {self.args.flat_percent}% of the median RSS after full, per hour",
+            "flat": None if steady_slope is None or limit is None else abs(steady_slope) <= limit,
+            "flat_note": f"flat: |steady slope| <= {self.args.flat_percent}% of the median RSS after full, per hour",
         }
 
 
@@ -592,7 +617,7 @@ def plot(report: dict[str, Any], path: Path) -> None:
     ax.set_ylabel("RSS (MiB, with children)")
     ax2.set_ylabel("step")
     ax2.set_xlabel("wall time (min)")
-    slope = memory["slope_mib_per_h"]
+    slope = memory["steady_slope_mib_per_h"]
     ax.set_title(f"{report['settings']['env']} {report['settings']['size']}: RSS, buffer-full slope "
                  f"{'n/a' if slope is None else f'{slope:+.1f} MiB/h'}; shaded: buffer full (slope per segment)",
                  fontsize=8)  # fmt: skip
@@ -606,7 +631,8 @@ def main() -> int:
     """Run the soak; write the JSON report and its PNG; exit 0 when every check passed, 1 otherwise."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     a = parser.add_argument
-    a("--minutes", type=float, default=30.0, help="total wall time")
+    a("--minutes", type=float, default=40.0, help="total wall time")
+    a("--steady-minutes", type=float, default=24.0, help="uninterrupted minutes first (the RSS slope), kills after")
     a("--env", default="DMC-cheetah-run", help="env id or package.module:EnvClass (e.g. tests.envs:DotEnv)")
     a("--size", default="small", choices=("tiny", "small", "paper"))
     a("--kills", type=int, default=5, help="SIGKILLs at random moments, each followed by --resume")
@@ -654,22 +680,24 @@ def main() -> int:
                     and final["csv_steps_monotonic"])  # fmt: skip
     checks = {"no_failure": soak.failure is None, "kills_done": len(soak.kills) == args.kills,
               "kills_and_resumes_passed": kills_ok, "final_stop_and_files": final_ok,
-              "rss_measured_after_full": memory["slope_mib_per_h"] is not None}  # fmt: skip
+              "rss_measured_after_full": memory["steady_slope_mib_per_h"] is not None,
+              "rss_flat": bool(memory["flat"])}  # fmt: skip
     settings = {
         "env": args.env, "size": args.size, "minutes": args.minutes, "kills": args.kills, "seed": args.seed,
         "sample_every_s": args.sample_every, "fine_every_s": args.fine_every, "settle_s": args.settle,
         "buffer_size": args.buffer_size, "learning_starts": args.learning_starts, "train_freq": args.train_freq,
         "pretrain_gradient_steps": args.pretrain_gradient_steps, "checkpoint_freq": args.checkpoint_freq,
         "extra_hyperparams": args.hyperparams, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT),
-        "kill_targets_s": [round(t, 1) for t in soak.kill_targets],
+        "steady_minutes": args.steady_minutes, "kill_targets_s": [round(t, 1) for t in soak.kill_targets],
         "why": "buffer_size 2000 frames (25 MB of 64x64 frames) fills early: 500 random prefill steps, 10 updates at "
         "the start (not the default 100: ~5 min at 3 s/update), then one update per 25 steps, so ~70 updates "
         "(~4-6 min at 3-5 s/update on 2 slow cores) to step 2000, plus what the kills take back; train_freq 25 "
         "divides the 500-step DMC episodes (and DotEnv's 50), so checkpoints land on episode boundaries; "
         "checkpoint_freq 500 (one per episode; a divisor of buffer_size, so the checkpoint at step 2000 marks the "
         "buffer full) gives one every ~1-2 min once training (model.zip ~60 MB + replay.npz ~25 MB: a few s), so "
-        "a kill takes back ~1 min of training on average; kill k aims at a random moment in the middle half of the "
-        "k-th of kills+1 equal slices, delayed until a new checkpoint exists since the last resume (then by a "
+        "a kill takes back ~1 min of training on average; the first steady_minutes run without a kill (the RSS "
+        "slope); kill k then aims at a random moment in the middle half of the k-th of kills+1 "
+        "equal slices of the rest, delayed until a new checkpoint exists since the last resume (then by a "
         "random 0-3 fine sample intervals); the step of a sample is the newest of progress.csv's (a row per 4 "
         "episodes) and latest.json's, so the buffer counts as full from the first sample that proves it",
     }  # fmt: skip
@@ -710,7 +738,7 @@ def main() -> int:
         shutil.rmtree(work, ignore_errors=True)
         report["work_dir"] = None
         write_json(out, report)
-    slope = memory["slope_mib_per_h"]
+    slope = memory["steady_slope_mib_per_h"]
     print(
         f"soak: {wall / 60:.1f} min, {len(soak.kills)}/{args.kills} kills passed: "
         f"{sum(k['passed'] for k in soak.kills)}; RSS peak {memory['peak_rss_mib']} MiB, slope after full "

@@ -95,7 +95,8 @@ def _check_opens(path: Path) -> None:
         raise AssertionError(f"unexpected file in the run folder: {path}")
 
 
-def test_sigkill_then_resume(tmp_path):
+def _signal_after_checkpoint(tmp_path: Path, sig: int) -> int:
+    """Start ``vmbrl3 train`` (400 steps, a checkpoint per 100), send ``sig`` after the first; its exit code."""
     log_dir, run_dir = tmp_path / "runs", tmp_path / "runs" / RUN
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": path}  # this checkout, not another install
@@ -103,20 +104,35 @@ def test_sigkill_then_resume(tmp_path):
             "--log-dir", str(log_dir)]  # fmt: skip
     pointer = run_dir / "checkpoints" / "latest.json"
     with open(tmp_path / "train.log", "wb") as out:
-        process = subprocess.Popen(args, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT)
+        process = subprocess.Popen(args, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
+                                   preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
         try:
             deadline = time.monotonic() + 120
             while not pointer.is_file() and process.poll() is None and time.monotonic() < deadline:
                 time.sleep(0.05)
             assert pointer.is_file(), (tmp_path / "train.log").read_text()
             time.sleep(1.0)  # well past the checkpoint, inside the next rollouts
-            assert process.poll() is None, "the run ended before it could be killed"
-            process.send_signal(signal.SIGKILL)
-            assert process.wait(30) == -signal.SIGKILL
+            assert process.poll() is None, "the run ended before it got the signal"
+            process.send_signal(sig)
+            return process.wait(60)
         finally:
             if process.poll() is None:
                 process.kill()
                 process.wait()
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_sigterm_and_ctrl_c_stop_with_a_resume_hint(tmp_path, sig, code):
+    assert _signal_after_checkpoint(tmp_path, sig) == code
+    log = (tmp_path / "train.log").read_text()
+    assert f"`vmbrl3 train --resume {tmp_path / 'runs' / RUN}` continues from step " in log
+    assert "Traceback" not in log
+
+
+def test_sigkill_then_resume(tmp_path):
+    run_dir = tmp_path / "runs" / RUN
+    pointer = run_dir / "checkpoints" / "latest.json"
+    assert _signal_after_checkpoint(tmp_path, signal.SIGKILL) == -signal.SIGKILL
     latest = json.loads(pointer.read_text())
     step, folder = latest["num_timesteps"], run_dir / "checkpoints" / latest["dir"]
     assert step >= 100 and step % 50 == 0  # on an episode boundary

@@ -81,6 +81,39 @@ def test_action_repeat_sums_rewards():
     repeat2.close()
 
 
+@pytest.mark.parametrize("domain, task", [("cheetah", "run"), ("walker", "walk"), ("finger", "spin")])
+def test_frames_rewards_and_state_equal_dm_controls_own_step(domain, task):
+    env = wrappers.DMCPixelEnv(domain, task, size=16)
+    env.reset(seed=3)
+    library = suite.load(domain, task, task_kwargs={"time_limit": float("inf")},
+                         environment_kwargs={"flat_observation": True})  # fmt: skip
+    library.reset()
+    library.physics.set_state(env.physics.get_state())
+    library.physics.forward()
+    rng = np.random.default_rng(1)
+    spec = library.action_spec()
+    for _ in range(20):
+        action = rng.uniform(-1, 1, spec.shape)
+        _, reward, *_, info = env.step(action)
+        scaled = spec.minimum + (action + 1) / 2 * (spec.maximum - spec.minimum)
+        steps = [library.step(scaled) for _ in range(env.action_repeat)]
+        assert reward == pytest.approx(sum(step.reward for step in steps), abs=1e-12)
+        np.testing.assert_array_equal(info["state"], steps[-1].observation["observations"])
+    np.testing.assert_array_equal(env.physics.data.qpos, library.physics.data.qpos)
+    env.close()
+
+
+def test_an_unstable_simulation_raises_dm_controls_physics_error():
+    from dm_control.rl.control import PhysicsError
+
+    env = wrappers.DMCPixelEnv("cartpole", "balance", size=8)
+    env.reset(seed=0)
+    env.physics.data.qvel[:] = np.nan
+    with pytest.raises(PhysicsError, match="Physics state is invalid"):
+        env.step(np.zeros(1))
+    env.close()
+
+
 def test_truncation_at_the_frame_limit():
     env = wrappers.DMCPixelEnv("cartpole", "balance", size=16, time_limit=9)
     env.reset(seed=0)

@@ -12,7 +12,9 @@ import difflib
 import errno
 import os
 import shlex
+import signal
 import sys
+import threading
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -292,11 +294,30 @@ def _message(err: BaseException) -> str:
     return str(err) or type(err).__name__
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like Ctrl-C: the command stops where it is (``train --resume`` goes on from there)."""
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise Terminated
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run ``vmbrl3 ARGS``; returns the exit code (0, or 2 for a user error, 130 when interrupted)."""
+    """Run ``vmbrl3 ARGS``; returns the exit code (0, 2 for a user error, 130 on Ctrl-C, 143 on SIGTERM)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser(_command_of(argv)).parse_args(argv)
     args.command_line = shlex.join(["vmbrl3", *argv])
+    previous = signal.getsignal(signal.SIGTERM)
+    if previous == signal.SIG_DFL and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _on_sigterm)  # e.g. a job scheduler's stop: say where to resume
+    try:
+        return _run(args)
+    finally:
+        if signal.getsignal(signal.SIGTERM) is _on_sigterm:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         args.func(args)
     except USER_ERRORS as err:
@@ -312,11 +333,12 @@ def main(argv: Sequence[str] | None = None) -> int:
               "from the newest checkpoint)" if err.strerror == os.strerror(errno.ENOSPC) else
               f"vmbrl3: error: {err.strerror}", file=sys.stderr)  # fmt: skip
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:
         if args.debug:
             raise
-        print("vmbrl3: interrupted", file=sys.stderr)
-        return 130
+        terminated = isinstance(err, Terminated)
+        print(f"vmbrl3: {'terminated (SIGTERM)' if terminated else 'interrupted'}", file=sys.stderr)
+        return 143 if terminated else 130
     return 0
 
 
@@ -324,4 +346,4 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-__all__ = ["UnknownName", "build_parser", "main"]
+__all__ = ["Terminated", "UnknownName", "build_parser", "main"]

@@ -39,7 +39,7 @@ class PixelEnv(gym.Env[np.ndarray, np.ndarray]):
     ``info`` holds ``frames`` (simulator frames so far) and ``state`` (the low-dimensional state).
 
     Subclasses set ``self.model``/``self.data`` (MuJoCo) and implement :meth:`_reset_sim`,
-    :meth:`_step_sim` and :meth:`_state`.
+    :meth:`_step_sim` and :meth:`_state` (and :meth:`_sim_action` when actions need rescaling).
 
     Args:
         action_dim: number of action dimensions.
@@ -90,6 +90,10 @@ class PixelEnv(gym.Env[np.ndarray, np.ndarray]):
         """Advance one simulator frame; return reward, terminated and extra info."""
         raise NotImplementedError
 
+    def _sim_action(self, action: np.ndarray) -> np.ndarray:
+        """The simulator's action for a clipped agent action (once per agent step; default: itself)."""
+        return action
+
     def _state(self) -> np.ndarray:
         """The low-dimensional state now, as a flat float64 array."""
         raise NotImplementedError
@@ -116,7 +120,7 @@ class PixelEnv(gym.Env[np.ndarray, np.ndarray]):
         Args:
             action: in [-1, 1] (clipped), shape ``action_space.shape``.
         """
-        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        action = self._sim_action(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0))
         reward, terminated, infos = 0.0, False, []
         for _ in range(self.action_repeat):
             frame_reward, terminated, info = self._step_sim(action)

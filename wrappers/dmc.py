@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from typing import Any
 
+import mujoco
 import numpy as np
 from dm_control import suite
-from dm_control.rl.control import flatten_observation
+from dm_control.rl.control import PhysicsError, flatten_observation
 from dm_control.suite import quadruped
 
 from wrappers.common import PixelEnv, unknown
@@ -75,6 +76,8 @@ class DMCPixelEnv(PixelEnv):
         self.model, self.data = physics.model.ptr, physics.data.ptr
         self.sub_steps: int = round(self._env.control_timestep() / physics.timestep())
         """MuJoCo steps per frame (dm_control's ``n_sub_steps``)."""
+        self._legacy_euler = physics.legacy_step and physics.model.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4
+        self._warnings = physics.data.ptr.warning.number  # MuJoCo's warning counters (a live view)
         spec = self._env.action_spec()
         bounded = np.isfinite(spec.minimum) & np.isfinite(spec.maximum) & (np.abs(spec.maximum) < _UNBOUNDED)
         self._scale = np.where(bounded, (spec.maximum - spec.minimum) / 2, 1.0)
@@ -102,13 +105,37 @@ class DMCPixelEnv(PixelEnv):
         self._env.reset()
         return {}
 
+    def _sim_action(self, action: np.ndarray) -> np.ndarray:
+        return action * self._scale + self._offset  # [-1, 1] to the task's bounds
+
     def _step_sim(self, action: np.ndarray) -> tuple[float, bool, dict[str, Any]]:
         # control.Environment.step without its per-frame observation: only the last frame's is used.
         task, physics = self._env.task, self._env.physics
-        task.before_step(action * self._scale + self._offset, physics)
-        physics.step(self.sub_steps)
+        task.before_step(action, physics)
+        self._physics_step()
         task.after_step(physics)
         return float(task.get_reward(physics)), task.get_termination(physics) is not None, {}
+
+    def _physics_step(self) -> None:
+        """dm_control's ``Physics.step(sub_steps)`` without its per-call Python overhead (~5% of an agent step).
+
+        The same MuJoCo calls in the same order (the legacy step: ``mj_step2``, then ``mj_step1`` so that
+        sensors and rewards see the new state), and the same ``PhysicsError`` when MuJoCo raised a new
+        warning (an unstable simulation). RK4 models and non-legacy physics go through dm_control itself.
+        """
+        if not self._legacy_euler:
+            self._env.physics.step(self.sub_steps)
+            return
+        warnings = self._warnings
+        before = warnings.copy()
+        mujoco.mj_step2(self.model, self.data)
+        if self.sub_steps > 1:
+            mujoco.mj_step(self.model, self.data, self.sub_steps - 1)
+        mujoco.mj_step1(self.model, self.data)
+        new = warnings > before
+        if new.any():
+            names = [name for name, flag in zip(mujoco.mjtWarning.__members__, new, strict=False) if flag]
+            raise PhysicsError(f"Physics state is invalid. Warning(s) raised: {', '.join(names)}")
 
     def _state(self) -> np.ndarray:
         observation = flatten_observation(self._env.task.get_observation(self._env.physics))
