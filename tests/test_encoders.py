@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -138,6 +140,23 @@ def test_reconstruct_pastes_visible_patches() -> None:
     torch.testing.assert_close(got[~mask], target[~mask], atol=1e-5, rtol=0)
     assert not torch.allclose(got[mask], target[mask], atol=1e-2)
     torch.testing.assert_close(enc.unpatchify(target), images.float() / 255.0)
+
+
+@pytest.mark.parametrize("kind", MAE_KINDS)
+def test_patch_16_gives_a_4x4_grid_that_round_trips(kind: str) -> None:
+    torch.manual_seed(0)
+    enc = make_encoder(kind, dataclasses.replace(TINY, patch_size=16))
+    images = squares(3)
+    assert (enc.num_tokens, enc.patch_size) == (16, 16) and enc(images).shape == (3, 16, TINY.mae_width)
+    assert enc(images, mask_ratio=0.75).shape == (3, 4, TINY.mae_width)
+    pixels = enc.normalize(images)
+    patches = enc.patchify(pixels)
+    assert patches.shape == (3, 16, 16 * 16 * 3)
+    assert torch.equal(patches[1, 5].view(16, 16, 3), pixels[1, :, 16:32, 16:32].permute(1, 2, 0))  # token (1, 1)
+    assert torch.equal(enc.unpatchify(patches), pixels)
+    loss, _ = enc.loss(images, 0.75)
+    loss.backward()
+    assert all(p.grad is not None for p in enc.embed.parameters())
 
 
 def test_cnn_rejects_masking() -> None:

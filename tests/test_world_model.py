@@ -73,6 +73,16 @@ def test_rssm_shapes_unimix_and_straight_through():
     assert s.deter.shape == (2, 4, TINY.deter)
 
 
+def test_samples_follow_the_categorical_and_the_mode_is_the_argmax():
+    torch.manual_seed(0)
+    logits = torch.log_softmax(3 * torch.randn(4, 3, 5), -1)
+    n = 100_000
+    index = RSSM.sample(logits.expand(n, 4, 3, 5)).argmax(-1)
+    freq = torch.nn.functional.one_hot(index, 5).float().mean(0)
+    assert (freq - logits.exp()).abs().max() < 0.01  # 5 sigma of a frequency over 1e5 draws is ~0.008
+    assert torch.equal(RSSM.sample(logits, deterministic=True).argmax(-1), logits.argmax(-1))
+
+
 def test_task_agnostic_loss_falls_and_reaches_every_parameter():
     torch.manual_seed(0)
     model = TaskAgnosticModel(L, D, TINY)

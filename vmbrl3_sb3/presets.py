@@ -1,10 +1,11 @@
 """Size presets: one name selects the widths of every part of the agent.
 
 ``tiny`` keeps tests fast (< 1 M parameters), ``small`` is for CPU work (one update at
-batch 16x50 in about a second on 2 cores), ``paper`` follows Table 1 of the paper
-(about 36 M parameters in all; for GPUs): MAE width 256, GRU state 1024 as APV, 32x32 latents,
-4x400 heads; the MAE decoder (width 128, as MAE's light decoders) and the RSSM's layers (768) are
-sized so that the total lands at the paper's 36 M.
+batch 16x50 in about a second on 2 cores: 16x16 patches, i.e. 16 tokens per frame, and 16x16
+latents cut an update from 265 to ~105 GFLOP against 64 tokens and 32x32 latents), ``paper``
+follows Table 1 of the paper (about 36 M parameters in all; for GPUs): MAE width 256, GRU state
+1024 as APV, 32x32 latents, 4x400 heads; the MAE decoder (width 128, as MAE's light decoders)
+and the RSSM's layers (768) are sized so that the total lands at the paper's 36 M.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ class SizePreset:
     :param classes: classes per categorical latent.
     :param mlp_units: width of the reward, continuation, actor and critic MLPs.
     :param mlp_layers: hidden layers of those MLPs.
+    :param patch_size: pixels per token side of the MAE: 8 (the paper, 64 tokens at 64x64) or 16 (16 tokens).
     """
 
     name: str
@@ -51,6 +53,7 @@ class SizePreset:
     mae_depth: int = 4
     decoder_depth: int = 3
     wm_layers: int = 2
+    patch_size: int = 8
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -82,10 +85,11 @@ PRESETS: dict[str, SizePreset] = {
         wm_heads=4,
         deter=200,
         hidden=200,
-        stoch=32,
-        classes=32,
+        stoch=16,
+        classes=16,
         mlp_units=200,
         mlp_layers=2,
+        patch_size=16,
     ),
     "paper": SizePreset(
         name="paper",

@@ -29,12 +29,12 @@ from torch.profiler import record_function
 
 import wrappers
 from vmbrl3_sb3 import safe_zip
-from vmbrl3_sb3.buffers import SequenceReplayBuffer
+from vmbrl3_sb3.buffers import SequenceBatch, SequenceReplayBuffer
 from vmbrl3_sb3.checkpoint import check_config, load_pretrained, model_config
 from vmbrl3_sb3.health import NumericalGuard
 from vmbrl3_sb3.policies import VMBRL3Policy
 from vmbrl3_sb3.presets import get_preset
-from vmbrl3_sb3.world_model import VARIANTS, TaskAgnosticModel
+from vmbrl3_sb3.world_model import VARIANTS, Observation, TaskAgnosticModel
 from vmbrl3_sb3.zoo import hyperparams, resolve_pretrained
 
 SelfVMBRL3 = TypeVar("SelfVMBRL3", bound="VMBRL3")
@@ -342,9 +342,30 @@ class VMBRL3(OffPolicyAlgorithm):
 
     def _update(self, batch_size: int) -> dict[str, float]:
         """One update of every part on one batch; each part is labelled for ``torch.profiler``."""
-        policy = self.policy
         with record_function("sample"):
             batch = self.replay_buffer.sample(batch_size, self.batch_length)
+        metrics, obs = self.update_world_model(batch)
+        wm = self.policy.world_model
+        tc = wm.task_conditional
+        with record_function("behavior_update"):
+            behavior_metrics = self.policy.behavior.train_step(
+                obs.states.flatten().detach(),
+                wm.imagine,
+                tc.predict_reward,
+                tc.predict_continuation if tc.continuation is not None else None,
+                guard=self.guard,
+            )
+        metrics.update(behavior_metrics)
+        return metrics
+
+    def update_world_model(self, batch: SequenceBatch) -> tuple[dict[str, float], Observation]:
+        """The encoder's MAE step, then the world model's (eq. 6), on a batch of sequences (B, T, ...).
+
+        The frames' tokens are computed once, after the encoder step, and feed both stacked models.
+        Returns the metrics and the posterior :class:`~vmbrl3_sb3.world_model.Observation` of the batch
+        (imagination starts from its states).
+        """
+        policy = self.policy
         frames = batch.obs.flatten(0, 1)
         metrics: dict[str, float] = {}
 
@@ -375,18 +396,7 @@ class VMBRL3(OffPolicyAlgorithm):
             metrics["model_grad_norm"] = self.guard.step(
                 "world_model", policy.model_optimizer, model_loss, policy.model_parameters(), self.grad_clip
             )
-
-        tc = wm.task_conditional
-        with record_function("behavior_update"):
-            behavior_metrics = policy.behavior.train_step(
-                obs.states.flatten().detach(),
-                wm.imagine,
-                tc.predict_reward,
-                tc.predict_continuation if tc.continuation is not None else None,
-                guard=self.guard,
-            )
-        metrics.update(behavior_metrics)
-        return metrics
+        return metrics, obs
 
     def learn(
         self: SelfVMBRL3,

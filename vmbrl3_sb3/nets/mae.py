@@ -1,8 +1,9 @@
 """Masked autoencoders for stage 1: ConvMAE (conv stem, the paper's model) and the plain-patch MAE.
 
 Both are one class, :class:`MaskedAutoencoder`, with a pluggable patch embedding that turns
-(N, 3, H, W) normalized pixels into a (N, D, H/8, W/8) token grid: :class:`ConvStem` for
-``conv_mae`` and :class:`PatchEmbed` (a kernel = stride = 8 conv) for ``mae``.
+(N, 3, H, W) normalized pixels into a (N, D, H/P, W/P) token grid, P = ``preset.patch_size`` (8 as
+the paper: 64 tokens; 16 for the CPU preset ``small``: 16 tokens): :class:`ConvStem` for ``conv_mae``
+and :class:`PatchEmbed` (a kernel = stride = P conv) for ``mae``.
 """
 
 from __future__ import annotations
@@ -15,26 +16,32 @@ from vmbrl3_sb3.nets.encoders import Encoder, check_mask_ratio
 from vmbrl3_sb3.presets import SizePreset
 
 PATCH_SIZE = 8
+"""The paper's patch: the conv stem's 3 stride-2 layers."""
 
 
 class ConvStem(nn.Sequential):
-    """3 conv layers (kernel 4, stride 2, padding 1, ReLU) then a 1x1 conv to width D.
+    """3 conv layers (kernel 4, stride 2, padding 1, ReLU) then a projection to width D.
 
-    (N, 3, H, W) -> (N, D, H/8, W/8): each token sees (and reconstructs) an 8x8 patch.
+    (N, 3, H, W) -> (N, D, H/P, W/P): each token sees (and reconstructs) a P x P patch. The projection
+    is the paper's 1x1 conv for P = 8; for P = 16 a 2x2 stride-2 conv (patchifying the 8x8 grid).
     """
 
-    def __init__(self, channels: tuple[int, ...], width: int) -> None:
+    def __init__(self, channels: tuple[int, ...], width: int, patch_size: int = PATCH_SIZE) -> None:
+        stride = 2 ** len(channels)
+        if patch_size % stride:
+            raise ValueError(f"patch_size must be a multiple of the conv stem's stride {stride}, got {patch_size}")
         layers: list[nn.Module] = []
         in_ch = 3
         for ch in channels:
             layers += [nn.Conv2d(in_ch, ch, kernel_size=4, stride=2, padding=1), nn.ReLU()]
             in_ch = ch
-        layers.append(nn.Conv2d(in_ch, width, kernel_size=1))
+        k = patch_size // stride
+        layers.append(nn.Conv2d(in_ch, width, kernel_size=k, stride=k))
         super().__init__(*layers)
 
 
 class PatchEmbed(nn.Conv2d):
-    """Plain ViT patch embedding, a linear map of each 8x8x3 patch: (N, 3, H, W) -> (N, D, H/8, W/8)."""
+    """Plain ViT patch embedding, a linear map of each PxPx3 patch: (N, 3, H, W) -> (N, D, H/P, W/P)."""
 
     def __init__(self, width: int, patch_size: int = PATCH_SIZE) -> None:
         super().__init__(3, width, kernel_size=patch_size, stride=patch_size)
@@ -75,23 +82,24 @@ class MaskedAutoencoder(Encoder):
     The encoder adds fixed 2D sin-cos positions to the grid, drops masked tokens, runs
     ``preset.mae_depth`` pre-norm blocks and a final LayerNorm. The decoder maps to
     ``decoder_width``, re-inserts a learned mask token at masked places, adds positions, runs
-    ``preset.decoder_depth`` blocks and a LayerNorm, and predicts each token's 8x8x3 normalized pixels.
+    ``preset.decoder_depth`` blocks and a LayerNorm, and predicts each token's PxPx3 normalized pixels.
 
-    :param embed: module mapping (N, 3, H, W) normalized pixels to (N, D, H/8, W/8).
-    :param preset: widths and depths.
-    :param image_size: H = W of the input, a multiple of 8.
+    :param embed: module mapping (N, 3, H, W) normalized pixels to (N, D, H/P, W/P), P = ``preset.patch_size``.
+    :param preset: widths, depths and the patch size.
+    :param image_size: H = W of the input, a multiple of P.
     :param kind: name reported by ``self.kind``.
     """
 
     def __init__(self, embed: nn.Module, preset: SizePreset, image_size: int = 64, kind: str = "conv_mae"):
         super().__init__()
-        if image_size % PATCH_SIZE:
-            raise ValueError(f"image_size must be a multiple of {PATCH_SIZE}, got {image_size}")
-        grid = image_size // PATCH_SIZE
+        patch = preset.patch_size
+        if image_size % patch:
+            raise ValueError(f"image_size must be a multiple of the patch size {patch}, got {image_size}")
+        grid = image_size // patch
         width, dec_width = preset.mae_width, preset.decoder_width
         self.kind = kind
         self.image_size = image_size
-        self.patch_size = PATCH_SIZE
+        self.patch_size = patch
         self.grid = grid
         self.num_tokens = grid * grid
         self.token_dim = width
@@ -106,7 +114,7 @@ class MaskedAutoencoder(Encoder):
         self.register_buffer("decoder_pos", sincos_2d(grid, dec_width)[None], persistent=False)
         self.decoder_blocks = transformer(dec_width, preset.decoder_heads, preset.decoder_depth)
         self.decoder_norm = nn.LayerNorm(dec_width)
-        self.decoder_pred = nn.Linear(dec_width, PATCH_SIZE * PATCH_SIZE * 3)
+        self.decoder_pred = nn.Linear(dec_width, patch * patch * 3)
 
         init_linear(self.blocks)
         init_linear(self.decoder_blocks)
@@ -122,13 +130,13 @@ class MaskedAutoencoder(Encoder):
             )
 
     def patchify(self, pixels: Tensor) -> Tensor:
-        """(N, 3, H, W) -> (N, L, 8*8*3) patches in token (row-major) order, pixel order (y, x, c)."""
+        """(N, 3, H, W) -> (N, L, P*P*3) patches in token (row-major) order, pixel order (y, x, c)."""
         n, p, g = pixels.shape[0], self.patch_size, self.grid
         x = pixels.reshape(n, 3, g, p, g, p).permute(0, 2, 4, 3, 5, 1)
         return x.reshape(n, g * g, p * p * 3)
 
     def unpatchify(self, patches: Tensor) -> Tensor:
-        """Inverse of :meth:`patchify`: (N, L, 8*8*3) -> (N, 3, H, W)."""
+        """Inverse of :meth:`patchify`: (N, L, P*P*3) -> (N, 3, H, W)."""
         n, p, g = patches.shape[0], self.patch_size, self.grid
         x = patches.reshape(n, g, g, p, p, 3).permute(0, 5, 1, 3, 2, 4)
         return x.reshape(n, 3, g * p, g * p)
@@ -203,13 +211,14 @@ class MaskedAutoencoder(Encoder):
 
 
 def conv_mae(preset: SizePreset, image_size: int = 64) -> MaskedAutoencoder:
-    """The paper's ConvMAE: conv stem (``preset.conv_channels``) + 1x1 projection to D tokens."""
-    return MaskedAutoencoder(ConvStem(preset.conv_channels, preset.mae_width), preset, image_size, "conv_mae")
+    """The paper's ConvMAE: conv stem (``preset.conv_channels``) + projection to D-wide tokens."""
+    stem = ConvStem(preset.conv_channels, preset.mae_width, preset.patch_size)
+    return MaskedAutoencoder(stem, preset, image_size, "conv_mae")
 
 
 def plain_mae(preset: SizePreset, image_size: int = 64) -> MaskedAutoencoder:
-    """The ``mae`` ablation: plain 8x8 patch embedding, no conv stem, same token grid."""
-    return MaskedAutoencoder(PatchEmbed(preset.mae_width), preset, image_size, "mae")
+    """The ``mae`` ablation: plain PxP patch embedding, no conv stem, same token grid."""
+    return MaskedAutoencoder(PatchEmbed(preset.mae_width, preset.patch_size), preset, image_size, "mae")
 
 
 __all__ = ["MaskedAutoencoder", "ConvStem", "PatchEmbed", "random_masking", "conv_mae", "plain_mae"]

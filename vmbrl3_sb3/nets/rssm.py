@@ -117,8 +117,9 @@ class RSSM(nn.Module):
         probs = logits.exp()
         if deterministic:
             index = probs.argmax(-1)
-        else:
-            index = torch.multinomial(probs.flatten(0, -2), 1).view(probs.shape[:-1])
+        else:  # inverse CDF: one uniform per latent (multinomial draws one exponential per class: ~3x slower)
+            uniform = torch.rand(*probs.shape[:-1], 1, dtype=probs.dtype, device=probs.device)
+            index = (probs.cumsum(-1) < uniform * probs.sum(-1, keepdim=True)).sum(-1).clamp_(max=probs.shape[-1] - 1)
         one_hot = F.one_hot(index, probs.shape[-1]).to(probs.dtype)
         return one_hot + probs - probs.detach()
 
