@@ -6,13 +6,22 @@ matmuls, convolutions, attention; forward and backward), and this machine's fp32
 ``flop_efficiency = FLOPs / seconds / matmul peak``. Also the per-step ``predict`` latency (batch 1).
 The replay buffer holds random frames: speed does not depend on the pixels.
 
-    OMP_NUM_THREADS=2 python -m benchmarks.train_throughput --presets tiny small paper
+``--compare`` times the ``small`` preset against its earlier shape (8x8 patches: 64 tokens, 32x32
+latents), alternating updates in one run. ``--memory`` reports the replay bytes per stored frame against
+the raw 64x64x3 frame, and the peak RSS of a ``small`` agent whose 100k-frame buffer is full, while it
+updates (in a fresh process, so that nothing else counts).
+
+    OMP_NUM_THREADS=2 python -m benchmarks.train_throughput --presets tiny small paper --compare --memory
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -26,7 +35,7 @@ from torch.profiler import ProfilerActivity, profile  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
 from benchmarks.common import StealMeter, command_line, machine_info, write_json  # noqa: E402
-from vmbrl3_sb3 import VMBRL3  # noqa: E402
+from vmbrl3_sb3 import VMBRL3, presets  # noqa: E402
 
 PARTS = ("sample", "encoder_update", "features", "world_model_update", "task_agnostic", "task_conditional_scan",
          "behavior_update", "imagine", "actor_update", "critic_update")
@@ -65,14 +74,19 @@ def matmul_peak(n: int = 2048, reps: int = 10) -> float:
     return 2 * n**3 / best
 
 
-def make_agent(size: str) -> VMBRL3:
-    """An agent whose replay buffer holds two random 500-step episodes."""
-    model = VMBRL3(RandomPixels(), size=size, buffer_size=2_000, seed=0)
+EARLIER_SMALL = dataclasses.replace(presets.PRESETS["small"], name="small_p8_z32", patch_size=8, stoch=32, classes=32)
+"""The ``small`` preset before the speed work: 64 tokens per frame and 32x32 latents (265 GFLOP per update)."""
+
+
+def make_agent(size: str, buffer_size: int = 2_000, steps: int = 1000) -> VMBRL3:
+    """An agent whose replay buffer holds ``steps`` random steps (500-step episodes)."""
+    presets.PRESETS.setdefault(EARLIER_SMALL.name, EARLIER_SMALL)
+    model = VMBRL3(RandomPixels(), size=size, buffer_size=buffer_size, seed=0)
     env = RandomPixels()
     obs, _ = env.reset()
     buffer = model.replay_buffer
     chw = obs.transpose(2, 0, 1)[None]
-    for _ in range(1000):
+    for _ in range(steps):
         next_obs, reward, _, truncated, _ = env.step(None)
         nxt = next_obs.transpose(2, 0, 1)[None]
         buffer.add(chw, nxt, np.zeros((1, 6), np.float32), np.array([reward]), np.array([truncated]),
@@ -149,6 +163,39 @@ def bench(size: str, reps: int) -> dict:
     return result
 
 
+def compare(sizes: tuple[str, ...], reps: int) -> dict:
+    """Seconds per update of each preset in ``sizes``, their updates alternating (the host is noisy)."""
+    models = {size: make_agent(size) for size in sizes}
+    for model in models.values():
+        time_updates(model, 1)
+    times: dict[str, list[float]] = {size: [] for size in sizes}
+    with StealMeter() as steal:
+        for _ in range(reps):
+            for size, model in models.items():
+                times[size] += time_updates(model, 1)
+    medians = {size: float(np.median(t)) for size, t in times.items()}
+    first = sizes[0]
+    return {"presets": list(sizes), "seconds_per_update": medians, "seconds_all": times,
+            "speedup_of_first": {size: medians[size] / medians[first] for size in sizes},
+            "presets_compared": {size: presets.PRESETS[size].to_dict() for size in sizes},
+            **steal.as_dict()}  # fmt: skip
+
+
+def memory_probe(size: str, frames: int) -> dict:
+    """Replay bytes per frame, and the peak RSS of an agent whose ``frames``-frame buffer is full while it updates."""
+    model = make_agent(size, buffer_size=frames, steps=frames)
+    buffer = model.replay_buffer
+    arrays = [v for v in vars(buffer).values() if isinstance(v, np.ndarray)]
+    stored = sum(a.nbytes for a in arrays)
+    raw = int(np.prod(buffer.obs_shape))
+    time_updates(model, 3)
+    status = dict(line.split(":", 1) for line in Path("/proc/self/status").read_text().splitlines() if ":" in line)
+    return {"preset": size, "buffer_frames": frames, "replay_bytes": stored, "raw_frame_bytes": raw,
+            "replay_bytes_per_frame": stored / frames, "replay_overhead": stored / frames / raw - 1,
+            "peak_rss_mib": int(status["VmHWM"].split()[0]) / 1024,
+            "rss_mib_after_updates": int(status["VmRSS"].split()[0]) / 1024}  # fmt: skip
+
+
 def plot(results: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -172,8 +219,23 @@ def main() -> None:
     parser.add_argument("--presets", nargs="+", default=["tiny", "small", "paper"])
     parser.add_argument("--reps", type=int, default=5, help="timed updates per preset (paper: min(reps, 3))")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "train_throughput.json"))
+    parser.add_argument("--compare", action="store_true", help="small against its earlier shape, interleaved")
+    parser.add_argument("--memory", action="store_true", help="replay bytes per frame; peak RSS, 100k-frame buffer")
+    parser.add_argument("--memory-probe", nargs=2, metavar=("PRESET", "FRAMES"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+    if args.memory_probe:  # the child of --memory: print one JSON line
+        print(json.dumps(memory_probe(args.memory_probe[0], int(args.memory_probe[1]))))
+        return
+    report: dict = {"command": command_line(), "machine": machine_info(), "batch": [16, 50]}
+    if args.compare:
+        report["compare"] = compare(("small", EARLIER_SMALL.name), args.reps)
+        print(f"compare: {report['compare']['seconds_per_update']}", flush=True)
+    if args.memory:
+        probe = [sys.executable, "-m", "benchmarks.train_throughput", "--memory-probe", "small", "100000"]
+        child = subprocess.run(probe, capture_output=True, text=True, check=True, cwd=Path(__file__).parent.parent)
+        report["memory"] = json.loads(child.stdout.strip().splitlines()[-1])
+        print(f"memory: {report['memory']}", flush=True)
     results = []
     for size in args.presets:
         res = bench(size, min(args.reps, 3) if size == "paper" else args.reps)
@@ -182,7 +244,7 @@ def main() -> None:
               f"profile {res['profile_seconds']}", flush=True)
         results.append(res)
     out = Path(args.out)
-    write_json(out, {"command": command_line(), "machine": machine_info(), "batch": [16, 50], "results": results})
+    write_json(out, {**report, "results": results})
     plot(results, out.with_suffix(".png"))
     print(f"wrote {out} and {out.with_suffix('.png')}")
 

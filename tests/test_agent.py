@@ -179,3 +179,22 @@ def test_parameter_counts_of_the_presets():
     paper = VMBRL3(DotEnv(), size="paper", buffer_size=1000)
     total = param_count(paper.policy) - param_count(paper.policy.behavior.target_critic)
     assert 36e6 * 0.85 <= total <= 36e6 * 1.15, total
+
+
+def test_bf16_autocast_trains_in_bfloat16_with_float32_losses():
+    assert VMBRL3(DotEnv(), **FAST).autocast_dtype is None  # "auto" on the CPU: float32
+    with pytest.raises(ValueError, match="autocast must be one of"):
+        VMBRL3(DotEnv(), autocast="fp8", **FAST)
+    model = VMBRL3(DotEnv(), seed=0, autocast="bf16", **FAST)
+    model.learn(110)
+    assert model.autocast_dtype is torch.bfloat16 and model._n_updates > 0
+    before = {k: v.clone() for k, v in model.policy.state_dict().items() if isinstance(v, torch.Tensor)}
+    seen = []
+    hook = model.policy.world_model.task_conditional.representation.register_forward_hook(
+        lambda module, args, out: seen.append(out.dtype))
+    metrics = model._update(model.batch_size)
+    hook.remove()
+    assert seen == [torch.bfloat16]  # the matmuls ran in bfloat16 ...
+    assert all(np.isfinite(v) for v in metrics.values()) and model.guard.total_skips == 0  # ... the losses did not
+    assert all(p.dtype == torch.float32 for p in model.policy.parameters())
+    assert any(not torch.equal(v, model.policy.state_dict()[k]) for k, v in before.items())

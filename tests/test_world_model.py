@@ -120,6 +120,13 @@ def test_world_model_loss_falls_and_gradients(variant):
         assert all(p.grad is None for p in wm.task_agnostic.parameters())
     opt = torch.optim.Adam([p for _, p in trainable], lr=3e-3)
     first = None
+
+    def open_loop_errors() -> tuple[float, float]:
+        pred_tokens, pred_rewards = wm.open_loop(tokens, actions, context=3)
+        assert pred_tokens.shape == (4, 5, L, D) and pred_rewards.shape == (4, 5)
+        return (pred_tokens - tokens[:, 3:]).pow(2).mean().item(), (pred_rewards - rewards[:, 3:]).pow(2).mean().item()
+
+    before = open_loop_errors()
     for _ in range(100):
         loss, metrics, obs = wm.loss(tokens, actions, rewards, term, frozen=frozen)
         first = first or dict(metrics)
@@ -129,6 +136,8 @@ def test_world_model_loss_falls_and_gradients(variant):
     assert metrics["rep_loss"] < 0.5 * first["rep_loss"]
     assert metrics["reward_loss"] < 0.75 * first["reward_loss"]
     assert metrics["cont_loss"] < first["cont_loss"]
+    after = open_loop_errors()
+    assert after[0] < 0.5 * before[0] and after[1] < before[1]  # the prior learned to predict without frames
     start = obs.states.flatten().detach()
     feats = wm.imagine(lambda f: torch.zeros(f.shape[0], A), start, horizon=5)
     assert feats.shape == (6, 4 * 8, wm.task_conditional.rssm.feat_dim)

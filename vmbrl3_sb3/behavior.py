@@ -124,6 +124,7 @@ class ActorCritic(nn.Module):
         reward_fn: HeadFn,
         cont_fn: HeadFn | None,
         guard: NumericalGuard | None = None,
+        autocast_dtype: torch.dtype | None = None,
     ) -> dict[str, float]:
         """One actor and one critic update on rollouts imagined from ``start``.
 
@@ -136,26 +137,33 @@ class ActorCritic(nn.Module):
             states (DreamerV2), let ``cont_fn`` put it at index 0.
         :param guard: skips the actor or critic step when its loss or gradients are not finite
             (and counts it); a private one by default.
+        :param autocast_dtype: run the forward passes under ``torch.autocast`` with this dtype (e.g.
+            bfloat16 on a GPU); rewards, values and returns are computed in float32, backward passes outside.
         :return: scalar metrics.
         """
         guard = guard if guard is not None else self._guard
         entropies: list[Tensor] = []
+        device = next(self.parameters()).device.type
+
+        def amp() -> torch.autocast:
+            return torch.autocast(device, dtype=autocast_dtype or torch.bfloat16, enabled=autocast_dtype is not None)
 
         def policy_fn(feat: Tensor) -> Tensor:
             dist = self.policy(feat.detach())
             entropies.append(dist.entropy())
             return dist.rsample()
 
-        with record_function("imagine"):
+        with record_function("imagine"), amp():
             feats = imagine(policy_fn, start, self.horizon)
         if len(entropies) != feats.shape[0] - 1:
             raise RuntimeError(f"imagine made {len(entropies)} policy calls for {feats.shape[0] - 1} steps")
-        reward = reward_fn(feats)
-        cont = torch.ones_like(reward) if cont_fn is None else cont_fn(feats)
+        with amp():
+            reward = reward_fn(feats).float()
+            cont = torch.ones_like(reward) if cont_fn is None else cont_fn(feats).float()
+            target_value = self.target_critic(feats).squeeze(-1).float()
         discount = self.gamma * cont
         # weight_t = prod_{k<t} discount_k: the chance that imagined step t is still reached.
         weight = torch.cumprod(torch.cat([torch.ones_like(discount[:1]), discount[:-1]], 0), 0).detach()
-        target_value = self.target_critic(feats).squeeze(-1)
         target = lambda_return(
             reward[:-1], target_value[:-1], discount[:-1], bootstrap=target_value[-1], lambda_=self.lambda_
         )
@@ -163,7 +171,7 @@ class ActorCritic(nn.Module):
         # Dynamics backprop: the gradient of the returns flows through the world model into the
         # actions. backward(inputs=...) accumulates it into the actor's parameters only, so the
         # world model's and the critics' .grad stay untouched.
-        entropy = torch.stack(entropies, 0)
+        entropy = torch.stack(entropies, 0).float()
         actor_loss = -(weight[:-1] * (target + self.entropy_coef * entropy)).mean()
         with record_function("actor_update"):
             actor_grad_norm = guard.step(
@@ -172,7 +180,8 @@ class ActorCritic(nn.Module):
 
         # The critic's value head is a unit-variance normal: -log_prob = 0.5 * error^2 + const.
         with record_function("critic_update"):
-            value = self.value(feats[:-1].detach())
+            with amp():
+                value = self.value(feats[:-1].detach()).float()
             critic_loss = (weight[:-1] * 0.5 * (value - target.detach()).square()).mean()
             critic_grad_norm = guard.step(
                 "critic", self.critic_optimizer, critic_loss, self.critic.parameters(), self.grad_clip, inputs_only=True

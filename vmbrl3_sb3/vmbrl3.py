@@ -38,6 +38,7 @@ from vmbrl3_sb3.world_model import VARIANTS, Observation, TaskAgnosticModel
 from vmbrl3_sb3.zoo import hyperparams, resolve_pretrained
 
 SelfVMBRL3 = TypeVar("SelfVMBRL3", bound="VMBRL3")
+AUTOCAST = ("auto", "bf16", "off")
 
 
 def check_env_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
@@ -105,6 +106,8 @@ class VMBRL3(OffPolicyAlgorithm):
     :param actor_dist: ``"trunc_normal"`` (DreamerV2 DMC) or ``"tanh_normal"``.
     :param mask_ratio: mask ratio of the MAE fine-tuning on replay (0.75; 0 for the ``cnn`` encoder).
     :param mae_batch_size: frames of each batch used for the MAE fine-tuning step (256).
+    :param autocast: ``"auto"`` runs the updates' forward passes in bfloat16 autocast on CUDA and in float32
+        on the CPU; ``"bf16"`` forces autocast (also on the CPU), ``"off"`` never.
     :param policy_kwargs: extra arguments of :class:`~vmbrl3_sb3.policies.VMBRL3Policy`.
     :param tensorboard_log: tensorboard log folder.
     :param verbose: 0 silent, 1 info, 2 debug.
@@ -153,6 +156,7 @@ class VMBRL3(OffPolicyAlgorithm):
         actor_dist: str = "trunc_normal",
         mask_ratio: float = 0.75,
         mae_batch_size: int = 256,
+        autocast: str = "auto",
         policy_kwargs: dict[str, Any] | None = None,
         tensorboard_log: str | None = None,
         verbose: int = 0,
@@ -181,6 +185,9 @@ class VMBRL3(OffPolicyAlgorithm):
         self.kl_balance, self.free_nats, self.kl_scale, self.beta_pre = kl_balance, free_nats, kl_scale, beta_pre
         self.mask_ratio = 0.0 if encoder == "cnn" else mask_ratio
         self.mae_batch_size = mae_batch_size
+        if autocast not in AUTOCAST:
+            raise ValueError(f"autocast must be one of {list(AUTOCAST)}, got {autocast!r}")
+        self.autocast = autocast
         behavior_kwargs = {
             "actor_dist": actor_dist,
             "grad_clip": grad_clip,
@@ -354,9 +361,20 @@ class VMBRL3(OffPolicyAlgorithm):
                 tc.predict_reward,
                 tc.predict_continuation if tc.continuation is not None else None,
                 guard=self.guard,
+                autocast_dtype=self.autocast_dtype,
             )
         metrics.update(behavior_metrics)
         return metrics
+
+    @property
+    def autocast_dtype(self) -> torch.dtype | None:
+        """bfloat16 where the updates run under autocast (``autocast``: bf16, or auto on CUDA), else None."""
+        on = self.autocast == "bf16" or (self.autocast == "auto" and self.device.type == "cuda")
+        return torch.bfloat16 if on else None
+
+    def _amp(self) -> torch.autocast:
+        dtype = self.autocast_dtype
+        return torch.autocast(self.device.type, dtype=dtype or torch.bfloat16, enabled=dtype is not None)
 
     def update_world_model(self, batch: SequenceBatch) -> tuple[dict[str, float], Observation]:
         """The encoder's MAE step, then the world model's (eq. 6), on a batch of sequences (B, T, ...).
@@ -371,27 +389,29 @@ class VMBRL3(OffPolicyAlgorithm):
 
         with record_function("encoder_update"):
             pick = torch.randperm(frames.shape[0], device=frames.device)[: self.mae_batch_size]
-            encoder_loss, encoder_metrics = policy.encoder.loss(frames[pick], self.mask_ratio)
+            with self._amp():
+                encoder_loss, encoder_metrics = policy.encoder.loss(frames[pick], self.mask_ratio)
             metrics.update(encoder_metrics)
             metrics["encoder_grad_norm"] = self.guard.step(
                 "encoder", policy.encoder_optimizer, encoder_loss, policy.encoder.parameters(), self.grad_clip
             )
-        with torch.no_grad(), record_function("features"):
-            tokens = policy.encoder.features(batch.obs)
+        with torch.no_grad(), record_function("features"), self._amp():
+            tokens = policy.encoder.features(batch.obs).float()
 
         wm = policy.world_model
         with record_function("world_model_update"):
-            model_loss, model_metrics, obs = wm.loss(
-                tokens,
-                batch.action,
-                batch.reward,
-                batch.is_terminal,
-                kl_balance=self.kl_balance,
-                free_nats=self.free_nats,
-                kl_scale=self.kl_scale,
-                beta_pre=0.0 if self.frozen else self.beta_pre,
-                frozen=self.frozen,
-            )
+            with self._amp():
+                model_loss, model_metrics, obs = wm.loss(
+                    tokens,
+                    batch.action,
+                    batch.reward,
+                    batch.is_terminal,
+                    kl_balance=self.kl_balance,
+                    free_nats=self.free_nats,
+                    kl_scale=self.kl_scale,
+                    beta_pre=0.0 if self.frozen else self.beta_pre,
+                    frozen=self.frozen,
+                )
             metrics.update(model_metrics)
             metrics["model_grad_norm"] = self.guard.step(
                 "world_model", policy.model_optimizer, model_loss, policy.model_parameters(), self.grad_clip

@@ -74,7 +74,7 @@ class RepresentationPredictor(nn.Module):
 
     def nll(self, feat: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
         """Mean over the leading dims of 0.5 * sum of squared errors against (stop-gradient) tokens."""
-        return 0.5 * (self(feat) - tokens.detach()).pow(2).sum((-2, -1)).mean()
+        return 0.5 * (self(feat).float() - tokens.detach()).pow(2).sum((-2, -1)).mean()
 
 
 class TaskAgnosticModel(nn.Module):
@@ -263,13 +263,13 @@ class WorldModel(nn.Module):
         tc = self.task_conditional
         feat = obs.states.feat()
         rep = tc.representation.nll(feat, tokens)
-        reward = 0.5 * (tc.predict_reward(feat) - rewards).pow(2).mean()
+        reward = 0.5 * (tc.predict_reward(feat).float() - rewards).pow(2).mean()
         kl_loss, kl = kl_balance_loss(obs.post, obs.prior, kl_balance, free_nats)
         loss = rep + reward + kl_scale * kl_loss
         metrics = {"rep_loss": rep.item(), "reward_loss": reward.item(), "kl": kl.item()}
         if tc.continuation is not None:
             cont = F.binary_cross_entropy_with_logits(
-                tc.continuation(feat).squeeze(-1), 1.0 - is_terminal.float()
+                tc.continuation(feat).squeeze(-1).float(), 1.0 - is_terminal.float()
             )
             loss = loss + cont
             metrics["cont_loss"] = cont.item()
@@ -295,6 +295,30 @@ class WorldModel(nn.Module):
             state = rssm.imagine_step(state, policy(feats[-1]))
             feats.append(state.feat())
         return torch.stack(feats, 0)
+
+    @torch.no_grad()
+    def open_loop(
+        self, tokens: torch.Tensor, actions: torch.Tensor, context: int, deterministic: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Filter ``context`` frames, then predict the rest from the actions alone (the task-conditional prior).
+
+        :param tokens: (B, T, L, D) tokens of the frames; only the first ``context`` are seen.
+        :param actions: (B, T, A), ``actions[:, t]`` the action that led to frame t.
+        :param context: frames filtered with the posterior, 1 <= context < T.
+        :param deterministic: follow the prior's mode (else sample it).
+        :return: predicted tokens (B, T - context, L, D) and rewards (B, T - context).
+        """
+        if not 1 <= context < tokens.shape[1]:
+            raise ValueError(f"context must be in [1, {tokens.shape[1] - 1}], got {context}")
+        obs = self.observe(tokens[:, :context], actions[:, :context], frozen=True)
+        rssm, tc = self.task_conditional.rssm, self.task_conditional
+        state = State(obs.states.deter[:, -1], obs.states.stoch[:, -1])
+        feats = []
+        for t in range(context, tokens.shape[1]):
+            state = rssm.imagine_step(state, actions[:, t], deterministic)
+            feats.append(state.feat())
+        feat = torch.stack(feats, 1)
+        return tc.representation(feat), tc.predict_reward(feat)
 
     def initial(self, batch: int, device: torch.device | str) -> tuple[State | None, State]:
         """Zero states of (task-agnostic, task-conditional) for acting."""

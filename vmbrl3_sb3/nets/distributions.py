@@ -155,7 +155,7 @@ def make_action_dist(name: str, raw: Tensor, min_std: float = 0.1) -> ActionDist
     :param raw: (..., 2A): raw means m, then raw standard deviations s.
     :param min_std: lower bound added to the standard deviation.
     """
-    mean, std = raw.chunk(2, dim=-1)
+    mean, std = raw.float().chunk(2, dim=-1)  # float32 also under autocast: ndtri has no bfloat16 kernel
     if name == "trunc_normal":
         return TruncNormal(torch.tanh(mean), 2.0 * torch.sigmoid(std / 2.0) + min_std)
     if name == "tanh_normal":

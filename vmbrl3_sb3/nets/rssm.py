@@ -106,7 +106,7 @@ class RSSM(nn.Module):
 
     def _logits(self, raw: torch.Tensor) -> torch.Tensor:
         """Log-probabilities with the uniform mix, (..., stoch * classes) -> (..., stoch, classes)."""
-        probs = F.softmax(raw.unflatten(-1, (self.stoch, self.classes)), -1)
+        probs = F.softmax(raw.float().unflatten(-1, (self.stoch, self.classes)), -1)  # float32 under autocast too
         if self.unimix > 0:
             probs = (1 - self.unimix) * probs + self.unimix / self.classes
         return probs.log()
@@ -170,7 +170,8 @@ class RSSM(nn.Module):
         states = State(torch.stack(deters, 1), torch.stack(stochs, 1))
         return states, torch.stack(post, 1), self.prior_logits(states.deter)
 
-    def imagine_step(self, prev: State, action: torch.Tensor | None) -> State:
-        """One step of the prior: h_t from the sequence model, z_t sampled from p(z_t | h_t)."""
+    def imagine_step(self, prev: State, action: torch.Tensor | None, deterministic: bool = False) -> State:
+        """One step of the prior: h_t from the sequence model, z_t sampled from p(z_t | h_t) (its mode if
+        ``deterministic``)."""
         deter = self.img_step(prev, action)
-        return State(deter, self.sample(self.prior_logits(deter)))
+        return State(deter, self.sample(self.prior_logits(deter), deterministic))
