@@ -7,7 +7,9 @@ matmuls, convolutions, attention; forward and backward), and this machine's fp32
 The replay buffer holds random frames: speed does not depend on the pixels.
 
 ``--compare`` times the ``small`` preset against its earlier shape (8x8 patches: 64 tokens, 32x32
-latents), alternating updates in one run. ``--memory`` reports the replay bytes per stored frame against
+latents), alternating updates in one run. ``--thp-compare`` times fresh processes with PyTorch's
+transparent-huge-page allocation off and on (``THP_MEM_ALLOC_ENABLE``, which ``vmbrl3`` turns on),
+alternating. ``--memory`` reports the replay bytes per stored frame against
 the raw 64x64x3 frame, and the peak RSS of a ``small`` agent whose 100k-frame buffer is full, while it
 updates (in a fresh process, so that nothing else counts).
 
@@ -26,6 +28,7 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "2")
+os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")  # as importing vmbrl3_sb3 does
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
@@ -181,6 +184,25 @@ def compare(sizes: tuple[str, ...], reps: int) -> dict:
             **steal.as_dict()}  # fmt: skip
 
 
+def thp_compare(size: str, reps: int, rounds: int = 2) -> dict:
+    """Seconds per update in fresh processes with ``THP_MEM_ALLOC_ENABLE`` 0 and 1, alternating ``rounds`` times.
+
+    Fresh 200 MB activations otherwise page-fault in 4 KiB pages at every update (``copy_``/``fill_`` time).
+    """
+    times: dict[str, list[float]] = {"0": [], "1": []}
+    with StealMeter() as steal:
+        for _ in range(rounds):
+            for flag in times:
+                env = {**os.environ, "THP_MEM_ALLOC_ENABLE": flag}
+                probe = [sys.executable, "-m", "benchmarks.train_throughput", "--time-probe", size, str(reps)]
+                child = subprocess.run(probe, capture_output=True, text=True, check=True, env=env,
+                                       cwd=Path(__file__).parent.parent)  # fmt: skip
+                times[flag] += json.loads(child.stdout.strip().splitlines()[-1])
+    off, on = float(np.median(times["0"])), float(np.median(times["1"]))
+    return {"seconds_per_update_thp_off": off, "seconds_per_update_thp_on": on, "speedup": off / on,
+            "seconds_all": times, **steal.as_dict()}  # fmt: skip
+
+
 def memory_probe(size: str, frames: int) -> dict:
     """Replay bytes per frame, and the peak RSS of an agent whose ``frames``-frame buffer is full while it updates."""
     model = make_agent(size, buffer_size=frames, steps=frames)
@@ -221,16 +243,26 @@ def main() -> None:
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "train_throughput.json"))
     parser.add_argument("--compare", action="store_true", help="small against its earlier shape, interleaved")
     parser.add_argument("--memory", action="store_true", help="replay bytes per frame; peak RSS, 100k-frame buffer")
+    parser.add_argument("--thp-compare", nargs="*", metavar="PRESET", help="THP allocation off vs on (processes)")
     parser.add_argument("--memory-probe", nargs=2, metavar=("PRESET", "FRAMES"), help=argparse.SUPPRESS)
+    parser.add_argument("--time-probe", nargs=2, metavar=("PRESET", "REPS"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
     if args.memory_probe:  # the child of --memory: print one JSON line
         print(json.dumps(memory_probe(args.memory_probe[0], int(args.memory_probe[1]))))
         return
+    if args.time_probe:  # the child of --thp-compare
+        model = make_agent(args.time_probe[0])
+        time_updates(model, 1)
+        print(json.dumps(time_updates(model, int(args.time_probe[1]))))
+        return
     report: dict = {"command": command_line(), "machine": machine_info(), "batch": [16, 50]}
     if args.compare:
         report["compare"] = compare(("small", EARLIER_SMALL.name), args.reps)
         print(f"compare: {report['compare']['seconds_per_update']}", flush=True)
+    if args.thp_compare is not None:
+        report["thp_compare"] = {size: thp_compare(size, args.reps) for size in args.thp_compare or ["small"]}
+        print(f"thp_compare: {report['thp_compare']}", flush=True)
     if args.memory:
         probe = [sys.executable, "-m", "benchmarks.train_throughput", "--memory-probe", "small", "100000"]
         child = subprocess.run(probe, capture_output=True, text=True, check=True, cwd=Path(__file__).parent.parent)
