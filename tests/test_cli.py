@@ -326,3 +326,17 @@ def test_collect_then_pretrain_through_the_cli(tmp_path):
                  "--log-dir", str(tmp_path / "logs")]) == 0  # fmt: skip
     checkpoint = load_pretrained(out)
     assert checkpoint.config["size"] == "tiny" and checkpoint.task_agnostic
+
+
+def test_a_variant_has_one_color_in_every_panel():
+    from vmbrl3_sb3.plotting import Curve, figure
+
+    def curve(env, variant):
+        return Curve(Path("."), env, variant, 0, np.array([0.0, 10.0]), np.array([0.0, 1.0]), "return")
+
+    fig = figure([curve("A", "vmbrl3"), curve("A", "scratch"), curve("B", "scratch")])
+    colors = {}
+    for ax in fig.axes:
+        for line in ax.get_lines():
+            colors.setdefault(line.get_label().split()[0], set()).add(line.get_color())
+    assert colors["scratch"] and len(colors["scratch"]) == 1 and colors["scratch"] != colors["vmbrl3"]

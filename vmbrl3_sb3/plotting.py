@@ -20,6 +20,7 @@ import numpy as np
 
 from vmbrl3_sb3.io import atomic_write_bytes
 from vmbrl3_sb3.training import read_config
+from vmbrl3_sb3.world_model import VARIANTS
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -102,16 +103,19 @@ def figure(curves: list[Curve]) -> Figure:
     from matplotlib.figure import Figure
 
     groups = _group(curves)
+    order = {v: i for i, v in enumerate(VARIANTS)}
+    names = sorted({c.variant for c in curves}, key=lambda v: (order.get(v, len(order)), v))
+    colors = {variant: f"C{i}" for i, variant in enumerate(names)}  # one color per variant in every panel
     columns = min(MAX_COLUMNS, len(groups))
     rows = math.ceil(len(groups) / columns)
     fig = Figure(figsize=(PANEL_INCHES[0] * columns, PANEL_INCHES[1] * rows), dpi=DPI, layout="constrained")
     axes = fig.subplots(rows, columns, squeeze=False).ravel()
     for ax, (env, variants) in zip(axes, groups.items(), strict=False):
         metrics = {c.metric for runs in variants.values() for c in runs}
-        for index, (variant, runs) in enumerate(sorted(variants.items())):
+        for variant, runs in sorted(variants.items(), key=lambda item: names.index(item[0])):
             grid, values = _on_common_grid(runs)
             low, high = bootstrap_band(values)
-            color = f"C{index}"
+            color = colors[variant]
             ax.plot(grid, values.mean(0), color=color, label=f"{variant} ({len(runs)} seed{'s' * (len(runs) > 1)})")
             ax.fill_between(grid, low, high, color=color, alpha=0.25, linewidth=0)
         ax.set_title(env)

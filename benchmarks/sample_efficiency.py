@@ -1,0 +1,635 @@
+"""Sample efficiency: ``vmbrl3`` (pre-trained) against ``scratch`` and ``naive_finetune``, per task and seed.
+
+Every (seed, task, variant) is one ``vmbrl3 train --resume`` subprocess writing into
+``RUNS_DIR/<task>_<variant>_s<seed>/``, evaluated every ``--eval-freq`` agent steps, with a checkpoint at the
+same frequency. Runs go seed-major (for seed: for task: for variant), so a partial study has every variant of
+the first seeds. A finished run is skipped; an unfinished one goes on from its newest checkpoint, so a long
+study can stop (``--time-limit``, Ctrl-C, SIGTERM) and go on later by running the same command again.
+
+After every run and at the end, all run folders under ``RUNS_DIR`` are aggregated into ``--out`` (JSON) and a
+PNG beside it: per task and variant the mean curve over seeds on a common frame grid (frames = agent steps x
+action repeat) with a 95% bootstrap band, per-seed and mean final scores, the ``scratch`` variant's final mean
+score as the target, the frames at which each variant's mean curve first reaches it, and the sample-efficiency
+ratio (scratch's frames to target / the variant's). ``RUNS_DIR/ledger.json`` keeps each subprocess' wall time,
+exit code and why it stopped; ``RUNS_DIR/logs/<run>.log`` its output.
+
+Default budget, for a 2-core CPU: 10,000 agent steps (20,000 frames at action repeat 2) per run, evaluated every
+2,000 steps with 5 episodes, ``small`` preset. With 1,000 random prefill steps, 100 updates at the start and
+one per 5 steps after, that is ~1,900 updates of ~3.5 s (benchmarks/results/train_throughput.json) plus the
+evaluations: about 2 h a run, about 1.5 days for 2 tasks x 3 variants x 3 seeds. The paper's budget (e.g.
+``drawer-open`` at 100% success by 30k steps, ``paper`` preset, a GPU) is far beyond that; the JSON reports what
+this budget gave. Run from the repository root::
+
+    python -m benchmarks.sample_efficiency --tasks DMC-cheetah-run MW-drawer-open --seeds 0 1 2 --time-limit 600
+    python -m benchmarks.sample_efficiency --aggregate-only    # rebuild the JSON and PNG from the runs
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import datetime
+import difflib
+import io
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.common import ENV_VARS, StealMeter, command_line, machine_info, write_json
+from vmbrl3_sb3.plotting import Curve, _on_common_grid, bootstrap_band, figure, load_curve
+from vmbrl3_sb3.training import FINAL_MODEL, latest_step, read_config, run_name
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = Path(__file__).resolve().parent / "results"
+RUNS = Path(__file__).resolve().parent / "runs" / "sample_efficiency"
+VARIANTS = ("vmbrl3", "scratch", "naive_finetune")
+TARGET_VARIANT = "scratch"
+DEFAULT_TASKS = ("DMC-cheetah-run", "MW-drawer-open")
+DEFAULT_STEPS = 10_000
+DEFAULT_EVAL_FREQ = 2_000
+DEFAULT_EVAL_EPISODES = 5
+LEDGER = "ledger.json"
+LOGS = "logs"
+TAIL_LINES = 30
+STOPPED_CODES = (130, 143, -signal.SIGINT, -signal.SIGTERM)
+PACKAGES = ("torch", "numpy", "mujoco", "dm-control", "metaworld", "gymnasium", "stable-baselines3")
+BUDGET_WHY = (
+    "a budget a 2-core CPU finishes: the small preset takes ~3.5 s per update at batch 16x50 "
+    "(benchmarks/results/train_throughput.json); with the zoo's 1,000 prefill steps, 100 updates at the start "
+    "and one per 5 steps after, a 10,000-step run is ~1,900 updates, about 2 h with its evaluations, so 18 runs "
+    "(2 tasks x 3 variants x 3 seeds) take about 1.5 days on one core; checkpoints at every evaluation so that a "
+    "stopped run loses at most one evaluation interval"
+)
+BUDGET_NOTE = (
+    "results at this budget on this CPU, as measured; not the paper's budget (the paper preset on a GPU, longer "
+    "runs; e.g. it reports drawer-open at 100% success by 30k steps), so they neither confirm nor refute its claims"
+)
+PR_SET_PDEATHSIG = 1
+STOP_GRACE_S = 300.0
+
+
+# ------------------------------------------------------------------------------------------ the plan
+
+
+def planned_runs(tasks: list[str], variants: list[str], seeds: list[int]) -> list[tuple[str, str, int]]:
+    """(task, variant, seed) of every run, seed-major: every variant of a seed before the next seed."""
+    return [(task, variant, seed) for seed in seeds for task in tasks for variant in variants]
+
+
+def run_finished(run_dir: Path, steps: int) -> bool:
+    """Whether a run has its final model and a checkpoint at ``steps`` or more."""
+    try:
+        done = latest_step(run_dir)
+    except (OSError, ValueError, KeyError):
+        return False
+    return (run_dir / FINAL_MODEL).is_file() and done is not None and done >= steps
+
+
+def _steps_done(run_dir: Path) -> int:
+    try:
+        return int(latest_step(run_dir) or 0)
+    except (OSError, ValueError, KeyError):
+        return 0
+
+
+def train_command(task: str, variant: str, seed: int, args: argparse.Namespace) -> list[str]:
+    """The ``vmbrl3 train --resume`` command of one run."""
+    cmd = [sys.executable, "-m", "vmbrl3_sb3.cli", "train", "--env", task, "--variant", variant, "--seed", str(seed),
+           "--size", args.size, "--steps", str(args.steps), "--log-dir", str(Path(args.runs_dir).resolve()),
+           "--eval-freq", str(args.eval_freq), "--eval-episodes", str(args.eval_episodes),
+           "--checkpoint-freq", str(args.eval_freq), "--device", "cpu", "--no-progress"]  # fmt: skip
+    if args.pretrained is not None:
+        cmd += ["--pretrained", args.pretrained]
+    for item in args.hyperparams:
+        cmd += ["-p", item]
+    return [*cmd, "--resume"]
+
+
+def _now() -> str:
+    return datetime.datetime.now().astimezone().isoformat(timespec="seconds")
+
+
+def failed_exit(code: int | None, stopped_by: str | None) -> bool:
+    """Whether a run's exit code is a failure: not 0, not a stop by SIGINT/SIGTERM, not our own SIGKILL."""
+    if code is None:
+        return False
+    return not (code == 0 or code in STOPPED_CODES or (stopped_by is not None and code == -signal.SIGKILL))
+
+
+def read_ledger(runs_dir: Path) -> dict[str, Any]:
+    """``RUNS_DIR/ledger.json``: the study's sessions and every run's subprocess invocations (empty if none)."""
+    path = Path(runs_dir) / LEDGER
+    if path.is_file():
+        try:
+            ledger = json.loads(path.read_text())
+            if isinstance(ledger, dict):
+                ledger.setdefault("sessions", [])
+                ledger.setdefault("runs", {})
+                return ledger
+        except ValueError:
+            pass
+    return {"format": "sample-efficiency-ledger-1", "sessions": [], "runs": {}}
+
+
+def _log_tail(path: Path, offset: int, lines: int = TAIL_LINES) -> str:
+    try:
+        with open(path, "rb") as f:
+            f.seek(offset)
+            text = f.read().decode(errors="replace")
+    except OSError:
+        return ""
+    return "\n".join(text.splitlines()[-lines:])
+
+
+def _libc() -> Any:
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc if hasattr(libc, "prctl") else None
+    except OSError:
+        return None
+
+
+# ------------------------------------------------------------------------------------------ the study
+
+
+class Study:
+    """Runs the plan one subprocess at a time, stopping at ``--time-limit``, Ctrl-C or SIGTERM."""
+
+    def __init__(self, args: argparse.Namespace, command: str) -> None:
+        self.args, self.command = args, command
+        self.runs_dir = Path(args.runs_dir)
+        self.plan = planned_runs(args.tasks, args.variants, args.seeds)
+        self.ledger = read_ledger(self.runs_dir)
+        self.started = time.monotonic()
+        self.deadline = None if args.time_limit is None else self.started + 60.0 * args.time_limit
+        self.stop_reason: str | None = None
+        self.signal_code = 0
+        self.signals = 0
+        self.process: subprocess.Popen[bytes] | None = None
+        self.failed_now = 0
+        self.machine = machine_info(packages=PACKAGES)
+        self.session: dict[str, Any] = {"started": _now(), "command": command, "cpu_model": self.machine["cpu_model"],
+                                        "cpu_count": self.machine["cpu_count"],
+                                        "torch": self.machine["packages"].get("torch"), "threads": args.threads,
+                                        "seconds": None, "stopped_by": None, "runs_started": 0}  # fmt: skip
+        self._libc = _libc()
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        """Ctrl-C / SIGTERM: note it; :meth:`_wait` forwards the first to the run and kills it on a second."""
+        self.signals += 1
+        if self.signals == 1:
+            self.stop_reason = signal.Signals(signum).name
+            self.signal_code = 130 if signum == signal.SIGINT else 143
+
+    def _child_setup(self) -> None:
+        os.setpgrp()  # Ctrl-C in the terminal reaches this script only, which forwards it once
+        if self._libc is not None:
+            self._libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)  # the run stops (resumable) if this script dies
+
+    def _time_up(self) -> bool:
+        return self.deadline is not None and time.monotonic() >= self.deadline
+
+    def run(self) -> None:
+        """Train every unfinished run of the plan, aggregating after each."""
+        handlers = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            with StealMeter() as steal:
+                for task, variant, seed in self.plan:
+                    if self.stop_reason is None and self._time_up():
+                        self.stop_reason = "time limit"
+                    if self.stop_reason is not None:
+                        break
+                    run_dir = self.runs_dir / run_name(task, variant, seed)
+                    if run_finished(run_dir, self.args.steps):
+                        continue
+                    self._train(task, variant, seed, run_dir)
+                    self.write(final=False)
+            self.session["steal"] = steal.as_dict()
+        finally:
+            for sig, handler in handlers.items():
+                signal.signal(sig, handler)
+            if self.process is not None and self.process.poll() is None:
+                self.process.kill()
+                self.process.wait()
+
+    def _train(self, task: str, variant: str, seed: int, run_dir: Path) -> None:
+        name = run_dir.name
+        cmd = train_command(task, variant, seed, self.args)
+        log = self.runs_dir / LOGS / f"{name}.log"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
+        env = {**os.environ, "OMP_NUM_THREADS": str(self.args.threads), "PYTHONPATH": path}
+        shown = f"OMP_NUM_THREADS={self.args.threads} python {shlex.join(cmd[1:])}"
+        before, started = _steps_done(run_dir), _now()
+        offset = log.stat().st_size if log.is_file() else 0
+        print(f"[{_now()}] {name}: from step {before} to {self.args.steps} (log {log})", flush=True)
+        start = time.monotonic()
+        with open(log, "ab") as out:
+            out.write(f"\n=== {_now()} {shown}\n".encode())
+            out.flush()
+            self.process = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT,
+                                            stdin=subprocess.DEVNULL, preexec_fn=self._child_setup)  # fmt: skip
+            self.session["runs_started"] += 1
+            code = self._wait(self.process)
+            stopped_by = self.stop_reason
+            self.process = None
+        wall = time.monotonic() - start
+        failed = failed_exit(code, stopped_by)
+        record = {"started": started, "command": shown, "wall_seconds": round(wall, 1), "exit_code": code,
+                  "stopped_by": stopped_by, "steps_before": before, "steps_after": _steps_done(run_dir),
+                  "error_tail": _log_tail(log, offset) if failed else None}  # fmt: skip
+        entry = self.ledger["runs"].setdefault(name, {"task": task, "variant": variant, "seed": seed})
+        entry.setdefault("invocations", [])
+        entry["invocations"].append(record)
+        status = "failed" if failed else "stopped" if stopped_by else "done"
+        print(f"[{_now()}] {name}: {status} (exit {code}) at step {record['steps_after']}, {wall:.0f} s", flush=True)
+        if failed:
+            self.failed_now += 1
+            print(record["error_tail"], file=sys.stderr, flush=True)
+        self._save_ledger()
+
+    def _wait(self, process: subprocess.Popen[bytes]) -> int:
+        """The run's exit code; SIGTERM at the time limit, the signal this script got, SIGKILL on a second one
+        or when the run has not stopped ``STOP_GRACE_S`` after."""
+        sent_at: float | None = None
+        while True:
+            try:
+                return process.wait(timeout=0.5)
+            except subprocess.TimeoutExpired:
+                pass
+            if self.stop_reason is None and self._time_up():
+                self.stop_reason = "time limit"
+            if self.stop_reason is None:
+                continue
+            if sent_at is None:
+                process.send_signal(signal.SIGINT if self.stop_reason == "SIGINT" else signal.SIGTERM)
+                sent_at = time.monotonic()
+            elif self.signals > 1 or time.monotonic() - sent_at > STOP_GRACE_S:
+                process.kill()
+
+    def _save_ledger(self) -> None:
+        self.session["seconds"] = round(time.monotonic() - self.started, 1)
+        self.session["stopped_by"] = self.stop_reason
+        sessions = self.ledger["sessions"]
+        if not sessions or sessions[-1] is not self.session:
+            sessions.append(self.session)
+        write_json(self.runs_dir / LEDGER, self.ledger)
+
+    def write(self, final: bool) -> dict[str, Any]:
+        """Aggregate the runs dir into the JSON and PNG (the ledger first)."""
+        self._save_ledger()
+        return write_report(self.args, self.command, self.machine, self.ledger, final=final)
+
+
+# ------------------------------------------------------------------------------------------ aggregation
+
+
+def frames_to_target(frames: np.ndarray, mean: np.ndarray, target: float) -> float | None:
+    """The first frames at which ``mean`` reaches ``target`` (None if it never does)."""
+    reached = np.nonzero(mean >= target - 1e-9 * max(1.0, abs(target)))[0]
+    return float(frames[reached[0]]) if len(reached) else None
+
+
+def _run_statuses(runs_dir: Path, plan: list[tuple[str, str, int]], steps: int,
+                  ledger: dict[str, Any]) -> tuple[list[dict[str, Any]], dict[str, Path]]:  # fmt: skip
+    """Per-run status of the plan and of every other run folder found; also the folders that have a config."""
+    found: dict[str, Path] = {}
+    configs: dict[str, dict[str, Any]] = {}
+    if runs_dir.is_dir():
+        for folder in sorted(runs_dir.iterdir()):
+            if folder.is_dir() and (folder / "config.yml").is_file():
+                try:
+                    configs[folder.name] = read_config(folder)
+                except (OSError, ValueError):
+                    continue
+                found[folder.name] = folder
+    rows: list[tuple[str, str, int, int]] = [(t, v, s, steps) for t, v, s in plan]
+    names = {run_name(t, v, s) for t, v, s in plan}
+    for name, config in configs.items():
+        if name not in names:
+            rows.append((str(config["env"]), str(config["variant"]), int(config["seed"]),
+                         int(config.get("settings", {}).get("steps", 0))))  # fmt: skip
+    statuses = []
+    for task, variant, seed, target in rows:
+        name = run_name(task, variant, seed)
+        run_dir = runs_dir / name
+        invocations = ledger["runs"].get(name, {}).get("invocations", [])
+        last = invocations[-1] if invocations else {}
+        complete = run_finished(run_dir, target)
+        code = last.get("exit_code")
+        failed = bool(last) and not complete and failed_exit(code, last.get("stopped_by"))
+        if complete:
+            status = "complete"
+        elif failed:
+            status = "failed"
+        elif name in found or invocations:
+            status = "partial"
+        else:
+            status = "not started"
+        statuses.append({
+            "run": name, "task": task, "variant": variant, "seed": seed, "run_dir": str(run_dir),
+            "log": str(runs_dir / LOGS / f"{name}.log") if invocations else None,
+            "status": status, "complete": complete, "steps_done": _steps_done(run_dir), "steps_target": target,
+            "wall_seconds": round(sum(i["wall_seconds"] for i in invocations), 1) if invocations else None,
+            "invocations": len(invocations), "last_exit_code": code, "stopped_by": last.get("stopped_by"),
+            "error_tail": last.get("error_tail") if failed else None, "train_command": last.get("command"),
+        })  # fmt: skip
+    return statuses, found
+
+
+def _variant_summary(runs: list[Curve], complete: dict[tuple[str, int], bool], frames_budget: int) -> dict[str, Any]:
+    grid, values = _on_common_grid(runs)
+    low, high = bootstrap_band(values)
+    mean = values.mean(0)
+    curve = {"frames": grid.tolist(), "mean": mean.tolist(), "ci95_low": low.tolist(), "ci95_high": high.tolist()}
+    per_seed = [{"seed": c.seed, "frames": float(c.frames[-1]), "final_score": c.final,
+                 "complete": complete.get((c.variant, c.seed), False)} for c in runs]  # fmt: skip
+    return {
+        "metric": runs[0].metric,
+        "seeds": [c.seed for c in runs],
+        "seeds_complete": sum(complete.get((c.variant, c.seed), False) for c in runs),
+        "frames_common": float(grid[-1]),
+        "frames_budget": frames_budget,
+        "curve": curve,
+        "per_seed": per_seed,
+        "final_frames": float(grid[-1]),
+        "final_score_mean": float(mean[-1]),
+        "frames_to_target": None,
+        "sample_efficiency_ratio": None,
+    }
+
+
+def summarize_tasks(curves: list[Curve], statuses: list[dict[str, Any]],
+                    variant_order: list[str]) -> dict[str, dict[str, Any]]:  # fmt: skip
+    """Per task: each variant's mean curve and final scores, the scratch target, frames to it and the ratios."""
+    order = {v: i for i, v in enumerate(variant_order)}
+    by_task: dict[str, dict[str, list[Curve]]] = {}
+    for curve in curves:
+        by_task.setdefault(curve.env, {}).setdefault(curve.variant, []).append(curve)
+    tasks: dict[str, dict[str, Any]] = {}
+    for task, variants in by_task.items():
+        complete = {(s["variant"], s["seed"]): s["complete"] for s in statuses if s["task"] == task}
+        steps = {s["variant"]: s["steps_target"] for s in statuses if s["task"] == task}
+        any_run = next(iter(variants.values()))[0]
+        action_repeat = int(read_config(any_run.run_dir).get("action_repeat", 1))
+        ordered = sorted(variants.items(), key=lambda kv: (order.get(kv[0], len(order)), kv[0]))
+        summaries = {v: _variant_summary(sorted(runs, key=lambda c: c.seed), complete, steps.get(v, 0) * action_repeat)
+                     for v, runs in ordered}  # fmt: skip
+        scratch = summaries.get(TARGET_VARIANT)
+        target = None
+        if scratch is not None:
+            target = {"variant": TARGET_VARIANT, "score": scratch["final_score_mean"],
+                      "frames": scratch["final_frames"], "seeds": len(scratch["seeds"]),
+                      "complete": scratch["seeds_complete"] == len(scratch["seeds"])}  # fmt: skip
+            for summary in summaries.values():
+                curve = summary["curve"]
+                summary["frames_to_target"] = frames_to_target(np.asarray(curve["frames"]), np.asarray(curve["mean"]),
+                                                               target["score"])  # fmt: skip
+            base = scratch["frames_to_target"]
+            for summary in summaries.values():
+                own = summary["frames_to_target"]
+                summary["sample_efficiency_ratio"] = base / own if base is not None and own else None
+        first = [s["frames_to_target"] == s["curve"]["frames"][0] for s in summaries.values()]
+        tasks[task] = {
+            "metric": any_run.metric,
+            "action_repeat": action_repeat,
+            "target": target,
+            "target_trivial": bool(all(first)) if target is not None and len(summaries) > 1 else None,
+            "variants": summaries,
+        }
+    return tasks
+
+
+def _load_curves(found: dict[str, Path]) -> list[Curve]:
+    curves = []
+    for folder in found.values():
+        try:
+            curves.append(load_curve(folder))
+        except (OSError, ValueError, KeyError):
+            continue  # no evaluation yet
+    return curves
+
+
+def write_png(curves: list[Curve], tasks: dict[str, dict[str, Any]], path: Path) -> Path | None:
+    """The curves (plotting.figure) with each task's target as a dashed line; None without curves."""
+    from vmbrl3_sb3.io import atomic_write_bytes
+
+    if not curves:
+        return None
+    fig = figure(curves)
+    for ax in fig.axes:
+        task = tasks.get(ax.get_title())
+        if task is None or task["target"] is None:
+            continue
+        ax.axhline(task["target"]["score"], color="0.4", linestyle="--", linewidth=1, label="target: scratch final")
+        ax.legend(loc="best", fontsize="small")
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    return atomic_write_bytes(path, buffer.getvalue())
+
+
+def summary_line(report: dict[str, Any]) -> str:
+    """One line: runs complete, and per task the target and each variant's frames to it (ratio)."""
+    status = report["status"]
+    parts = [f"sample_efficiency: {status['complete']}/{status['total']} runs complete "
+             f"({report['budget']['steps']} steps, {report['budget']['size']})"]  # fmt: skip
+    for task, summary in report["tasks"].items():
+        target = summary["target"]
+        if target is None:
+            parts.append(f"{task}: no scratch run, no target")
+            continue
+        items = []
+        for variant, v in summary["variants"].items():
+            reach = "never" if v["frames_to_target"] is None else f"{v['frames_to_target']:.0f} frames"
+            ratio = "" if v["sample_efficiency_ratio"] is None else f" (ratio {v['sample_efficiency_ratio']:.2f})"
+            items.append(f"{variant} final {v['final_score_mean']:.3g}, target at {reach}{ratio}")
+        trivial = " [trivial target]" if summary["target_trivial"] else ""
+        parts.append(f"{task} {summary['metric']}: target {target['score']:.3g}{trivial}; " + "; ".join(items))
+    return " | ".join(parts)
+
+
+def aggregate(args: argparse.Namespace, ledger: dict[str, Any]) -> tuple[dict[str, Any], list[Curve]]:
+    """Status of every run, and the per-task summaries of the run folders' evaluations."""
+    runs_dir = Path(args.runs_dir)
+    plan = planned_runs(args.tasks, args.variants, args.seeds)
+    statuses, found = _run_statuses(runs_dir, plan, args.steps, ledger)
+    curves = _load_curves(found)
+    tasks = summarize_tasks(curves, statuses, list(args.variants))
+    counts = {key: sum(s["status"] == key for s in statuses) for key in ("complete", "partial", "failed")}
+    counts["not_started"] = sum(s["status"] == "not started" for s in statuses)
+    walls = [s["wall_seconds"] for s in statuses if s["wall_seconds"] is not None]
+    status = {"total": len(statuses), **counts, "study_complete": counts["complete"] == len(statuses),
+              "wall_hours_measured": round(sum(walls) / 3600, 3)}  # fmt: skip
+    return {"status": status, "tasks": tasks, "runs": statuses}, curves
+
+
+def write_report(args: argparse.Namespace, command: str, machine: dict[str, Any], ledger: dict[str, Any],
+                 final: bool = True) -> dict[str, Any]:  # fmt: skip
+    """Aggregate and write ``args.out`` (JSON) and the PNG beside it; returns the report."""
+    out = Path(args.out)
+    parts, curves = aggregate(args, ledger)
+    frames = {task: args.steps * summary["action_repeat"] for task, summary in parts["tasks"].items()}
+    report = {
+        "benchmark": "sample_efficiency",
+        "command": command,
+        "description": "vmbrl3 (pre-trained) against scratch and naive_finetune: learning curves (mean over seeds, "
+        "95% bootstrap band over seeds, on the frames every seed reached), final scores, the scratch variant's "
+        "final mean score as the target, the first evaluation frames at which each variant's mean curve reaches "
+        "it, and the sample-efficiency ratio = scratch's frames to target / the variant's (> 1: fewer frames)",
+        "machine": machine,
+        "budget": {"steps": args.steps, "frames": frames, "eval_freq_steps": args.eval_freq,
+                   "eval_every_frames": {t: args.eval_freq * s["action_repeat"] for t, s in parts["tasks"].items()},
+                   "eval_episodes": args.eval_episodes, "checkpoint_freq_steps": args.eval_freq, "size": args.size,
+                   "device": "cpu", "threads": args.threads, "why": BUDGET_WHY, "note": BUDGET_NOTE},  # fmt: skip
+        "settings": {"tasks": args.tasks, "variants": args.variants, "seeds": args.seeds,
+                     "pretrained": args.pretrained or "the zoo's default (zoo_configs/vmbrl3.yml)",
+                     "hyperparams": args.hyperparams, "runs_dir": str(args.runs_dir),
+                     "time_limit_minutes": args.time_limit, "order": "seed-major: for seed, for task, for variant"},
+        "final": final,
+        **parts,
+        "sessions": ledger["sessions"],
+    }  # fmt: skip
+    report["summary"] = summary_line(report)
+    write_json(out, report)
+    write_png(curves, parts["tasks"], out.with_suffix(".png"))
+    return report
+
+
+# ------------------------------------------------------------------------------------------ the command
+
+
+def _check_tasks(parser: argparse.ArgumentParser, tasks: list[str]) -> None:
+    registered = [t for t in tasks if ":" not in t]
+    if not registered:
+        return
+    import wrappers
+
+    valid = set(wrappers.DMC_IDS) | set(wrappers.MW_IDS)
+    for task in registered:
+        if task not in valid:
+            nearest = difflib.get_close_matches(task, sorted(valid), n=3, cutoff=0.4)
+            hint = f"; nearest: {', '.join(nearest)}" if nearest else ""
+            parser.error(f"--tasks: unknown task {task!r} (DMC-<domain>-<task>, MW-<task> or "
+                         f"package.module:EnvClass){hint}")  # fmt: skip
+
+
+def _check_hyperparams(parser: argparse.ArgumentParser, items: list[str]) -> None:
+    if not items:
+        return
+    from vmbrl3_sb3.hyperparams import parse_hyperparams
+
+    try:
+        parsed = parse_hyperparams(items)
+    except ValueError as err:
+        parser.error(str(err))
+    for key in ("variant", "size", "pretrained"):
+        if key in parsed:
+            parser.error(f"-p {key}=...: set by --{'variants' if key == 'variant' else key} of this script")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The script's argument parser."""
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.sample_efficiency", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    a = parser.add_argument
+    a("--tasks", nargs="+", default=list(DEFAULT_TASKS), metavar="ENV_ID",
+      help=f"env ids of vmbrl3 train (default: {' '.join(DEFAULT_TASKS)}; drawer-open is held out of "
+      "pre-training)")  # fmt: skip
+    a("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS, metavar="VARIANT",
+      help=f"from {', '.join(VARIANTS)}; scratch is needed (its final score is the target) (default: all)")  # fmt: skip
+    a("--seeds", nargs="+", type=int, default=[0, 1, 2], help="default: 0 1 2")
+    a("--steps", type=int, default=DEFAULT_STEPS,
+      help=f"agent steps per run (default {DEFAULT_STEPS}: 2x that in frames at action repeat 2; ~2 h a run of "
+      "the small preset on 2 cores)")  # fmt: skip
+    a("--eval-freq", type=int, default=DEFAULT_EVAL_FREQ,
+      help=f"evaluate (and checkpoint) every E agent steps (default {DEFAULT_EVAL_FREQ})")  # fmt: skip
+    a("--eval-episodes", type=int, default=DEFAULT_EVAL_EPISODES,
+      help=f"episodes per evaluation (default {DEFAULT_EVAL_EPISODES})")  # fmt: skip
+    a("--size", default="small", choices=("tiny", "small", "paper"), help="size preset (default small)")
+    a("--pretrained", default=None, metavar="NAME|PATH",
+      help="checkpoint of vmbrl3 and naive_finetune (default: the zoo's, zoo_configs/vmbrl3.yml)")  # fmt: skip
+    a("-p", dest="hyperparams", action="append", default=[], metavar="KEY=VALUE", help="more -p for vmbrl3 train")
+    a("--threads", type=int, default=1, help="OMP_NUM_THREADS of each run (default 1: on 2 busy cores 1 is faster)")
+    a("--time-limit", type=float, default=None, metavar="MINUTES",
+      help="stop the current run (it keeps its newest checkpoint) after MINUTES and start no new one; "
+      "the same command again goes on")  # fmt: skip
+    a("--runs-dir", default=str(RUNS),
+      help="where the run folders, logs and ledger go (default %(default)s)")  # fmt: skip
+    a("--out", default=str(RESULTS / "sample_efficiency.json"),
+      help="the JSON report; the PNG goes beside it (default %(default)s)")  # fmt: skip
+    a("--aggregate-only", action="store_true", help="train nothing: rebuild the JSON and PNG from --runs-dir")
+    return parser
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """Parsed and checked arguments (``parser.error`` on bad input)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    for flag, values in (("--tasks", args.tasks), ("--variants", args.variants), ("--seeds", args.seeds)):
+        if len(set(values)) != len(values):
+            parser.error(f"{flag}: duplicate values in {' '.join(map(str, values))}")
+    if TARGET_VARIANT not in args.variants:
+        parser.error(f"--variants must include {TARGET_VARIANT}: its final score is the target of the ratio")
+    if any(seed < 0 for seed in args.seeds):
+        parser.error("--seeds must be >= 0")
+    if args.steps <= 0:
+        parser.error(f"--steps must be positive, got {args.steps}")
+    if args.eval_freq <= 0:
+        parser.error(f"--eval-freq must be positive, got {args.eval_freq} (the curves need evaluations)")
+    if args.eval_freq > args.steps:
+        parser.error(f"--eval-freq {args.eval_freq} is more than --steps {args.steps}: no evaluation would run")
+    if args.eval_episodes < 1:
+        parser.error(f"--eval-episodes must be positive, got {args.eval_episodes}")
+    if args.threads < 1:
+        parser.error(f"--threads must be positive, got {args.threads}")
+    if args.time_limit is not None and args.time_limit <= 0:
+        parser.error(f"--time-limit must be positive minutes, got {args.time_limit}")
+    if args.aggregate_only:
+        if not Path(args.runs_dir).is_dir():
+            parser.error(f"--aggregate-only: --runs-dir {args.runs_dir} does not exist")
+        return args
+    _check_tasks(parser, args.tasks)
+    _check_hyperparams(parser, args.hyperparams)
+    return args
+
+
+def _command(argv: list[str] | None) -> str:
+    if argv is None:
+        return command_line()
+    env = " ".join(f"{name}={shlex.quote(os.environ[name])}" for name in ENV_VARS if name in os.environ)
+    return " ".join(p for p in (env, "python -m benchmarks.sample_efficiency", shlex.join(argv)) if p)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run (or with ``--aggregate-only`` only aggregate) the study; 0, 1 if a run failed, 130 / 143 if stopped."""
+    args = parse_args(argv)
+    command = _command(argv)
+    if args.aggregate_only:
+        report = write_report(args, command, machine_info(packages=PACKAGES), read_ledger(Path(args.runs_dir)))
+        print(report["summary"])
+        return 0
+    Path(args.runs_dir).mkdir(parents=True, exist_ok=True)
+    study = Study(args, command)
+    try:
+        study.run()
+    finally:
+        report = study.write(final=True)
+    print(report["summary"] + f"; {args.out}")
+    if study.stop_reason == "time limit":
+        print(f"time limit reached; run the same command again to go on ({report['status']['complete']}/"
+              f"{report['status']['total']} runs complete)")  # fmt: skip
+    if study.signal_code:
+        return study.signal_code
+    return 1 if study.failed_now else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
