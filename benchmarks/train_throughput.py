@@ -28,7 +28,6 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "2")
-os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")  # as importing vmbrl3_sb3 does
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
@@ -94,7 +93,7 @@ def make_agent(size: str, buffer_size: int = 2_000, steps: int = 1000) -> VMBRL3
         nxt = next_obs.transpose(2, 0, 1)[None]
         buffer.add(chw, nxt, np.zeros((1, 6), np.float32), np.array([reward]), np.array([truncated]),
                    [{"TimeLimit.truncated": truncated}])
-        chw = nxt
+        chw = env.reset()[0].transpose(2, 0, 1)[None] if truncated else nxt
     return model
 
 
