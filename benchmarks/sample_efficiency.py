@@ -15,8 +15,9 @@ exit code and why it stopped; ``RUNS_DIR/logs/<run>.log`` its output.
 
 Default budget, for a 2-core CPU: 10,000 agent steps (20,000 frames at action repeat 2) per run, evaluated every
 2,000 steps with 5 episodes, ``small`` preset. With 1,000 random prefill steps, 100 updates at the start and
-one per 5 steps after, that is ~1,900 updates of ~3.5 s (benchmarks/results/train_throughput.json) plus the
-evaluations: about 2 h a run, about 1.5 days for 2 tasks x 3 variants x 3 seeds. The paper's budget (e.g.
+one per 5 steps after, that is ~1,900 updates of ~1.0 s with 2 threads, ~1.8 s with one
+(benchmarks/results/train_throughput.json) plus the evaluations: about 1 h a run on one core, about 18 core-hours
+for 2 tasks x 3 variants x 3 seeds. The paper's budget (e.g.
 ``drawer-open`` at 100% success by 30k steps, ``paper`` preset, a GPU) is far beyond that; the JSON reports what
 this budget gave. Run from the repository root::
 
@@ -62,11 +63,11 @@ TAIL_LINES = 30
 STOPPED_CODES = (130, 143, -signal.SIGINT, -signal.SIGTERM)
 PACKAGES = ("torch", "numpy", "mujoco", "dm-control", "metaworld", "gymnasium", "stable-baselines3")
 BUDGET_WHY = (
-    "a budget a 2-core CPU finishes: the small preset takes ~3.5 s per update at batch 16x50 "
-    "(benchmarks/results/train_throughput.json); with the zoo's 1,000 prefill steps, 100 updates at the start "
-    "and one per 5 steps after, a 10,000-step run is ~1,900 updates, about 2 h with its evaluations, so 18 runs "
-    "(2 tasks x 3 variants x 3 seeds) take about 1.5 days on one core; checkpoints at every evaluation so that a "
-    "stopped run loses at most one evaluation interval"
+    "a budget a 2-core CPU finishes: the small preset takes ~1.0 s per update at batch 16x50 with 2 threads, "
+    "~1.8 s with one (benchmarks/results/train_throughput.json); with the zoo's 1,000 prefill steps, 100 updates "
+    "at the start and one per 5 steps after, a 10,000-step run is ~1,900 updates, about 1 h on one core with its "
+    "evaluations, so 18 runs (2 tasks x 3 variants x 3 seeds) take about 18 core-hours; checkpoints at every "
+    "evaluation so that a stopped run loses at most one evaluation interval"
 )
 BUDGET_NOTE = (
     "results at this budget on this CPU, as measured; not the paper's budget (the paper preset on a GPU, longer "
