@@ -85,20 +85,17 @@ def planned_runs(tasks: list[str], variants: list[str], seeds: list[int]) -> lis
     return [(task, variant, seed) for seed in seeds for task in tasks for variant in variants]
 
 
-def run_finished(run_dir: Path, steps: int) -> bool:
-    """Whether a run has its final model and a checkpoint at ``steps`` or more."""
-    try:
-        done = latest_step(run_dir)
-    except (OSError, ValueError, KeyError):
-        return False
-    return (run_dir / FINAL_MODEL).is_file() and done is not None and done >= steps
-
-
 def _steps_done(run_dir: Path) -> int:
+    """The step of the run's newest complete checkpoint (0 when there is none or it is unreadable)."""
     try:
         return int(latest_step(run_dir) or 0)
     except (OSError, ValueError, KeyError):
         return 0
+
+
+def run_finished(run_dir: Path, steps: int) -> bool:
+    """Whether a run has its final model and a checkpoint at ``steps`` or more."""
+    return (run_dir / FINAL_MODEL).is_file() and _steps_done(run_dir) >= steps
 
 
 def train_command(task: str, variant: str, seed: int, args: argparse.Namespace) -> list[str]:

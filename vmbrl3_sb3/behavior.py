@@ -16,7 +16,7 @@ from torch import Tensor, nn
 from torch.profiler import record_function
 
 from vmbrl3_sb3.health import NumericalGuard
-from vmbrl3_sb3.nets.common import mlp
+from vmbrl3_sb3.nets.common import autocast, mlp
 from vmbrl3_sb3.nets.distributions import ACTION_DISTS, ActionDistribution, make_action_dist
 
 PolicyFn = Callable[[Tensor], Tensor]
@@ -146,7 +146,7 @@ class ActorCritic(nn.Module):
         device = next(self.parameters()).device.type
 
         def amp() -> torch.autocast:
-            return torch.autocast(device, dtype=autocast_dtype or torch.bfloat16, enabled=autocast_dtype is not None)
+            return autocast(device, autocast_dtype)
 
         def policy_fn(feat: Tensor) -> Tensor:
             dist = self.policy(feat.detach())

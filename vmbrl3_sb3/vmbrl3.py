@@ -32,6 +32,7 @@ from vmbrl3_sb3 import safe_zip
 from vmbrl3_sb3.buffers import SequenceBatch, SequenceReplayBuffer
 from vmbrl3_sb3.checkpoint import check_config, load_pretrained, model_config
 from vmbrl3_sb3.health import NumericalGuard
+from vmbrl3_sb3.nets.common import autocast
 from vmbrl3_sb3.policies import VMBRL3Policy
 from vmbrl3_sb3.presets import get_preset
 from vmbrl3_sb3.world_model import VARIANTS, Observation, TaskAgnosticModel
@@ -373,8 +374,7 @@ class VMBRL3(OffPolicyAlgorithm):
         return torch.bfloat16 if on else None
 
     def _amp(self) -> torch.autocast:
-        dtype = self.autocast_dtype
-        return torch.autocast(self.device.type, dtype=dtype or torch.bfloat16, enabled=dtype is not None)
+        return autocast(self.device.type, self.autocast_dtype)
 
     def update_world_model(self, batch: SequenceBatch) -> tuple[dict[str, float], Observation]:
         """The encoder's MAE step, then the world model's (eq. 6), on a batch of sequences (B, T, ...).

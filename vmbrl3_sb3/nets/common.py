@@ -70,6 +70,11 @@ def transformer(width: int, heads: int, depth: int) -> Transformer:
     return Transformer(layer, num_layers=depth, enable_nested_tensor=False)
 
 
+def autocast(device_type: str, dtype: torch.dtype | None) -> torch.autocast:
+    """``torch.autocast`` to ``dtype`` on ``device_type``, or a disabled one when ``dtype`` is None."""
+    return torch.autocast(device_type, dtype=dtype or torch.bfloat16, enabled=dtype is not None)
+
+
 def init_linear(module: nn.Module) -> None:
     """Xavier-uniform weights and zero biases for every Linear in ``module`` (MAE's init)."""
     for m in module.modules():
@@ -83,4 +88,4 @@ def param_count(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-__all__ = ["Transformer", "mlp", "sincos_2d", "transformer", "init_linear", "param_count"]
+__all__ = ["Transformer", "autocast", "mlp", "sincos_2d", "transformer", "init_linear", "param_count"]
