@@ -203,3 +203,27 @@ def test_decoder_learns_to_decode_full_tokens():
         opt.step()
     after = (encoder.decode(encoder.features(images)) - images / 255).pow(2).mean()
     assert after < 0.3 * before, (before, after)
+
+
+@pytest.mark.parametrize("kind", ENCODER_KINDS)
+def test_chunked_cpu_features_equal_one_pass(kind: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``features`` splits many CPU frames into chunks: the tokens (and their gradients) are the one pass's."""
+    import vmbrl3_sb3.nets.encoders as encoders
+
+    torch.manual_seed(0)
+    enc = make_encoder(kind, PRESETS["tiny"]).eval()
+    images = torch.randint(0, 256, (2, 5, 3, 64, 64), dtype=torch.uint8)
+    whole = enc.features(images)
+    monkeypatch.setattr(encoders, "CPU_FEATURE_CHUNK", 3)
+    chunked = enc.features(images)
+    assert chunked.shape == whole.shape == (2, 5, enc.num_tokens, enc.token_dim)
+    torch.testing.assert_close(chunked, whole, rtol=1e-5, atol=1e-5)
+    chunked.square().sum().backward()
+    chunked_grads = {name: p.grad.clone() for name, p in enc.named_parameters() if p.grad is not None}
+    enc.zero_grad()
+    monkeypatch.setattr(encoders, "CPU_FEATURE_CHUNK", 10**6)
+    enc.features(images).square().sum().backward()
+    assert chunked_grads
+    for name, p in enc.named_parameters():
+        if name in chunked_grads:
+            torch.testing.assert_close(chunked_grads[name], p.grad, rtol=1e-4, atol=1e-5)

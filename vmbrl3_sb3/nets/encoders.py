@@ -19,6 +19,8 @@ from vmbrl3_sb3.presets import SizePreset
 # per-dataset statistics keeps checkpoints independent of the data they were trained on).
 PIXEL_MEAN = 0.5
 PIXEL_STD = 0.25
+CPU_FEATURE_CHUNK = 128
+"""Frames per forward pass of :meth:`Encoder.features` on the CPU."""
 
 ENCODER_KINDS = ("conv_mae", "mae", "cnn")
 
@@ -68,9 +70,17 @@ class Encoder(nn.Module, abc.ABC):
         return (pixels * PIXEL_STD + PIXEL_MEAN).clamp(0.0, 1.0)
 
     def features(self, images: Tensor) -> Tensor:
-        """Unmasked tokens for the world model: (..., 3, H, W) -> (..., L, D), e.g. (B, T, L, D)."""
+        """Unmasked tokens for the world model: (..., 3, H, W) -> (..., L, D), e.g. (B, T, L, D).
+
+        On the CPU the frames go through in chunks of ``CPU_FEATURE_CHUNK``: the conv stem's activations
+        of a chunk stay in cache and in reused heap memory (800 frames at once: ~25% slower, same values).
+        """
         lead = images.shape[:-3]
-        tokens = self(images.reshape(-1, *images.shape[-3:]), mask_ratio=0.0)
+        flat = images.reshape(-1, *images.shape[-3:])
+        if flat.device.type == "cpu" and flat.shape[0] > CPU_FEATURE_CHUNK:
+            tokens = torch.cat([self(chunk, mask_ratio=0.0) for chunk in flat.split(CPU_FEATURE_CHUNK)])
+        else:
+            tokens = self(flat, mask_ratio=0.0)
         return tokens.reshape(*lead, self.num_tokens, self.token_dim)
 
     @abc.abstractmethod

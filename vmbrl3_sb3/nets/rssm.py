@@ -120,7 +120,7 @@ class RSSM(nn.Module):
         else:  # inverse CDF: one uniform per latent (multinomial draws one exponential per class: ~3x slower)
             uniform = torch.rand(*probs.shape[:-1], 1, dtype=probs.dtype, device=probs.device)
             index = (probs.cumsum(-1) < uniform * probs.sum(-1, keepdim=True)).sum(-1).clamp_(max=probs.shape[-1] - 1)
-        one_hot = F.one_hot(index, probs.shape[-1]).to(probs.dtype)
+        one_hot = torch.zeros_like(probs).scatter_(-1, index.unsqueeze(-1), 1.0)
         return one_hot + probs - probs.detach()
 
     def project_posterior_input(self, x: torch.Tensor) -> torch.Tensor:
