@@ -8,12 +8,14 @@ The replay buffer holds random frames: speed does not depend on the pixels.
 
 ``--compare`` times the ``small`` preset against its earlier shape (8x8 patches: 64 tokens, 32x32
 latents), alternating updates in one run. ``--thp-compare`` times fresh processes with PyTorch's
-transparent-huge-page allocation off and on (``THP_MEM_ALLOC_ENABLE``, which ``vmbrl3`` turns on),
-alternating. ``--memory`` reports the replay bytes per stored frame against
-the raw 64x64x3 frame, and the peak RSS of a ``small`` agent whose 100k-frame buffer is full, while it
-updates (in a fresh process, so that nothing else counts).
+transparent-huge-page allocation off and on (``THP_MEM_ALLOC_ENABLE``; nothing turns it on), alternating;
+``--malloc-compare`` likewise with :mod:`vmbrl3_sb3.allocator` off and on (on by default: the agent keeps
+freed memory, so updates stop page-faulting their activations in). ``--memory`` reports the replay bytes
+per stored frame against the raw 64x64x3 frame, and the peak RSS of a ``small`` agent whose 100k-frame buffer
+is full, while it updates (in a fresh process, so that nothing else counts).
 
-    OMP_NUM_THREADS=2 python -m benchmarks.train_throughput --presets tiny small paper --compare --memory
+    OMP_NUM_THREADS=2 python -m benchmarks.train_throughput --presets tiny small paper --compare --memory \
+        --malloc-compare small paper
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import argparse
 import dataclasses
 import json
 import os
+import resource
 import subprocess
 import sys
 import time
@@ -136,8 +139,10 @@ def bench(size: str, reps: int) -> dict:
     model = make_agent(size)
     time_updates(model, 1)  # warm-up (allocations, first Adam steps)
     peak_before = matmul_peak()
+    before = resource.getrusage(resource.RUSAGE_SELF)
     with StealMeter() as steal:
         times = time_updates(model, reps)
+    after = resource.getrusage(resource.RUSAGE_SELF)
     peak_after = matmul_peak()
     peak = max(peak_before, peak_after)
     flops = update_flops(model)
@@ -152,6 +157,8 @@ def bench(size: str, reps: int) -> dict:
         "achieved_flops_per_s": flops / seconds,
         "matmul_peak_flops_per_s": peak,
         "flop_efficiency": flops / seconds / peak,
+        "minor_faults_per_update": (after.ru_minflt - before.ru_minflt) / reps,
+        "system_seconds_per_update": (after.ru_stime - before.ru_stime) / reps,
         "profile_seconds": part_profile(model),
         "predict_ms": 1000 * predict_latency(model),
         **steal.as_dict(),
@@ -183,23 +190,57 @@ def compare(sizes: tuple[str, ...], reps: int) -> dict:
             **steal.as_dict()}  # fmt: skip
 
 
-def thp_compare(size: str, reps: int, rounds: int = 2) -> dict:
-    """Seconds per update in fresh processes with ``THP_MEM_ALLOC_ENABLE`` 0 and 1, alternating ``rounds`` times.
+ENV_COMPARES = {
+    "thp": ("THP_MEM_ALLOC_ENABLE", "0", "1"),
+    "malloc": ("VMBRL3_KEEP_FREED_MEMORY", "0", "1"),
+}
+"""``--<name>-compare``: the environment variable a fresh process gets, its "off" and "on" values."""
 
-    Fresh 200 MB activations otherwise page-fault in 4 KiB pages at every update (``copy_``/``fill_`` time).
+
+def env_compare(name: str, size: str, reps: int, rounds: int = 2) -> dict:
+    """Seconds per update in fresh processes with ``ENV_COMPARES[name]`` off and on, alternating ``rounds`` times.
+
+    ``thp``: PyTorch's transparent-huge-page allocation. ``malloc``: :mod:`vmbrl3_sb3.allocator` (big blocks
+    from the heap, never trimmed); without it each update page-faults its big activations in afresh. Each
+    probe also reports its minor page faults and system CPU seconds per update.
     """
-    times: dict[str, list[float]] = {"0": [], "1": []}
+    variable, off, on = ENV_COMPARES[name]
+    probes: dict[str, list[dict]] = {off: [], on: []}
     with StealMeter() as steal:
         for _ in range(rounds):
-            for flag in times:
-                env = {**os.environ, "THP_MEM_ALLOC_ENABLE": flag}
+            for value in probes:
+                env = {**os.environ, variable: value}
                 probe = [sys.executable, "-m", "benchmarks.train_throughput", "--time-probe", size, str(reps)]
                 child = subprocess.run(probe, capture_output=True, text=True, check=True, env=env,
                                        cwd=Path(__file__).parent.parent)  # fmt: skip
-                times[flag] += json.loads(child.stdout.strip().splitlines()[-1])
-    off, on = float(np.median(times["0"])), float(np.median(times["1"]))
-    return {"seconds_per_update_thp_off": off, "seconds_per_update_thp_on": on, "speedup": off / on,
-            "seconds_all": times, **steal.as_dict()}  # fmt: skip
+                probes[value].append(json.loads(child.stdout.strip().splitlines()[-1]))
+
+    def median(value: str, key: str) -> float:
+        return float(np.median([x for p in probes[value] for x in p[key]]))
+
+    seconds = {value: median(value, "seconds") for value in probes}
+    return {"variable": variable, "off": off, "on": on,
+            "seconds_per_update_off": seconds[off], "seconds_per_update_on": seconds[on],
+            "speedup": seconds[off] / seconds[on],
+            "minor_faults_per_update": {value: median(value, "minor_faults") for value in probes},
+            "system_seconds_per_update": {value: median(value, "system_seconds") for value in probes},
+            "peak_rss_mib": {value: max(p["peak_rss_mib"] for p in probes[value]) for value in probes},
+            "probes": probes, **steal.as_dict()}  # fmt: skip
+
+
+def time_probe(size: str, reps: int) -> dict:
+    """The child of ``--*-compare``: per-update seconds, minor faults and system seconds after one warm-up."""
+    model = make_agent(size)
+    time_updates(model, 1)
+    seconds, faults, system = [], [], []
+    for _ in range(reps):
+        before = resource.getrusage(resource.RUSAGE_SELF)
+        seconds += time_updates(model, 1)
+        after = resource.getrusage(resource.RUSAGE_SELF)
+        faults.append(after.ru_minflt - before.ru_minflt)
+        system.append(after.ru_stime - before.ru_stime)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {"seconds": seconds, "minor_faults": faults, "system_seconds": system, "peak_rss_mib": peak}
 
 
 def memory_probe(size: str, frames: int) -> dict:
@@ -243,6 +284,8 @@ def main() -> None:
     parser.add_argument("--compare", action="store_true", help="small against its earlier shape, interleaved")
     parser.add_argument("--memory", action="store_true", help="replay bytes per frame; peak RSS, 100k-frame buffer")
     parser.add_argument("--thp-compare", nargs="*", metavar="PRESET", help="THP allocation off vs on (processes)")
+    parser.add_argument("--malloc-compare", nargs="*", metavar="PRESET",
+                        help="vmbrl3_sb3.allocator off vs on (fresh processes)")
     parser.add_argument("--memory-probe", nargs=2, metavar=("PRESET", "FRAMES"), help=argparse.SUPPRESS)
     parser.add_argument("--time-probe", nargs=2, metavar=("PRESET", "REPS"), help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -250,18 +293,21 @@ def main() -> None:
     if args.memory_probe:  # the child of --memory: print one JSON line
         print(json.dumps(memory_probe(args.memory_probe[0], int(args.memory_probe[1]))))
         return
-    if args.time_probe:  # the child of --thp-compare
-        model = make_agent(args.time_probe[0])
-        time_updates(model, 1)
-        print(json.dumps(time_updates(model, int(args.time_probe[1]))))
+    if args.time_probe:  # the child of --thp-compare / --malloc-compare
+        print(json.dumps(time_probe(args.time_probe[0], int(args.time_probe[1]))))
         return
     report: dict = {"command": command_line(), "machine": machine_info(), "batch": [16, 50]}
     if args.compare:
         report["compare"] = compare(("small", EARLIER_SMALL.name), args.reps)
         print(f"compare: {report['compare']['seconds_per_update']}", flush=True)
-    if args.thp_compare is not None:
-        report["thp_compare"] = {size: thp_compare(size, args.reps) for size in args.thp_compare or ["small"]}
-        print(f"thp_compare: {report['thp_compare']}", flush=True)
+    for name in ENV_COMPARES:
+        sizes = getattr(args, f"{name}_compare")
+        if sizes is not None:
+            reps = {size: min(args.reps, 3) if size == "paper" else args.reps for size in sizes or ["small"]}
+            report[f"{name}_compare"] = {size: env_compare(name, size, n) for size, n in reps.items()}
+            summary = {size: (round(r["seconds_per_update_off"], 3), round(r["seconds_per_update_on"], 3))
+                       for size, r in report[f"{name}_compare"].items()}  # fmt: skip
+            print(f"{name}_compare (off, on): {summary}", flush=True)
     if args.memory:
         probe = [sys.executable, "-m", "benchmarks.train_throughput", "--memory-probe", "small", "100000"]
         child = subprocess.run(probe, capture_output=True, text=True, check=True, cwd=Path(__file__).parent.parent)

@@ -46,6 +46,7 @@ import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
+from vmbrl3_sb3.allocator import keep_freed_memory
 from vmbrl3_sb3.checkpoint import load_pretrained, model_config, save_pretrained
 from vmbrl3_sb3.data import FrameDataset, SequenceDataset, VideoFolder
 from vmbrl3_sb3.io import atomic_write, atomic_write_bytes
@@ -257,6 +258,8 @@ class Pretrainer:
     def __init__(self, config: PretrainConfig) -> None:
         self.cfg = cfg = config
         self.dist = _setup_distributed(cfg.device)
+        if self.dist.device.type == "cpu":
+            keep_freed_memory()
         self.out = Path(cfg.out)
         self.state_path = self.out.with_name(self.out.name + ".state.pt")
         self.log_dir = Path(cfg.log_dir) if cfg.log_dir else Path("runs") / "pretrain" / self.out.stem

@@ -29,6 +29,7 @@ from torch.profiler import record_function
 
 import wrappers
 from vmbrl3_sb3 import safe_zip
+from vmbrl3_sb3.allocator import keep_freed_memory
 from vmbrl3_sb3.buffers import SequenceBatch, SequenceReplayBuffer
 from vmbrl3_sb3.checkpoint import check_config, load_pretrained, model_config
 from vmbrl3_sb3.health import NumericalGuard
@@ -240,6 +241,11 @@ class VMBRL3(OffPolicyAlgorithm):
             self._setup_model()
             if self.pretrained is not None:
                 self.load_pretrained(self.pretrained)
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        if self.device.type == "cpu":
+            keep_freed_memory()  # updates reuse their activations' pages (vmbrl3_sb3.allocator)
 
     @classmethod
     def from_zoo(cls: type[SelfVMBRL3], env_id: str, env: GymEnv | None = None, **overrides: Any) -> SelfVMBRL3:

@@ -1,0 +1,56 @@
+"""Keep freed memory inside the process (glibc malloc), so big tensors reuse pages instead of faulting in new ones.
+
+A training update frees its activations and allocates them again at the next update. glibc serves every block
+over its mmap threshold (32 MiB at most) with a fresh ``mmap`` that is unmapped on ``free``, so each update
+page-faults, and the kernel zeroes, all of its big activations again. For the ``paper`` preset (50-200 MB
+activations) on this project's 2-core VM that was 3.2-4.1 M minor faults and 18-20 s of system time in a 46 s
+update at one thread; with mmap off and no trimming the heap keeps those pages: 29 s per update, 1.8 s of system
+time (``python -m benchmarks.train_throughput --malloc-compare paper`` measures it). The cost: the process does
+not hand memory back to the OS between updates; its peak RSS is the same, since each update touches it anyway.
+
+``VMBRL3_KEEP_FREED_MEMORY=0`` in the environment leaves malloc as it is.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import platform
+
+ENV_VAR = "VMBRL3_KEEP_FREED_MEMORY"
+M_TRIM_THRESHOLD = -1
+M_MMAP_MAX = -4
+_NEVER = -1  # man mallopt: M_TRIM_THRESHOLD -1 disables trimming completely
+
+_state: bool | None = None
+
+
+def keep_freed_memory() -> bool:
+    """Serve big blocks from the heap and never trim it (glibc ``mallopt``), once per process.
+
+    Called by :class:`~vmbrl3_sb3.VMBRL3` and the pre-trainer when they run on the CPU.
+
+    :return: whether it is in effect: False on non-glibc systems, when mallopt refuses, or when
+        ``VMBRL3_KEEP_FREED_MEMORY`` is ``0``.
+    """
+    global _state
+    if _state is None:
+        _state = _apply()
+    return _state
+
+
+def _apply() -> bool:
+    if os.environ.get(ENV_VAR, "1").strip().lower() in ("0", "false", "no", "off"):
+        return False
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return False
+    try:
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return bool(mallopt(M_MMAP_MAX, 0)) and bool(mallopt(M_TRIM_THRESHOLD, _NEVER))
+
+
+__all__ = ["ENV_VAR", "keep_freed_memory"]
