@@ -9,8 +9,9 @@ The replay buffer holds random frames: speed does not depend on the pixels.
 ``--compare`` times the ``small`` preset against its earlier shape (8x8 patches: 64 tokens, 32x32
 latents), alternating updates in one run. ``--thp-compare`` times fresh processes with PyTorch's
 transparent-huge-page allocation off and on (``THP_MEM_ALLOC_ENABLE``; nothing turns it on), alternating;
-``--malloc-compare`` likewise with :mod:`vmbrl3_sb3.allocator` off and on (on by default: the agent keeps
-freed memory, so updates stop page-faulting their activations in). ``--memory`` reports the replay bytes
+``--autocast-compare`` alternates updates of one agent in float32 and under bf16 autocast (opt-in on the
+CPU). ``--malloc-compare`` times fresh processes with :mod:`vmbrl3_sb3.allocator` off and on (on by default:
+the agent keeps freed memory, so updates stop page-faulting their activations in). ``--memory`` reports the replay bytes
 per stored frame against the raw 64x64x3 frame, and the peak RSS of a ``small`` agent whose 100k-frame buffer
 is full, while it updates (in a fresh process, so that nothing else counts).
 
@@ -67,9 +68,9 @@ class RandomPixels(gym.Env):
         return frame, float(self._rng.normal()), False, self._t >= 500, {}
 
 
-def matmul_peak(n: int = 2048, reps: int = 10) -> float:
-    """fp32 matmul FLOP/s of this machine with the current torch threads (best of ``reps``)."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
+def matmul_peak(n: int = 2048, reps: int = 10, dtype: torch.dtype = torch.float32) -> float:
+    """Matmul FLOP/s (fp32 by default) of this machine with the current torch threads (best of ``reps``)."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     a @ b
     best = float("inf")
     for _ in range(reps):
@@ -190,6 +191,45 @@ def compare(sizes: tuple[str, ...], reps: int) -> dict:
             **steal.as_dict()}  # fmt: skip
 
 
+def autocast_compare(size: str, reps: int) -> dict:
+    """Seconds per update of one agent with ``autocast`` "off" (float32) and "bf16", alternating updates.
+
+    bf16 is opt-in on the CPU (``VMBRL3(..., autocast="bf16")``); where the CPU has AMX or AVX512-BF16 its
+    matmuls run several times faster than float32 (``matmul_peak_bf16_flops_per_s``).
+    """
+    model = make_agent(size)
+    modes = ("off", "bf16")
+    for mode in modes:
+        model.autocast = mode
+        time_updates(model, 1)
+    times: dict[str, list[float]] = {mode: [] for mode in modes}
+    with StealMeter() as steal:
+        for _ in range(reps):
+            for mode in modes:
+                model.autocast = mode
+                times[mode] += time_updates(model, 1)
+    model.autocast = "auto"
+    medians = {mode: float(np.median(t)) for mode, t in times.items()}
+    goal = GOALS.get(size, {}).get("updates_per_s")
+    goals = {} if goal is None else {
+        mode: {"goal": goal, "value": 1.0 / s, "met": 1.0 / s >= goal, "ratio_to_goal": 1.0 / s / goal}
+        for mode, s in medians.items()
+    }
+    return {"seconds_per_update": medians, "updates_per_s": {m: 1.0 / s for m, s in medians.items()}, "goals": goals,
+            "speedup_bf16": medians["off"] / medians["bf16"], "seconds_all": times,
+            "matmul_peak_flops_per_s": matmul_peak(), "matmul_peak_bf16_flops_per_s": matmul_peak(dtype=torch.bfloat16),
+            "cpu_flags": sorted(_cpu_flags() & {"amx_bf16", "amx_tile", "avx512_bf16", "avx512f", "avx2"}),
+            **steal.as_dict()}  # fmt: skip
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return set()
+    return {flag for line in text.splitlines() if line.startswith("flags") for flag in line.split(":", 1)[1].split()}
+
+
 ENV_COMPARES = {
     "thp": ("THP_MEM_ALLOC_ENABLE", "0", "1"),
     "malloc": ("VMBRL3_KEEP_FREED_MEMORY", "0", "1"),
@@ -284,6 +324,8 @@ def main() -> None:
     parser.add_argument("--compare", action="store_true", help="small against its earlier shape, interleaved")
     parser.add_argument("--memory", action="store_true", help="replay bytes per frame; peak RSS, 100k-frame buffer")
     parser.add_argument("--thp-compare", nargs="*", metavar="PRESET", help="THP allocation off vs on (processes)")
+    parser.add_argument("--autocast-compare", nargs="*", metavar="PRESET",
+                        help="float32 vs bf16 autocast, alternating updates of one agent")
     parser.add_argument("--malloc-compare", nargs="*", metavar="PRESET",
                         help="vmbrl3_sb3.allocator off vs on (fresh processes)")
     parser.add_argument("--memory-probe", nargs=2, metavar=("PRESET", "FRAMES"), help=argparse.SUPPRESS)
@@ -297,6 +339,11 @@ def main() -> None:
         print(json.dumps(time_probe(args.time_probe[0], int(args.time_probe[1]))))
         return
     report: dict = {"command": command_line(), "machine": machine_info(), "batch": [16, 50]}
+    if args.autocast_compare is not None:
+        report["autocast_compare"] = {size: autocast_compare(size, min(args.reps, 3) if size == "paper" else args.reps)
+                                      for size in args.autocast_compare or ["small"]}  # fmt: skip
+        print(f"autocast_compare: {({k: v['seconds_per_update'] for k, v in report['autocast_compare'].items()})}",
+              flush=True)
     if args.compare:
         report["compare"] = compare(("small", EARLIER_SMALL.name), args.reps)
         print(f"compare: {report['compare']['seconds_per_update']}", flush=True)

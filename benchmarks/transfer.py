@@ -148,7 +148,7 @@ def run(
     frames = sum(len(e["actions"]) + 1 for e in train)
     agent = VMBRL3(task, size=args.size, encoder=encoder, variant=variant, pretrained=pretrained, seed=seed,
                    buffer_size=frames, batch_size=args.batch_size, batch_length=args.batch_length,
-                   device="cpu")  # fmt: skip
+                   autocast=args.autocast, device="cpu")  # fmt: skip
     fill(agent.replay_buffer, train)
     mean_reward = float(np.mean(np.concatenate([e["rewards"] for e in train])))
     context = args.context
@@ -167,7 +167,7 @@ def run(
               + " ".join(f"{m} {result[m]:.4g}" for m in METRICS), flush=True)  # fmt: skip
     agent.env.close()
     return {"task": task, "encoder": encoder, "variant": variant, "seed": seed, "pretrained": pretrained,
-            "evals": evals, "update_seconds": seconds / max(1, done)}  # fmt: skip
+            "autocast": args.autocast, "evals": evals, "update_seconds": seconds / max(1, done)}  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------------------ report
@@ -260,6 +260,8 @@ def main() -> None:
     a("--windows", type=int, default=32, help="held-out windows (the same for every run)")
     a("--held-out", type=int, default=1, help="episodes held out per dataset folder")
     a("--work", type=Path, default=ROOT / "data" / "transfer", help="datasets and cached per-run results")
+    a("--autocast", default="auto", choices=("auto", "off", "bf16"),
+      help="the agent's autocast (auto: float32 on the CPU); bf16 checks mixed precision against float32")
     a("--out", type=Path, default=RESULTS / "transfer.json", help="the JSON report (the PNG goes beside it)")
     args = parser.parse_args()
     args.pretrained = _pretrained_map(args.pretrained)
@@ -287,7 +289,8 @@ def main() -> None:
             for encoder in args.encoders:
                 for seed in args.seeds:
                     for variant in args.variants:
-                        key = f"{task}_{encoder}_{variant}_s{seed}_{run_settings}.json"
+                        precision = "" if args.autocast == "auto" else f"_{args.autocast}"
+                        key = f"{task}_{encoder}_{variant}_s{seed}_{run_settings}{precision}.json"
                         if (cache / key).is_file():
                             runs.append(json.loads((cache / key).read_text()))
                             continue

@@ -109,12 +109,14 @@ class VMBRL3(OffPolicyAlgorithm):
     :param mask_ratio: mask ratio of the MAE fine-tuning on replay (0.75; 0 for the ``cnn`` encoder).
     :param mae_batch_size: frames of each batch used for the MAE fine-tuning step (256).
     :param autocast: ``"auto"`` runs the updates' forward passes in bfloat16 autocast on CUDA and in float32
-        on the CPU; ``"bf16"`` forces autocast (also on the CPU), ``"off"`` never.
+        on the CPU; ``"bf16"`` forces autocast (also on the CPU: ~1.09x faster ``small`` updates on an AMX
+        CPU), ``"off"`` never.
     :param policy_kwargs: extra arguments of :class:`~vmbrl3_sb3.policies.VMBRL3Policy`.
     :param tensorboard_log: tensorboard log folder.
     :param verbose: 0 silent, 1 info, 2 debug.
     :param seed: seed of torch, numpy, the env and the replay sampling.
-    :param device: ``"auto"`` (CUDA when present), ``"cpu"``, ``"cuda"``.
+    :param device: ``"auto"`` (CUDA when present), ``"cpu"``, ``"cuda"``. On the CPU the process keeps freed
+        memory (:mod:`vmbrl3_sb3.allocator`; ``VMBRL3_KEEP_FREED_MEMORY=0`` turns it off).
     :param policy: the policy class or its alias (``"VMBRL3Policy"``, the only one).
     """
 
