@@ -270,9 +270,13 @@ def main() -> None:
     missing = [e for e in args.encoders if e not in args.pretrained and set(args.variants) - {"scratch"}]
     if missing:
         parser.error(f"no --pretrained checkpoint for encoder(s) {missing}: give ENCODER=CHECKPOINT")
-    setting_keys = ("size", "batch_size", "batch_length", "context", "horizon", "windows", "held_out", "evals",
-                    "pretrained")  # fmt: skip
-    run_settings = f"{zlib.crc32(json.dumps([getattr(args, k) for k in setting_keys]).encode()):08x}"
+    setting_keys = ("size", "batch_size", "batch_length", "context", "horizon", "windows", "held_out", "evals")
+
+    def run_settings(encoder: str) -> str:
+        """Cache tag of a run: the settings and this encoder's checkpoint only (other encoders' do not matter)."""
+        values = [getattr(args, k) for k in setting_keys] + [{encoder: args.pretrained.get(encoder)}]
+        return f"{zlib.crc32(json.dumps(values).encode()):08x}"
+
     cache = args.work / "runs"
     cache.mkdir(parents=True, exist_ok=True)
     runs, start = [], time.perf_counter()
@@ -290,7 +294,7 @@ def main() -> None:
                 for seed in args.seeds:
                     for variant in args.variants:
                         precision = "" if args.autocast == "auto" else f"_{args.autocast}"
-                        key = f"{task}_{encoder}_{variant}_s{seed}_{run_settings}{precision}.json"
+                        key = f"{task}_{encoder}_{variant}_s{seed}_{run_settings(encoder)}{precision}.json"
                         if (cache / key).is_file():
                             runs.append(json.loads((cache / key).read_text()))
                             continue
