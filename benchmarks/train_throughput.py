@@ -101,21 +101,37 @@ def make_agent(size: str, buffer_size: int = 2_000, steps: int = 1000) -> VMBRL3
     return model
 
 
+def time_updates_at(model: VMBRL3, batch_size: int) -> float:
+    """Seconds of one update at ``batch_size`` sequences."""
+    start = time.perf_counter()
+    model._update(batch_size)
+    return time.perf_counter() - start
+
+
 def time_updates(model: VMBRL3, reps: int) -> list[float]:
-    times = []
-    for _ in range(reps):
-        start = time.perf_counter()
-        model._update(model.batch_size)
-        times.append(time.perf_counter() - start)
-    return times
+    return [time_updates_at(model, model.batch_size) for _ in range(reps)]
 
 
-def part_profile(model: VMBRL3) -> dict[str, float]:
-    """Wall seconds of each labelled part in one update."""
+def part_profile(model: VMBRL3) -> tuple[dict[str, float], int]:
+    """Wall seconds of each labelled part in one update, and the number of PyTorch ops it issues (top level)."""
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         model._update(model.batch_size)
     totals = {e.key: e.cpu_time_total / 1e6 for e in prof.key_averages() if e.key in PARTS}
-    return {part: round(totals.get(part, 0.0), 4) for part in PARTS}
+    aten = [e for e in prof.events() if e.name.startswith("aten::")]
+    ops = sum(1 for e in aten if not (e.cpu_parent and e.cpu_parent.name.startswith("aten::")))
+    return {part: round(totals.get(part, 0.0), 4) for part in PARTS}, ops
+
+
+def overhead_floor(model: VMBRL3, reps: int = 3) -> float:
+    """Seconds of an update at batch 1x``batch_length`` (16 MAE frames): the same ops with ~1/16 of the work,
+    so about the per-op cost (Python, dispatch, autograd) that more threads do not share."""
+    mae_batch = model.mae_batch_size
+    model.mae_batch_size = 16
+    try:
+        model._update(1)
+        return float(np.median([time_updates_at(model, 1) for _ in range(reps)]))
+    finally:
+        model.mae_batch_size = mae_batch
 
 
 def update_flops(model: VMBRL3) -> int:
@@ -148,6 +164,7 @@ def bench(size: str, reps: int) -> dict:
     peak = max(peak_before, peak_after)
     flops = update_flops(model)
     seconds = float(np.median(times))
+    profile_seconds, ops = part_profile(model)
     result = {
         "preset": size,
         "parameters": sum(p.numel() for p in model.policy.parameters()),
@@ -160,7 +177,9 @@ def bench(size: str, reps: int) -> dict:
         "flop_efficiency": flops / seconds / peak,
         "minor_faults_per_update": (after.ru_minflt - before.ru_minflt) / reps,
         "system_seconds_per_update": (after.ru_stime - before.ru_stime) / reps,
-        "profile_seconds": part_profile(model),
+        "profile_seconds": profile_seconds,
+        "ops_per_update": ops,
+        "overhead_floor_seconds": overhead_floor(model),
         "predict_ms": 1000 * predict_latency(model),
         **steal.as_dict(),
     }
