@@ -19,10 +19,14 @@ tokens' squared norm: 1.0 is as good as predicting zeros) and ``reward_mse`` (``
 predicts the training mean). Each run's results are cached in ``--work``, so an interrupted study goes
 on where it stopped.
 
-Run from the repository root (``--encoders conv_mae mae cnn --variants vmbrl3`` with a checkpoint per
-encoder is the encoder ablation)::
+Run from the repository root; the second command is the encoder ablation (the zoo has a checkpoint per
+encoder, pre-trained alike), the third checks bf16 autocast against float32::
 
     OMP_NUM_THREADS=1 python -m benchmarks.transfer --tasks MW-drawer-open DMC-cheetah-run --seeds 0 1 2
+    OMP_NUM_THREADS=1 python -m benchmarks.transfer --encoders conv_mae mae cnn --variants vmbrl3 \
+        --out benchmarks/results/transfer_encoders.json
+    OMP_NUM_THREADS=1 python -m benchmarks.transfer --tasks MW-drawer-open --variants vmbrl3 --autocast bf16 \
+        --out benchmarks/results/transfer_bf16.json
 """
 
 from __future__ import annotations
@@ -232,6 +236,10 @@ def plot(summary: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
+DEFAULT_PRETRAINED = ("conv_mae=metaworld-small", "mae=metaworld-small-mae", "cnn=metaworld-small-cnn")
+"""Each encoder's pre-trained checkpoint in the zoo (``zoo_configs/pretrained.yml``)."""
+
+
 def _pretrained_map(items: list[str]) -> dict[str, str]:
     """``["metaworld-small"]`` or ``["conv_mae=NAME", "mae=PATH"]`` -> {encoder: checkpoint}."""
     out = {}
@@ -248,8 +256,9 @@ def main() -> None:
     a("--tasks", nargs="+", default=["MW-drawer-open", "DMC-cheetah-run"], help="target env ids")
     a("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     a("--encoders", nargs="+", default=["conv_mae"], choices=("conv_mae", "mae", "cnn"))
-    a("--pretrained", nargs="+", default=["metaworld-small"],
-      help="checkpoint (zoo name or path) of conv_mae, or ENCODER=CHECKPOINT items")  # fmt: skip
+    a("--pretrained", nargs="+", default=[],
+      help="checkpoint (zoo name or path) of conv_mae, or ENCODER=CHECKPOINT items, over the zoo's "
+           f"{' '.join(DEFAULT_PRETRAINED)}")  # fmt: skip
     a("--seeds", nargs="+", type=int, default=[0, 1, 2])
     a("--evals", nargs="+", type=int, default=[0, 25, 50, 100], help="K: updates at which to evaluate")
     a("--size", default="small", choices=("tiny", "small", "paper"))
@@ -264,7 +273,7 @@ def main() -> None:
       help="the agent's autocast (auto: float32 on the CPU); bf16 checks mixed precision against float32")
     a("--out", type=Path, default=RESULTS / "transfer.json", help="the JSON report (the PNG goes beside it)")
     args = parser.parse_args()
-    args.pretrained = _pretrained_map(args.pretrained)
+    args.pretrained = _pretrained_map([*DEFAULT_PRETRAINED, *args.pretrained])
     if min(args.evals) < 0 or args.context < 1 or args.horizon < 1:
         parser.error("--evals must be >= 0, --context and --horizon >= 1")
     missing = [e for e in args.encoders if e not in args.pretrained and set(args.variants) - {"scratch"}]

@@ -100,3 +100,21 @@ def test_the_shipped_checkpoint_loads_by_name():
     assert model.frozen and model.pretrained == "metaworld-small"
     for key, value in ckpt.task_agnostic.items():
         assert (model.policy.world_model.task_agnostic.state_dict()[key] == value).all(), key
+
+
+@pytest.mark.parametrize("name", ["metaworld-small-mae", "metaworld-small-cnn"])
+def test_the_encoder_ablation_checkpoints_load_by_name(name):
+    """The ablation's mae / cnn checkpoints: their sha256, and an agent with that encoder takes their weights."""
+    from vmbrl3_sb3.checkpoint import load_pretrained
+
+    entry = registry()[name]
+    path = resolve_pretrained(name)
+    assert sha256_of(path) == entry["sha256"] and path.stat().st_size == entry["bytes"]
+    ckpt = load_pretrained(path)
+    assert ckpt.config["size"] == entry["size"] == "small" and ckpt.config["encoder"] == entry["encoder"]
+    model = VMBRL3(DotEnv(), size="small", encoder=entry["encoder"], pretrained=name, buffer_size=1000)
+    assert model.policy.encoder.kind == entry["encoder"]
+    for key, value in ckpt.task_agnostic.items():
+        assert (model.policy.world_model.task_agnostic.state_dict()[key] == value).all(), key
+    with pytest.raises(ValueError, match="encoder"):
+        VMBRL3(DotEnv(), size="small", encoder="conv_mae", pretrained=name, buffer_size=1000)

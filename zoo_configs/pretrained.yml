@@ -58,3 +58,69 @@ metaworld-small:
   recorded_command: vmbrl3 pretrain --data data/mw-pretrain --out data/ckpt2/metaworld-small.safetensors --size small --stage
     all --steps1 5000 --steps2 4000 --batch-size1 64 --batch-size2 16 --seq-len 50 --eval-every 1000 --checkpoint-every 250
     --seed 0 --log-dir data/ckpt2/logs
+# The encoder ablation (benchmarks/transfer.py --encoders conv_mae mae cnn; the paper's Figure 9b): the same
+# data, steps and seed as metaworld-small, only the encoder differs.
+metaworld-small-mae:
+  description: 'encoder ablation: small preset with a plain-patch MAE (16x16 patches, no conv stem) instead of the
+    ConvMAE, + the action-free world model, pre-trained like metaworld-small'
+  file: metaworld-small-mae.safetensors
+  sha256: bce82d5e3e9f3aa9d5edb5db7bd081db5cf2bf31cc0122cd8e55b735bfdea721
+  bytes: 4847856
+  size: small
+  encoder: mae
+  image_size: 64
+  data: same as metaworld-small (352 videos, 44 tasks, the 6 evaluation tasks held out)
+  held_out_tasks:
+  - drawer-open
+  - lever-pull
+  - door-open
+  - button-press-topdown
+  - window-open
+  - hammer
+  steps:
+    stage1: 5000
+    stage2: 4000
+  validation:
+    val_mae_loss: 0.1182
+    val_tf_rep_loss: 11.94
+    val_tf_kl: 2.068
+    val_open_loop_mse: 0.03531
+    val_open_loop_mse_copy_last: 0.01184
+  note: tf_rep_loss is in this encoder's token space (not comparable across encoders). Pre-training took ~45 min
+    on one core of the 2-core machine (stage 1 ~17 steps/s, stage 2 ~2.6 steps/s), paused now and then for benchmarks.
+  commands:
+  - OMP_NUM_THREADS=1 vmbrl3 pretrain --data data/mw-pretrain --out ~/.cache/vmbrl3/pretrained/metaworld-small-mae.safetensors
+    --encoder mae --size small --stage all --steps1 5000 --steps2 4000 --batch-size1 64 --batch-size2 16 --seq-len 50
+    --eval-every 1000 --checkpoint-every 250 --seed 0
+metaworld-small-cnn:
+  description: 'encoder ablation: small preset with a plain CNN autoencoder (mask ratio 0) instead of the ConvMAE,
+    + the action-free world model, pre-trained like metaworld-small'
+  file: metaworld-small-cnn.safetensors
+  sha256: d801f7c2e5ae8ff12aa1d9eb3f2eaa5ce19ecde95416cc081db67f04009177e4
+  bytes: 4476324
+  size: small
+  encoder: cnn
+  image_size: 64
+  data: same as metaworld-small (352 videos, 44 tasks, the 6 evaluation tasks held out)
+  held_out_tasks:
+  - drawer-open
+  - lever-pull
+  - door-open
+  - button-press-topdown
+  - window-open
+  - hammer
+  steps:
+    stage1: 5000
+    stage2: 4000
+  validation:
+    val_mae_loss: 0.02625
+    val_tf_rep_loss: 77.34
+    val_tf_kl: 2.921
+    val_open_loop_mse: 0.2034
+    val_open_loop_mse_copy_last: 0.0556
+  note: val_mae_loss is an unmasked reconstruction here (mask ratio 0), not comparable with the MAEs' masked one.
+    Pre-training took 34 min on one core of the 2-core machine (stage 2 ~2.6 steps/s).
+  commands:
+  - OMP_NUM_THREADS=1 vmbrl3 pretrain --data data/mw-pretrain --out ~/.cache/vmbrl3/pretrained/metaworld-small-cnn.safetensors
+    --encoder cnn --size small --stage all --steps1 5000 --steps2 4000 --batch-size1 64 --batch-size2 16 --seq-len 50
+    --eval-every 1000 --checkpoint-every 250 --seed 0
