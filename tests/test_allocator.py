@@ -21,7 +21,7 @@ def step():  # like an update: big temporaries, freed at the end
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     ((x * 2.0).relu() + 1.0).sum()
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
-print(json.dumps({"applied": applied, "faults": [step() for _ in range(8)]}))
+print(json.dumps({"applied": applied, "faults": [step() for _ in range(20)]}))
 """
 
 pytestmark = pytest.mark.skipif(
@@ -38,9 +38,11 @@ def probe(value: str) -> dict:
 def test_freed_big_tensors_are_reused_without_page_faults() -> None:
     kept, system = probe("1"), probe("0")
     assert kept["applied"] is True and system["applied"] is False
-    # glibc's default: every 64 MB temporary is a fresh mmap, faulted in page by page at each step.
-    assert statistics.median(system["faults"][4:]) > 10_000, system
-    assert statistics.median(kept["faults"][4:]) < 1_000, kept
+    # glibc's default: every 64 MB temporary is a fresh mmap, faulted in page by page at each step (~49k
+    # faults). Kept: the heap grows for a few steps (a freed chunk is sometimes split by a small allocation)
+    # and then serves every step from pages it has: at most one tensor's pages (16k) over the last 10 steps.
+    assert statistics.median(system["faults"][10:]) > 40_000, system
+    assert sum(kept["faults"][10:]) <= 16_400, kept
 
 
 def test_agent_turns_it_on_on_the_cpu() -> None:
