@@ -11,9 +11,9 @@ latents), alternating updates in one run. ``--thp-compare`` times fresh processe
 transparent-huge-page allocation off and on (``THP_MEM_ALLOC_ENABLE``; nothing turns it on), alternating;
 ``--autocast-compare`` alternates updates of one agent in float32 and under bf16 autocast (opt-in on the
 CPU). ``--malloc-compare`` times fresh processes with :mod:`vmbrl3_sb3.allocator` off and on (on by default:
-the agent keeps freed memory, so updates stop page-faulting their activations in). ``--memory`` reports the replay bytes
-per stored frame against the raw 64x64x3 frame, and the peak RSS of a ``small`` agent whose 100k-frame buffer
-is full, while it updates (in a fresh process, so that nothing else counts).
+the agent keeps freed memory, so updates stop page-faulting their activations in). ``--memory`` reports the
+replay bytes per stored frame against the raw 64x64x3 frame, and the peak RSS of a ``small`` agent whose
+100k-frame buffer is full, while it updates (in a fresh process, so that nothing else counts).
 
     OMP_NUM_THREADS=2 python -m benchmarks.train_throughput --presets tiny small paper --compare --memory \
         --malloc-compare small paper
@@ -112,6 +112,24 @@ def time_updates(model: VMBRL3, reps: int) -> list[float]:
     return [time_updates_at(model, model.batch_size) for _ in range(reps)]
 
 
+def update_costs(model: VMBRL3, reps: int) -> dict[str, list[float]]:
+    """Per update: wall seconds, minor page faults and system CPU seconds (``getrusage``)."""
+    costs: dict[str, list[float]] = {"seconds": [], "minor_faults": [], "system_seconds": []}
+    for _ in range(reps):
+        before = resource.getrusage(resource.RUSAGE_SELF)
+        costs["seconds"] += time_updates(model, 1)
+        after = resource.getrusage(resource.RUSAGE_SELF)
+        costs["minor_faults"].append(after.ru_minflt - before.ru_minflt)
+        costs["system_seconds"].append(after.ru_stime - before.ru_stime)
+    return costs
+
+
+def goal_entry(key: str, goal: float, value: float) -> dict[str, float | bool]:
+    """A goal, the measured value and whether it is met (``*_ms`` goals are upper bounds, the rest lower)."""
+    met = value <= goal if key.endswith("_ms") else value >= goal
+    return {"goal": goal, "value": value, "met": met, "ratio_to_goal": value / goal}
+
+
 def part_profile(model: VMBRL3) -> tuple[dict[str, float], int]:
     """Wall seconds of each labelled part in one update, and the number of PyTorch ops it issues (top level)."""
     with profile(activities=[ProfilerActivity.CPU]) as prof:
@@ -156,10 +174,9 @@ def bench(size: str, reps: int) -> dict:
     model = make_agent(size)
     time_updates(model, 1)  # warm-up (allocations, first Adam steps)
     peak_before = matmul_peak()
-    before = resource.getrusage(resource.RUSAGE_SELF)
     with StealMeter() as steal:
-        times = time_updates(model, reps)
-    after = resource.getrusage(resource.RUSAGE_SELF)
+        costs = update_costs(model, reps)
+    times = costs["seconds"]
     peak_after = matmul_peak()
     peak = max(peak_before, peak_after)
     flops = update_flops(model)
@@ -175,19 +192,15 @@ def bench(size: str, reps: int) -> dict:
         "achieved_flops_per_s": flops / seconds,
         "matmul_peak_flops_per_s": peak,
         "flop_efficiency": flops / seconds / peak,
-        "minor_faults_per_update": (after.ru_minflt - before.ru_minflt) / reps,
-        "system_seconds_per_update": (after.ru_stime - before.ru_stime) / reps,
+        "minor_faults_per_update": float(np.mean(costs["minor_faults"])),
+        "system_seconds_per_update": float(np.mean(costs["system_seconds"])),
         "profile_seconds": profile_seconds,
         "ops_per_update": ops,
         "overhead_floor_seconds": overhead_floor(model),
         "predict_ms": 1000 * predict_latency(model),
         **steal.as_dict(),
     }
-    goals = {}
-    for key, goal in GOALS.get(size, {}).items():
-        value = result[key]
-        met = value <= goal if key.endswith("_ms") else value >= goal
-        goals[key] = {"goal": goal, "value": value, "met": met, "ratio_to_goal": value / goal}
+    goals = {key: goal_entry(key, goal, result[key]) for key, goal in GOALS.get(size, {}).items()}
     result["goals"] = goals
     return result
 
@@ -230,10 +243,7 @@ def autocast_compare(size: str, reps: int) -> dict:
     model.autocast = "auto"
     medians = {mode: float(np.median(t)) for mode, t in times.items()}
     goal = GOALS.get(size, {}).get("updates_per_s")
-    goals = {} if goal is None else {
-        mode: {"goal": goal, "value": 1.0 / s, "met": 1.0 / s >= goal, "ratio_to_goal": 1.0 / s / goal}
-        for mode, s in medians.items()
-    }
+    goals = {} if goal is None else {mode: goal_entry("updates_per_s", goal, 1.0 / s) for mode, s in medians.items()}
     return {"seconds_per_update": medians, "updates_per_s": {m: 1.0 / s for m, s in medians.items()}, "goals": goals,
             "speedup_bf16": medians["off"] / medians["bf16"], "seconds_all": times,
             "matmul_peak_flops_per_s": matmul_peak(), "matmul_peak_bf16_flops_per_s": matmul_peak(dtype=torch.bfloat16),
@@ -291,15 +301,8 @@ def time_probe(size: str, reps: int) -> dict:
     """The child of ``--*-compare``: per-update seconds, minor faults and system seconds after one warm-up."""
     model = make_agent(size)
     time_updates(model, 1)
-    seconds, faults, system = [], [], []
-    for _ in range(reps):
-        before = resource.getrusage(resource.RUSAGE_SELF)
-        seconds += time_updates(model, 1)
-        after = resource.getrusage(resource.RUSAGE_SELF)
-        faults.append(after.ru_minflt - before.ru_minflt)
-        system.append(after.ru_stime - before.ru_stime)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"seconds": seconds, "minor_faults": faults, "system_seconds": system, "peak_rss_mib": peak}
+    costs = update_costs(model, reps)
+    return {**costs, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
 def memory_probe(size: str, frames: int) -> dict:
