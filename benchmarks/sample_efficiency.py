@@ -6,6 +6,13 @@ same frequency. Runs go seed-major (for seed: for task: for variant), so a parti
 the first seeds. A finished run is skipped; an unfinished one goes on from its newest checkpoint, so a long
 study can stop (``--time-limit``, Ctrl-C, SIGTERM) and go on later by running the same command again.
 
+``--workers N`` trains up to N runs at the same time, each with ``OMP_NUM_THREADS=--threads``, starting the next
+unfinished run of the plan whenever one ends. With ``--workers 2 --threads 1`` two runs share a 2-core machine;
+each run's wall time then includes the contention, and the ledger's session records workers and threads. A stop
+reaches every running run once (SIGINT for Ctrl-C, SIGTERM otherwise); each trains on to its next episode
+boundary to write an exact checkpoint, and gets SIGKILL on a second Ctrl-C / SIGTERM or ``STOP_GRACE_S`` after.
+A study holds ``RUNS_DIR/.study.lock`` (flock) while it trains, so two never write one runs dir.
+
 After every run and at the end, all run folders under ``RUNS_DIR`` are aggregated into ``--out`` (JSON) and a
 PNG beside it: per task and variant the mean curve over seeds on a common frame grid (frames = agent steps x
 action repeat) with a 95% bootstrap band, per-seed and mean final scores, the ``scratch`` variant's final mean
@@ -17,7 +24,7 @@ Default budget, for a 2-core CPU: 10,000 agent steps (20,000 frames at action re
 2,000 steps with 5 episodes, ``small`` preset. With 1,000 random prefill steps, 100 updates at the start and
 one per 5 steps after, that is ~1,900 updates of ~1.0 s with 2 threads, ~1.8 s with one
 (benchmarks/results/train_throughput.json) plus the evaluations: about 1 h a run on one core, about 18 core-hours
-for 2 tasks x 3 variants x 3 seeds. The paper's budget (e.g.
+for 2 tasks x 3 variants x 3 seeds (``--workers 2 --threads 1`` runs two at a time on 2 cores). The paper's budget (e.g.
 ``drawer-open`` at 100% success by 30k steps, ``paper`` preset, a GPU) is far beyond that; the JSON reports what
 this budget gave. Run from the repository root::
 
@@ -31,6 +38,7 @@ import argparse
 import ctypes
 import datetime
 import difflib
+import fcntl
 import io
 import json
 import os
@@ -39,8 +47,10 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -59,6 +69,8 @@ DEFAULT_EVAL_FREQ = 2_000
 DEFAULT_EVAL_EPISODES = 5
 LEDGER = "ledger.json"
 LOGS = "logs"
+LOCK = ".study.lock"
+POLL_S = 0.5
 TAIL_LINES = 30
 STOPPED_CODES = (130, 143, -signal.SIGINT, -signal.SIGTERM)
 PACKAGES = ("torch", "numpy", "mujoco", "dm-control", "metaworld", "gymnasium", "stable-baselines3")
@@ -74,7 +86,10 @@ BUDGET_NOTE = (
     "runs; e.g. it reports drawer-open at 100% success by 30k steps), so they neither confirm nor refute its claims"
 )
 PR_SET_PDEATHSIG = 1
-STOP_GRACE_S = 300.0
+# On its first SIGINT / SIGTERM ``vmbrl3 train`` trains on to the next episode boundary (at most one episode:
+# minutes on one core at the small preset, longer when runs share the cores) to write an exact checkpoint, then
+# exits (143 for SIGTERM, 130 for SIGINT); a run still alive this long after its signal gets SIGKILL.
+STOP_GRACE_S = 900.0
 
 
 # ------------------------------------------------------------------------------------------ the plan
@@ -158,10 +173,88 @@ def _libc() -> Any:
 # ------------------------------------------------------------------------------------------ the study
 
 
-class Study:
-    """Runs the plan one subprocess at a time, stopping at ``--time-limit``, Ctrl-C or SIGTERM."""
+class StudyLocked(RuntimeError):
+    """Another study holds the runs dir's lock."""
 
-    def __init__(self, args: argparse.Namespace, command: str) -> None:
+
+class StudyLock:
+    """An exclusive ``flock`` on ``RUNS_DIR/.study.lock``: two studies in one runs dir would overwrite each
+    other's ledger. Non-blocking (:class:`StudyLocked` if held); the file says who holds it (pid, command).
+    Released on exit, or when the process and the training runs it started (they inherit it) are gone."""
+
+    def __init__(self, runs_dir: Path, command: str) -> None:
+        self.runs_dir, self.command = Path(runs_dir), command
+        self.path = self.runs_dir / LOCK
+        self.fd: int | None = None
+
+    def acquire(self) -> StudyLock:
+        """Take the lock and write this process' pid and command into the file; :class:`StudyLocked` if held."""
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise StudyLocked(f"--runs-dir {self.runs_dir} is in use by another study ({self._holder()}; lock "
+                              f"{self.path}): wait for it, stop it, or use another --runs-dir") from None  # fmt: skip
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n{self.command}\n".encode())
+        self.fd = fd
+        return self
+
+    def _holder(self) -> str:
+        try:
+            pid_line, _, command = self.path.read_text().partition("\n")
+            pid = int(pid_line)
+        except (OSError, ValueError):
+            return "pid unknown"
+        try:
+            os.kill(pid, 0)
+            gone = ""
+        except ProcessLookupError:
+            gone = ", no longer running: the training runs it started hold the lock until they stop"
+        except PermissionError:
+            gone = ""
+        return f"pid {pid}{gone}" + (f": {command.strip()}" if command.strip() else "")
+
+    def release(self) -> None:
+        """Close the file, which releases the lock (the file stays)."""
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+    def __enter__(self) -> StudyLock:
+        return self if self.fd is not None else self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+@dataclass(eq=False)
+class _Run:
+    """One training subprocess: what its ledger record needs, and how far its stop has gone."""
+
+    task: str
+    variant: str
+    seed: int
+    run_dir: Path
+    log: Path
+    offset: int
+    shown: str
+    steps_before: int
+    started: str
+    start: float
+    out: IO[bytes]
+    process: subprocess.Popen[bytes]
+    stopped_by: str | None = None
+    signalled_at: float | None = None
+    killed: bool = False
+
+
+class Study:
+    """Runs the plan, up to ``--workers`` subprocesses at a time, stopping at ``--time-limit``, Ctrl-C or
+    SIGTERM."""
+
+    def __init__(self, args: argparse.Namespace, command: str, lock: StudyLock | None = None) -> None:
         self.args, self.command = args, command
         self.runs_dir = Path(args.runs_dir)
         self.plan = planned_runs(args.tasks, args.variants, args.seeds)
@@ -171,17 +264,20 @@ class Study:
         self.stop_reason: str | None = None
         self.signal_code = 0
         self.signals = 0
-        self.process: subprocess.Popen[bytes] | None = None
+        self.running: list[_Run] = []
         self.failed_now = 0
+        self.lock = lock
         self.machine = machine_info(packages=PACKAGES)
         self.session: dict[str, Any] = {"started": _now(), "command": command, "cpu_model": self.machine["cpu_model"],
                                         "cpu_count": self.machine["cpu_count"],
                                         "torch": self.machine["packages"].get("torch"), "threads": args.threads,
-                                        "seconds": None, "stopped_by": None, "runs_started": 0}  # fmt: skip
+                                        "workers": args.workers, "seconds": None, "stopped_by": None,
+                                        "runs_started": 0}  # fmt: skip
         self._libc = _libc()
 
     def _on_signal(self, signum: int, frame: Any) -> None:
-        """Ctrl-C / SIGTERM: note it; :meth:`_wait` forwards the first to the run and kills it on a second."""
+        """Ctrl-C / SIGTERM: note it; :meth:`_stop_running` forwards the first to the runs, kills them on a
+        second."""
         self.signals += 1
         if self.signals == 1:
             self.stop_reason = signal.Signals(signum).name
@@ -196,29 +292,47 @@ class Study:
         return self.deadline is not None and time.monotonic() >= self.deadline
 
     def run(self) -> None:
-        """Train every unfinished run of the plan, aggregating after each."""
+        """Train every unfinished run of the plan, in plan order, up to ``--workers`` at a time, aggregating after
+        each; on a stop start no new run and stop the running ones."""
         handlers = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             with StealMeter() as steal:
-                for task, variant, seed in self.plan:
+                todo = iter(self.plan)
+                while True:
+                    for run in [r for r in self.running if r.process.poll() is not None]:
+                        self._finish(run)
+                        self.write(final=False)
                     if self.stop_reason is None and self._time_up():
                         self.stop_reason = "time limit"
-                    if self.stop_reason is not None:
+                    if self.stop_reason is None:
+                        self._fill(todo)
+                    else:
+                        self._stop_running()
+                    if not self.running:
                         break
-                    run_dir = self.runs_dir / run_name(task, variant, seed)
-                    if run_finished(run_dir, self.args.steps):
-                        continue
-                    self._train(task, variant, seed, run_dir)
-                    self.write(final=False)
+                    time.sleep(POLL_S)
             self.session["steal"] = steal.as_dict()
         finally:
             for sig, handler in handlers.items():
                 signal.signal(sig, handler)
-            if self.process is not None and self.process.poll() is None:
-                self.process.kill()
-                self.process.wait()
+            for run in self.running:
+                if run.process.poll() is None:
+                    run.process.kill()
+                    run.process.wait()
+                run.out.close()
 
-    def _train(self, task: str, variant: str, seed: int, run_dir: Path) -> None:
+    def _fill(self, todo: Iterator[tuple[str, str, int]]) -> None:
+        """Start the next unfinished runs of the plan while a worker slot is free."""
+        while len(self.running) < self.args.workers:
+            item = next(todo, None)
+            if item is None:
+                return
+            task, variant, seed = item
+            run_dir = self.runs_dir / run_name(task, variant, seed)
+            if not run_finished(run_dir, self.args.steps):
+                self.running.append(self._start(task, variant, seed, run_dir))
+
+    def _start(self, task: str, variant: str, seed: int, run_dir: Path) -> _Run:
         name = run_dir.name
         cmd = train_command(task, variant, seed, self.args)
         log = self.runs_dir / LOGS / f"{name}.log"
@@ -229,22 +343,33 @@ class Study:
         before, started = _steps_done(run_dir), _now()
         offset = log.stat().st_size if log.is_file() else 0
         print(f"[{_now()}] {name}: from step {before} to {self.args.steps} (log {log})", flush=True)
+        # the runs inherit the lock: if this script dies, no other study starts in the runs dir before they stop
+        inherit = () if self.lock is None or self.lock.fd is None else (self.lock.fd,)
         start = time.monotonic()
-        with open(log, "ab") as out:
+        out = open(log, "ab")  # closed in _finish, or in run's finally
+        try:
             out.write(f"\n=== {_now()} {shown}\n".encode())
             out.flush()
-            self.process = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT,
-                                            stdin=subprocess.DEVNULL, preexec_fn=self._child_setup)  # fmt: skip
-            self.session["runs_started"] += 1
-            code = self._wait(self.process)
-            stopped_by = self.stop_reason
-            self.process = None
-        wall = time.monotonic() - start
+            process = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                       preexec_fn=self._child_setup, pass_fds=inherit)  # fmt: skip
+        except BaseException:
+            out.close()
+            raise
+        self.session["runs_started"] += 1
+        return _Run(task, variant, seed, run_dir, log, offset, shown, before, started, start, out, process)
+
+    def _finish(self, run: _Run) -> None:
+        """Record an ended run's invocation in the ledger."""
+        self.running.remove(run)
+        run.out.close()
+        code = run.process.returncode
+        wall = time.monotonic() - run.start
+        name, stopped_by = run.run_dir.name, run.stopped_by
         failed = failed_exit(code, stopped_by)
-        record = {"started": started, "command": shown, "wall_seconds": round(wall, 1), "exit_code": code,
-                  "stopped_by": stopped_by, "steps_before": before, "steps_after": _steps_done(run_dir),
-                  "error_tail": _log_tail(log, offset) if failed else None}  # fmt: skip
-        entry = self.ledger["runs"].setdefault(name, {"task": task, "variant": variant, "seed": seed})
+        record = {"started": run.started, "command": run.shown, "wall_seconds": round(wall, 1), "exit_code": code,
+                  "stopped_by": stopped_by, "steps_before": run.steps_before, "steps_after": _steps_done(run.run_dir),
+                  "error_tail": _log_tail(run.log, run.offset) if failed else None}  # fmt: skip
+        entry = self.ledger["runs"].setdefault(name, {"task": run.task, "variant": run.variant, "seed": run.seed})
         entry.setdefault("invocations", [])
         entry["invocations"].append(record)
         status = "failed" if failed else "stopped" if stopped_by else "done"
@@ -254,24 +379,17 @@ class Study:
             print(record["error_tail"], file=sys.stderr, flush=True)
         self._save_ledger()
 
-    def _wait(self, process: subprocess.Popen[bytes]) -> int:
-        """The run's exit code; SIGTERM at the time limit, the signal this script got, SIGKILL on a second one
-        or when the run has not stopped ``STOP_GRACE_S`` after."""
-        sent_at: float | None = None
-        while True:
-            try:
-                return process.wait(timeout=0.5)
-            except subprocess.TimeoutExpired:
-                pass
-            if self.stop_reason is None and self._time_up():
-                self.stop_reason = "time limit"
-            if self.stop_reason is None:
-                continue
-            if sent_at is None:
-                process.send_signal(signal.SIGINT if self.stop_reason == "SIGINT" else signal.SIGTERM)
-                sent_at = time.monotonic()
-            elif self.signals > 1 or time.monotonic() - sent_at > STOP_GRACE_S:
-                process.kill()
+    def _stop_running(self) -> None:
+        """Forward the stop to every running run once (SIGINT for SIGINT, SIGTERM otherwise); SIGKILL on a second
+        signal to this script or ``STOP_GRACE_S`` after."""
+        now = time.monotonic()
+        for run in self.running:
+            if run.signalled_at is None:
+                run.process.send_signal(signal.SIGINT if self.stop_reason == "SIGINT" else signal.SIGTERM)
+                run.signalled_at, run.stopped_by = now, self.stop_reason
+            elif not run.killed and (self.signals > 1 or now - run.signalled_at > STOP_GRACE_S):
+                run.process.kill()
+                run.killed = True
 
     def _save_ledger(self) -> None:
         self.session["seconds"] = round(time.monotonic() - self.started, 1)
@@ -556,8 +674,12 @@ def build_parser() -> argparse.ArgumentParser:
       help="checkpoint of vmbrl3 and naive_finetune (default: the zoo's, zoo_configs/vmbrl3.yml)")  # fmt: skip
     a("-p", dest="hyperparams", action="append", default=[], metavar="KEY=VALUE", help="more -p for vmbrl3 train")
     a("--threads", type=int, default=1, help="OMP_NUM_THREADS of each run (default 1: on 2 busy cores 1 is faster)")
+    a("--workers", type=int, default=1, metavar="N",
+      help="train up to N runs at the same time, in plan order, each with --threads (default 1). With --workers 2 "
+      "--threads 1 two runs share a 2-core machine; each run's wall time then includes the contention; the "
+      "ledger's session records workers and threads")  # fmt: skip
     a("--time-limit", type=float, default=None, metavar="MINUTES",
-      help="stop the current run (it keeps its newest checkpoint) after MINUTES and start no new one; "
+      help="stop the running runs (each keeps its newest checkpoint) after MINUTES and start no new one; "
       "the same command again goes on")  # fmt: skip
     a("--runs-dir", default=str(RUNS),
       help="where the run folders, logs and ledger go (default %(default)s)")  # fmt: skip
@@ -588,6 +710,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error(f"--eval-episodes must be positive, got {args.eval_episodes}")
     if args.threads < 1:
         parser.error(f"--threads must be positive, got {args.threads}")
+    if args.workers < 1:
+        parser.error(f"--workers must be >= 1, got {args.workers}")
     if args.time_limit is not None and args.time_limit <= 0:
         parser.error(f"--time-limit must be positive minutes, got {args.time_limit}")
     if args.aggregate_only:
@@ -607,7 +731,8 @@ def _command(argv: list[str] | None) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run (or with ``--aggregate-only`` only aggregate) the study; 0, 1 if a run failed, 130 / 143 if stopped."""
+    """Run (or with ``--aggregate-only`` only aggregate) the study; 0, 1 if a run failed, 130 / 143 if stopped,
+    2 for bad input or a runs dir another study holds."""
     args = parse_args(argv)
     command = _command(argv)
     if args.aggregate_only:
@@ -615,11 +740,17 @@ def main(argv: list[str] | None = None) -> int:
         print(report["summary"])
         return 0
     Path(args.runs_dir).mkdir(parents=True, exist_ok=True)
-    study = Study(args, command)
     try:
-        study.run()
-    finally:
-        report = study.write(final=True)
+        lock = StudyLock(Path(args.runs_dir), command).acquire()
+    except StudyLocked as err:
+        print(f"{build_parser().prog}: error: {err}", file=sys.stderr)
+        return 2
+    with lock:  # the ledger is read and written under it
+        study = Study(args, command, lock)
+        try:
+            study.run()
+        finally:
+            report = study.write(final=True)
     print(report["summary"] + f"; {args.out}")
     if study.stop_reason == "time limit":
         print(f"time limit reached; run the same command again to go on ({report['status']['complete']}/"

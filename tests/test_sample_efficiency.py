@@ -1,13 +1,21 @@
 """``benchmarks.sample_efficiency``: the aggregation on hand-made runs, bad input, and a tiny study end to end."""
 
+import datetime
+import fcntl
 import json
+import os
+import signal
+import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
-from benchmarks.sample_efficiency import main, planned_runs
+import benchmarks.sample_efficiency as se
+from benchmarks.sample_efficiency import StudyLock, StudyLocked, main, planned_runs
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["--size", "tiny", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
@@ -110,6 +118,7 @@ def test_seed_major_order():
     (["--eval-episodes", "0"], "--eval-episodes must be positive"),
     (["--seeds", "0", "0"], "duplicate"),
     (["--time-limit", "0"], "--time-limit must be positive"),
+    (["--workers", "0"], "--workers must be >= 1, got 0"),
     (["--tasks", "DMC-cheetah-rn"], "nearest: DMC-cheetah-run"),
     (["--tasks", DOT, "-p", "batch_sise=4"], "unknown hyperparameter"),
     (["--aggregate-only", "--runs-dir", "/nonexistent/se"], "does not exist"),
@@ -162,3 +171,236 @@ def test_tiny_study_stops_at_time_limit_resumes_and_skips_finished(tmp_path, tin
     assert _invocations(runs) == {first: 2, second: 1}
     assert {p.name: p.read_bytes() for p in (runs / "logs").iterdir()} == logs
     assert json.loads(out.read_text())["sessions"][-1]["runs_started"] == 0
+
+
+# ------------------------------------------------------------------------------------------ --workers, on stand-ins
+
+FAKE = """
+import fcntl, os, signal, sys, time
+note_path, seconds, lock_path = sys.argv[1], float(sys.argv[2]), sys.argv[3]
+def note(text):
+    with open(note_path, "a") as f:
+        f.write(f"{text} {time.time()}\\n")
+signal.signal(signal.SIGINT, lambda signum, frame: note("SIGINT"))  # noted, then sleeps on: only SIGKILL ends it
+signal.signal(signal.SIGTERM, lambda signum, frame: note("SIGTERM"))
+with open(lock_path) as f:
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        held = "free"
+    except BlockingIOError:
+        held = "held"
+lock = os.path.realpath(lock_path)
+inherited = any(os.path.realpath(f"/proc/self/fd/{fd}") == lock for fd in os.listdir("/proc/self/fd"))
+note(f"start threads={os.environ['OMP_NUM_THREADS']} lock={held} inherited={inherited}")
+time.sleep(seconds)
+note("end")
+"""
+
+
+def _stand_in_runs(monkeypatch, notes: Path, runs: Path, seconds: dict[str, float]) -> None:
+    """``train_command`` replaced by a Python process that notes its start, the signals it gets and its end into
+    ``notes/<variant>`` and sleeps ``seconds[variant]`` (signals do not end it)."""
+    notes.mkdir()
+
+    def command(task, variant, seed, args):
+        return [sys.executable, "-c", FAKE, str(notes / variant), str(seconds[variant]), str(runs / ".study.lock")]
+
+    monkeypatch.setattr(se, "train_command", command)
+
+
+def _notes(path: Path) -> dict[str, list[float]]:
+    """{event: [time.time() of each]} of one stand-in run."""
+    events: dict[str, list[float]] = {}
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            what, when = line.rsplit(" ", 1)
+            events.setdefault(what, []).append(float(when))
+    return events
+
+
+def _ledger(runs: Path) -> dict:
+    return json.loads((runs / "ledger.json").read_text())
+
+
+def _stand_in_argv(runs: Path, out: Path, *more: str) -> list[str]:
+    return ["--tasks", DOT, "--variants", "vmbrl3", "scratch", "naive_finetune", "--seeds", "0", "--steps", "200",
+            "--eval-freq", "100", "--runs-dir", str(runs), "--out", str(out), *more]  # fmt: skip
+
+
+def test_workers_fill_free_slots_in_plan_order_and_hold_the_lock(tmp_path, monkeypatch):
+    runs, notes = tmp_path / "runs", tmp_path / "notes"
+    _stand_in_runs(monkeypatch, notes, runs, {"vmbrl3": 4.0, "scratch": 0.3, "naive_finetune": 0.3})
+    assert main(_stand_in_argv(runs, tmp_path / "se.json", "--workers", "2", "--threads", "3")) == 0
+    vmbrl3, scratch, naive = (_notes(notes / v) for v in ("vmbrl3", "scratch", "naive_finetune"))
+    start = "start threads=3 lock=held inherited=True"  # OMP_NUM_THREADS=--threads; the study holds the lock
+    assert all(start in n and "end" in n for n in (vmbrl3, scratch, naive)), (vmbrl3, scratch, naive)
+    assert vmbrl3[start][0] < scratch["end"][0] and scratch[start][0] < vmbrl3["end"][0]  # the first two at once
+    assert scratch["end"][0] < naive[start][0] < vmbrl3["end"][0]  # the third in the slot the second freed
+    ledger = _ledger(runs)
+    session = ledger["sessions"][-1]
+    assert session["workers"] == 2 and session["threads"] == 3 and session["runs_started"] == 3
+    for entry in ledger["runs"].values():
+        (record,) = entry["invocations"]
+        assert record["exit_code"] == 0 and record["stopped_by"] is None and record["error_tail"] is None
+        assert record["command"].startswith("OMP_NUM_THREADS=3 python -c ")
+    assert ledger["runs"]["tests.envs-DotEnv_vmbrl3_s0"]["invocations"][0]["wall_seconds"] >= 4.0
+    lines = (runs / ".study.lock").read_text().splitlines()
+    assert lines[0] == str(os.getpid()) and "--workers 2" in lines[1]
+    with open(runs / ".study.lock") as f:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)  # released: raises BlockingIOError if not
+
+
+def _send_when(conditions: list, signum: int) -> threading.Thread:
+    """In a thread: for each condition, wait (at most 60 s) until it holds, then send ``signum`` to this process."""
+
+    def send() -> None:
+        for condition in conditions:
+            limit = time.monotonic() + 60
+            while not condition():
+                if time.monotonic() > limit:
+                    return
+                time.sleep(0.05)
+            os.kill(os.getpid(), signum)
+
+    thread = threading.Thread(target=send, daemon=True)
+    thread.start()
+    return thread
+
+
+def test_workers_ctrl_c_reaches_every_running_run_once_and_a_second_kills(tmp_path, monkeypatch):
+    runs, notes = tmp_path / "runs", tmp_path / "notes"
+    _stand_in_runs(monkeypatch, notes, runs, dict.fromkeys(("vmbrl3", "scratch", "naive_finetune"), 60.0))
+    both = [notes / "vmbrl3", notes / "scratch"]
+
+    def started():
+        return all(any(k.startswith("start") for k in _notes(p)) for p in both)
+
+    thread = _send_when([started, lambda: all("SIGINT" in _notes(p) for p in both)], signal.SIGINT)
+    begin = time.monotonic()
+    assert main(_stand_in_argv(runs, tmp_path / "se.json", "--workers", "2")) == 130
+    thread.join(5)
+    assert time.monotonic() - begin < 30  # killed on the second Ctrl-C, not at the end of their 60 s
+    for path in both:
+        events = _notes(path)
+        assert len(events["SIGINT"]) == 1 and "SIGTERM" not in events and "end" not in events, events
+    ledger = _ledger(runs)
+    assert set(ledger["runs"]) == {"tests.envs-DotEnv_vmbrl3_s0", "tests.envs-DotEnv_scratch_s0"}  # none new
+    for entry in ledger["runs"].values():
+        (record,) = entry["invocations"]
+        assert record["exit_code"] == -signal.SIGKILL and record["stopped_by"] == "SIGINT"
+        assert record["error_tail"] is None  # our own SIGKILL after a stop is no failure
+    assert ledger["sessions"][-1]["stopped_by"] == "SIGINT" and not (notes / "naive_finetune").exists()
+
+
+def test_workers_time_limit_sends_sigterm_once_then_sigkill_after_the_grace(tmp_path, monkeypatch):
+    runs, notes = tmp_path / "runs", tmp_path / "notes"
+    _stand_in_runs(monkeypatch, notes, runs, dict.fromkeys(("vmbrl3", "scratch", "naive_finetune"), 60.0))
+    assert se.STOP_GRACE_S == 900.0  # room for vmbrl3 train to finish its episode and write a checkpoint
+    monkeypatch.setattr(se, "STOP_GRACE_S", 1.0)
+    assert main(_stand_in_argv(runs, tmp_path / "se.json", "--workers", "2", "--time-limit", "0.05")) == 0
+    ledger = _ledger(runs)
+    assert len(ledger["runs"]) == 2 and ledger["sessions"][-1]["stopped_by"] == "time limit"
+    for variant in ("vmbrl3", "scratch"):
+        events = _notes(notes / variant)
+        assert len(events["SIGTERM"]) == 1 and "SIGINT" not in events and "end" not in events, events
+        assert events["SIGTERM"][0] - events[next(k for k in events if k.startswith("start"))][0] < 10
+        (record,) = ledger["runs"][f"tests.envs-DotEnv_{variant}_s0"]["invocations"]
+        assert record["exit_code"] == -signal.SIGKILL and record["stopped_by"] == "time limit"
+        assert 4.0 <= record["wall_seconds"] < 30  # 3 s limit + 1 s grace, not the 60 s sleep
+
+
+# ------------------------------------------------------------------------------------------ the runs-dir lock
+
+
+def test_a_held_runs_dir_lock_stops_a_second_study(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    with open(runs / ".study.lock", "w") as held:  # another study, as this process
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        held.write(f"{os.getpid()}\npython -m benchmarks.sample_efficiency --seeds 7\n")
+        held.flush()
+        argv = ["--tasks", DOT, "--seeds", "0", "--runs-dir", str(runs), "--out", str(tmp_path / "se.json")]
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert f"--runs-dir {runs} is in use by another study (pid {os.getpid()}: python -m " in err
+        assert "wait for it, stop it, or use another --runs-dir" in err
+        assert not (runs / "ledger.json").exists() and not (tmp_path / "se.json").exists()  # nothing ran
+        with pytest.raises(StudyLocked, match="--seeds 7"):
+            StudyLock(runs, "second").acquire()
+    with StudyLock(runs, "mine") as lock:  # free again once the holder closed it
+        assert (runs / ".study.lock").read_text() == f"{os.getpid()}\nmine\n" and lock.fd is not None
+    assert lock.fd is None
+
+
+def test_a_lock_whose_holder_died_says_so(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    with open(runs / ".study.lock", "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        held.write("2147483646\n")  # no such process: its runs, which inherit the lock, still hold it
+        held.flush()
+        with pytest.raises(StudyLocked, match="pid 2147483646, no longer running: the training runs it started"):
+            StudyLock(runs, "second").acquire()
+
+
+# ------------------------------------------------------------------------------------------ --workers, end to end
+
+
+def _tiny_argv(runs: Path, out: Path, checkpoint: Path, *more: str, variants=("vmbrl3", "scratch")) -> list[str]:
+    return ["--tasks", DOT, "--variants", *variants, "--seeds", "0", "--steps", "200", "--eval-freq", "100",
+            "--eval-episodes", "1", "--pretrained", str(checkpoint), "--runs-dir", str(runs), "--out", str(out),
+            *TINY, *more]  # fmt: skip
+
+
+def _started(record: dict) -> float:
+    return datetime.datetime.fromisoformat(record["started"]).timestamp()
+
+
+def test_tiny_study_two_workers_run_at_once_and_match_one_worker(tmp_path, tiny_checkpoint, monkeypatch):
+    monkeypatch.chdir(ROOT)  # tests.envs:DotEnv imports from the repository root
+    names = ("tests.envs-DotEnv_vmbrl3_s0", "tests.envs-DotEnv_scratch_s0")
+    parallel, alone = tmp_path / "w2", tmp_path / "w1"
+    assert main(_tiny_argv(parallel / "runs", parallel / "se.json", tiny_checkpoint, "--workers", "2")) == 0
+    ledger = _ledger(parallel / "runs")
+    assert ledger["sessions"][-1]["workers"] == 2 and ledger["sessions"][-1]["runs_started"] == 2
+    a, b = (ledger["runs"][name]["invocations"][0] for name in names)
+    assert a["exit_code"] == b["exit_code"] == 0 and a["steps_after"] == b["steps_after"] == 200
+    # at once: one after the other, the second would start a["wall_seconds"] (> 2 s) after the first
+    assert abs(_started(a) - _started(b)) <= 1 and min(a["wall_seconds"], b["wall_seconds"]) > 2
+    report = json.loads((parallel / "se.json").read_text())
+    assert report["status"]["study_complete"] and all(r["last_exit_code"] == 0 for r in report["runs"])
+    logs = {name: (parallel / "runs" / "logs" / f"{name}.log").read_bytes() for name in names}
+    assert all(log.count(b"final model:") == 1 and name.encode() in log for name, log in logs.items())
+    assert names[1].encode() not in logs[names[0]] and names[0].encode() not in logs[names[1]]  # one log per run
+
+    # the scratch run alone (--workers 1) trains the same, whether or not another run shared the CPU
+    assert main(_tiny_argv(alone / "runs", alone / "se.json", tiny_checkpoint, variants=["scratch"])) == 0
+    assert _ledger(alone / "runs")["sessions"][-1]["workers"] == 1
+    with np.load(parallel / "runs" / names[1] / "evaluations.npz") as two, \
+            np.load(alone / "runs" / names[1] / "evaluations.npz") as one:  # fmt: skip
+        assert list(two["timesteps"]) == list(one["timesteps"]) == [100, 200]
+        np.testing.assert_array_equal(two["results"], one["results"])
+    final = json.loads((alone / "se.json").read_text())["tasks"][DOT]["variants"]["scratch"]["final_score_mean"]
+    assert report["tasks"][DOT]["variants"]["scratch"]["final_score_mean"] == final
+
+
+def test_tiny_study_two_workers_time_limit_stops_both_and_resumes(tmp_path, tiny_checkpoint, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    runs, out = tmp_path / "runs", tmp_path / "se.json"
+    argv = _tiny_argv(runs, out, tiny_checkpoint, "--workers", "2")
+    names = {"tests.envs-DotEnv_vmbrl3_s0", "tests.envs-DotEnv_scratch_s0"}
+
+    assert main([*argv, "--time-limit", "0.05"]) == 0  # 3 s: both runs are stopped
+    report = json.loads(out.read_text())
+    runs_by_name = {r["run"]: r for r in report["runs"]}
+    for name in names:
+        assert runs_by_name[name]["stopped_by"] == "time limit" and runs_by_name[name]["status"] == "partial"
+    assert _invocations(runs) == dict.fromkeys(names, 1) and not report["status"]["study_complete"]
+    assert report["sessions"][-1]["stopped_by"] == "time limit" and report["sessions"][-1]["runs_started"] == 2
+
+    assert main(argv) == 0  # goes on: both finish
+    report = json.loads(out.read_text())
+    assert report["status"]["study_complete"] and _invocations(runs) == dict.fromkeys(names, 2)
+    for run in report["runs"]:
+        assert run["complete"] and run["steps_done"] == 200 and run["last_exit_code"] == 0
+    assert report["sessions"][-1]["stopped_by"] is None and report["sessions"][-1]["workers"] == 2
