@@ -648,7 +648,8 @@ def main() -> int:
     a("-p", dest="hyperparams", action="append", default=[], metavar="KEY=VALUE", help="more -p for vmbrl3 train")
     a("--settle", type=float, default=60.0, help="seconds after a (re)start / buffer full left out of the slopes")
     a("--resume-timeout", type=float, default=300.0, help="seconds a resume may take to load its checkpoint")
-    a("--stop-grace", type=float, default=120.0, help="seconds the final SIGINT may take before SIGTERM")
+    a("--stop-grace", type=float, default=600.0,
+      help="seconds the final SIGINT may take before SIGTERM (it trains to the episode end: minutes on a CPU)")
     a("--flat-percent", type=float, default=5.0, help="'flat' when |slope| per hour is under this %% of the RSS")
     a("--work-dir", type=Path, default=None, help="where the run folder and logs go (default: a new temp folder)")
     a("--keep-run", action="store_true", help="keep the work folder even when every check passed")

@@ -1,8 +1,10 @@
-"""Exact resume of ``vmbrl3 train``: a resumed run equals an uninterrupted one, and a SIGKILLed run resumes."""
+"""Exact resume of ``vmbrl3 train``: a resumed run equals an uninterrupted one, a stop on SIGTERM / Ctrl-C checkpoints
+at the end of the episode, and a SIGKILLed run resumes."""
 
 import csv
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -95,17 +97,19 @@ def _check_opens(path: Path) -> None:
         raise AssertionError(f"unexpected file in the run folder: {path}")
 
 
-def _signal_after_checkpoint(tmp_path: Path, sig: int) -> int:
-    """Start ``vmbrl3 train`` (400 steps, a checkpoint per 100), send ``sig`` after the first; its exit code."""
+def _signal_after_checkpoint(tmp_path: Path, sig: int, n_envs: int = 1) -> int:
+    """Start ``vmbrl3 train`` (400 steps, a checkpoint per 100), send ``sig`` after the first; its exit code.
+
+    With ``n_envs`` > 1 the signal goes to the whole process group, as Ctrl-C in a terminal does."""
     log_dir, run_dir = tmp_path / "runs", tmp_path / "runs" / RUN
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": path}  # this checkout, not another install
     args = [sys.executable, "-m", "vmbrl3_sb3.cli", "train", *TINY, "--steps", "400", "--checkpoint-freq", "100",
-            "--log-dir", str(log_dir)]  # fmt: skip
+            "--log-dir", str(log_dir), "--n-envs", str(n_envs)]  # fmt: skip
     pointer = run_dir / "checkpoints" / "latest.json"
     with open(tmp_path / "train.log", "wb") as out:
         process = subprocess.Popen(args, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
-                                   preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
+                                   preexec_fn=_own_group_default_sigint)  # fmt: skip
         try:
             deadline = time.monotonic() + 120
             while not pointer.is_file() and process.poll() is None and time.monotonic() < deadline:
@@ -113,7 +117,10 @@ def _signal_after_checkpoint(tmp_path: Path, sig: int) -> int:
             assert pointer.is_file(), (tmp_path / "train.log").read_text()
             time.sleep(1.0)  # well past the checkpoint, inside the next rollouts
             assert process.poll() is None, "the run ended before it got the signal"
-            process.send_signal(sig)
+            if n_envs > 1:
+                os.killpg(process.pid, sig)
+            else:
+                process.send_signal(sig)
             return process.wait(60)
         finally:
             if process.poll() is None:
@@ -121,12 +128,68 @@ def _signal_after_checkpoint(tmp_path: Path, sig: int) -> int:
                 process.wait()
 
 
-@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
-def test_sigterm_and_ctrl_c_stop_with_a_resume_hint(tmp_path, sig, code):
-    assert _signal_after_checkpoint(tmp_path, sig) == code
+def _own_group_default_sigint() -> None:
+    os.setpgrp()
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+@pytest.mark.parametrize("sig, code, n_envs",
+                         [(signal.SIGTERM, 143, 1), (signal.SIGINT, 130, 1), (signal.SIGINT, 130, 2)])
+def test_sigterm_and_ctrl_c_checkpoint_at_the_episode_end_and_stop_with_a_resume_hint(tmp_path, sig, code, n_envs):
+    """With 2 envs (subprocess workers) Ctrl-C reaches the workers too: they ignore it, so the run still trains on."""
+    assert _signal_after_checkpoint(tmp_path, sig, n_envs) == code
     log = (tmp_path / "train.log").read_text()
-    assert f"`vmbrl3 train --resume {tmp_path / 'runs' / RUN}` continues from step " in log
-    assert "Traceback" not in log
+    name = signal.Signals(sig).name
+    assert f"vmbrl3 train: {name}: training on to the end of the current episode" in log
+    hint = re.search(rf"`vmbrl3 train --resume {re.escape(str(tmp_path / 'runs' / RUN))}` continues from step (\d+)",
+                     log)  # fmt: skip
+    assert hint is not None and "Traceback" not in log
+    step = int(hint.group(1))
+    assert step > 100 and step % (50 * n_envs) == 0  # a checkpoint of its own, at the end of the episode it was in
+    run_dir = tmp_path / "runs" / RUN
+    assert _final_state(run_dir)["num_timesteps"] == step and _final_state(run_dir)["at_episode_boundary"]
+    assert not (run_dir / "final_model.zip").exists()
+
+
+def _signal_at_step(monkeypatch, step: int, signals: int) -> None:
+    """Make the run send itself ``signals`` SIGTERMs in its first gradient update at or after agent step ``step``
+    (once per test)."""
+    from vmbrl3_sb3 import VMBRL3
+
+    update, sent = VMBRL3.train, []
+
+    def train(self, *args, **kwargs):
+        if self.num_timesteps >= step and not sent:
+            sent.append(self.num_timesteps)
+            for _ in range(signals):
+                os.kill(os.getpid(), signal.SIGTERM)
+        return update(self, *args, **kwargs)
+
+    monkeypatch.setattr(VMBRL3, "train", train)
+
+
+def test_first_sigterm_trains_to_the_episode_end_then_resume_finishes(tmp_path, monkeypatch, capfd):
+    run_dir = tmp_path / RUN
+    _signal_at_step(monkeypatch, 120, signals=1)  # DotEnv's episodes end at 150, 200, ...
+    args = ["train", *TINY, "--steps", "400", "--checkpoint-freq", "100", "--log-dir", str(tmp_path)]
+    assert main(args) == 143
+    err = capfd.readouterr().err
+    assert "SIGTERM: training on to the end of the current episode" in err
+    assert "(`--resume` then goes on from step 100)" in err
+    state = _final_state(run_dir)
+    assert state["num_timesteps"] == 150 and state["at_episode_boundary"]  # not 100 (the periodic one) nor 400
+    assert not (run_dir / "final_model.zip").exists()
+    assert main(["train", "--resume", str(run_dir), "--no-progress"]) == 0
+    config = yaml.safe_load((run_dir / "config.yml").read_text())
+    assert [r["from"] for r in config["resumed"]] == [150] and _final_state(run_dir)["num_timesteps"] == 400
+
+
+def test_second_sigterm_stops_at_once(tmp_path, monkeypatch, capfd):
+    _signal_at_step(monkeypatch, 120, signals=2)
+    args = ["train", *TINY, "--steps", "400", "--checkpoint-freq", "100", "--log-dir", str(tmp_path)]
+    assert main(args) == 143
+    assert f"`vmbrl3 train --resume {tmp_path / RUN}` continues from step 100" in capfd.readouterr().err
+    assert _final_state(tmp_path / RUN)["num_timesteps"] == 100  # the periodic checkpoint; no new one
 
 
 def test_sigkill_then_resume(tmp_path):

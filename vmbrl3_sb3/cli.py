@@ -18,6 +18,8 @@ import threading
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from vmbrl3_sb3.stopping import Terminated
+
 
 class UnknownName(KeyError):
     """A name the CLI looked up and did not find (its message names the nearest ones)."""
@@ -292,10 +294,6 @@ def _message(err: BaseException) -> str:
     if isinstance(err, UnknownName) and len(err.args) == 1 and isinstance(err.args[0], str):
         return err.args[0]
     return str(err) or type(err).__name__
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, handled like Ctrl-C: the command stops where it is (``train --resume`` goes on from there)."""
 
 
 def _on_sigterm(signum: int, frame: Any) -> None:

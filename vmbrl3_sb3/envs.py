@@ -12,6 +12,7 @@ import functools
 import importlib
 import inspect
 import os
+import signal
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -20,6 +21,8 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+
+from vmbrl3_sb3.stopping import STOP_SIGNALS
 
 
 def _import_env(spec: str) -> Callable[..., gym.Env]:
@@ -121,6 +124,14 @@ def monitored_env(env_id: str, seed: int | None = None, index: int = 0) -> gym.E
     return Monitor(env)
 
 
+def _worker_env(env_id: str, seed: int | None, index: int) -> gym.Env:
+    """:func:`monitored_env` in a ``SubprocVecEnv`` worker, which ignores Ctrl-C and SIGTERM: the training process
+    handles them (it may train on to an episode boundary) and closes its workers (they also exit when it dies)."""
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
+    return monitored_env(env_id, seed, index)
+
+
 def make_vec_env(env_id: str, n_envs: int = 1, seed: int | None = None) -> VecEnv:
     """``n_envs`` monitored copies: ``DummyVecEnv`` for one, ``SubprocVecEnv`` (one process each) for more.
 
@@ -128,11 +139,10 @@ def make_vec_env(env_id: str, n_envs: int = 1, seed: int | None = None) -> VecEn
     """
     if n_envs < 1:
         raise ValueError(f"--n-envs must be at least 1, got {n_envs}")
-    factories = [functools.partial(monitored_env, env_id, seed, i) for i in range(n_envs)]
     if n_envs == 1:
-        return DummyVecEnv(factories)
+        return DummyVecEnv([functools.partial(monitored_env, env_id, seed, 0)])
     try:
-        return SubprocVecEnv(factories)
+        return SubprocVecEnv([functools.partial(_worker_env, env_id, seed, i) for i in range(n_envs)])
     except (EOFError, ConnectionError, OSError) as err:
         raise ValueError(
             f"--n-envs {n_envs}: {env_id} cannot be vectorised: its worker processes died while starting "

@@ -22,7 +22,8 @@ import torch
 
 from vmbrl3_sb3.envs import make_env
 from vmbrl3_sb3.io import atomic_write_bytes
-from vmbrl3_sb3.training import FINAL_MODEL, find_config, latest_checkpoint
+from vmbrl3_sb3.resume import latest_checkpoint
+from vmbrl3_sb3.training import FINAL_MODEL, find_config
 
 VIDEO_SIZE = 256
 

@@ -24,6 +24,7 @@ from it (``--no-resume`` starts over) and continues exactly as if never stopped.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import hashlib
 import itertools
@@ -31,9 +32,7 @@ import json
 import math
 import os
 import shlex
-import signal
 import sys
-import threading
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -52,6 +51,7 @@ from vmbrl3_sb3.data import FrameDataset, SequenceDataset, VideoFolder
 from vmbrl3_sb3.io import atomic_write, atomic_write_bytes
 from vmbrl3_sb3.nets.encoders import ENCODER_KINDS, Encoder, make_encoder
 from vmbrl3_sb3.presets import PRESETS, get_preset
+from vmbrl3_sb3.stopping import StopRequest
 from vmbrl3_sb3.world_model import TaskAgnosticModel
 
 STATE_FORMAT = "vmbrl3-pretrain-state-1"
@@ -289,7 +289,8 @@ class Pretrainer:
         self.phase, self.step, self.results, self.done = 0, 0, {}, False
         self._tokens: dict[int, torch.Tensor] | None = None
         self._writer: Any = None
-        self._stop_requested = False
+        self._stop = StopRequest(lambda name: f"{name}: stopping after this step with the state saved "
+                                              f"({name} again aborts without saving)")  # fmt: skip
         self.started = time.perf_counter()
 
     # -------------------------------------------------------------------------------------- bookkeeping
@@ -539,15 +540,8 @@ class Pretrainer:
 
     # --------------------------------------------------------------------------------------------- loop
 
-    def _on_signal(self, signum: int, frame: Any) -> None:
-        """First Ctrl-C / SIGTERM: stop cleanly after the current step, state saved; the second one aborts."""
-        if self._stop_requested:
-            raise KeyboardInterrupt
-        self._stop_requested = True
-        self.log("stopping after this step with the state saved (signal again to abort without saving)")
-
     def _should_stop(self, ran: int) -> bool:
-        if self._stop_requested or (self.cfg.stop_after is not None and ran >= self.cfg.stop_after):
+        if self._stop.requested or (self.cfg.stop_after is not None and ran >= self.cfg.stop_after):
             return True
         if self.cfg.time_limit is None:
             return False
@@ -630,10 +624,8 @@ class Pretrainer:
             self.log(f"{self.out} is already complete (state {self.state_path}); pass --no-resume to train again")
             return self.out
         ran = 0
-        previous = {}
-        if self.dist.world == 1 and threading.current_thread() is threading.main_thread():
-            previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-        try:
+        # First Ctrl-C / SIGTERM (single process): stop cleanly after the current step, state saved; a second aborts.
+        with self._stop if self.dist.world == 1 else contextlib.nullcontext():
             while self.phase < len(self.phases):
                 name, steps = self.phases[self.phase]
                 if self.step == 0 and ran > 0 and self._should_stop(ran):  # at a stage boundary
@@ -645,9 +637,6 @@ class Pretrainer:
                     return None
                 self.phase, self.step = self.phase + 1, 0
                 self.save_state()
-        finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
         self.done = True
         self._finish()
         self.save_state()

@@ -12,33 +12,20 @@ A run lives in ``LOG_DIR/<env>_<variant>_s<seed>/``::
       latest.json         pointer to the newest complete checkpoint, written last
     final_model.zip
 
-Every file is written atomically, and ``latest.json`` only after all files of its checkpoint, so a run
-killed at any moment resumes (``--resume``) from its newest complete checkpoint.
-
-Exact resume: a checkpoint is taken between rollouts (after the updates of the last one) at an episode
-boundary: the first rollout start at or after each multiple of ``--checkpoint-freq`` at which every env has
-just finished an episode (with one env: the first episode end after the multiple that is also a rollout end;
-fixed-length episodes whose length ``train_freq`` divides end exactly there). Every reset of training env
-``i`` is seeded from ``(seed, i, episode index)`` (:class:`SeededEpisodes`), and a checkpoint keeps the
-networks, optimizers, replay buffer (with its RNG), step/update/episode counters, the numerical guard's
-counters, the logger's position and pending values, and the torch/numpy/python/action-space RNG states. So
-a run resumed from step N resets its envs into the same episodes and computes the same losses and weights
-as an uninterrupted one (on the CPU, with a fixed seed). When no episode boundary comes within a whole
-``--checkpoint-freq`` after the multiple (episodes of varying length), and at the end of a run that stops
-mid-episode, the checkpoint is taken where the run is: resuming from it ends the episodes in progress (also in
-the replay buffer) and starts new ones, so it continues deterministically but not as the uninterrupted run would.
+Checkpoints (:mod:`vmbrl3_sb3.resume`) are written atomically, ``latest.json`` last, so a run killed
+at any moment resumes (``--resume``) from its newest complete one, exactly when it was taken at an episode
+boundary; Ctrl-C or SIGTERM trains on to the next boundary, checkpoints there and stops (a second one stops
+at once).
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime
-import errno
 import functools
 import inspect
-import json
 import os
 import platform
-import random
 import re
 import shutil
 import sys
@@ -63,13 +50,20 @@ from vmbrl3_sb3.hyperparams import (
     yaml_safe,
 )
 from vmbrl3_sb3.io import atomic_save_npz, atomic_write, atomic_write_bytes
+from vmbrl3_sb3.resume import (
+    CheckpointEveryCallback,
+    latest_checkpoint,
+    latest_step,
+    prune_checkpoints,
+    restore_checkpoint,
+    save_checkpoint,
+    set_pending_logs,
+)
+from vmbrl3_sb3.stopping import StopRequest
 
 RUN_FORMAT = "vmbrl3-run-1"
-CHECKPOINT_FORMAT = "vmbrl3-train-checkpoint-1"
 CONFIG = "config.yml"
 FINAL_MODEL = "final_model.zip"
-CHECKPOINTS = "checkpoints"
-LATEST = "latest.json"
 
 #: ``vmbrl3 train`` settings and their defaults (``hyperparams`` are the ``-p key=value`` overrides).
 DEFAULTS: dict[str, Any] = {
@@ -170,187 +164,6 @@ def _new_config(settings: dict[str, Any], agent: dict[str, Any], env: gym.Env, c
         "versions": _versions(),
         "resumed": [],
     }
-
-
-# ------------------------------------------------------------------------------------------ checkpoints
-
-
-def _rng_state(model: Any) -> dict[str, Any]:
-    np_state = np.random.get_state(legacy=False)
-    np_state["state"]["key"] = np_state["state"]["key"].tolist()
-    cuda = [s.tolist() for s in torch.cuda.get_rng_state_all()] if torch.cuda.is_available() else []
-    return {"torch": torch.get_rng_state().tolist(), "cuda": cuda, "numpy": np_state, "python": list(random.getstate()),
-            "action_space": model.action_space.np_random.bit_generator.state}  # fmt: skip
-
-
-def _set_rng_state(model: Any, state: dict[str, Any]) -> None:
-    torch.set_rng_state(torch.tensor(state["torch"], dtype=torch.uint8))
-    if state["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all([torch.tensor(s, dtype=torch.uint8) for s in state["cuda"]])
-    np_state = state["numpy"]
-    np_state["state"]["key"] = np.asarray(np_state["state"]["key"], dtype=np.uint32)
-    np.random.set_state(np_state)
-    version, internal, gauss = state["python"]
-    random.setstate((version, tuple(internal), gauss))
-    model.action_space.np_random.bit_generator.state = state["action_space"]
-
-
-def _guard_state(guard: Any) -> dict[str, Any]:
-    return {"updates": guard.updates, "consecutive": guard.consecutive, "total_skips": guard.total_skips,
-            "skips": dict(guard.skips), "streak": dict(guard._streak), "last_reason": guard._last_reason}  # fmt: skip
-
-
-def _set_guard_state(guard: Any, state: dict[str, Any]) -> None:
-    guard.updates, guard.consecutive = int(state["updates"]), int(state["consecutive"])
-    guard.total_skips, guard._last_reason = int(state["total_skips"]), str(state["last_reason"])
-    guard.skips.clear()
-    guard.skips.update(state["skips"])
-    guard._streak.clear()
-    guard._streak.update(state["streak"])
-
-
-def _pending_logs(logger: Logger) -> dict[str, Any]:
-    """The values recorded since the logger's last dump (plain ones only), to be dumped after a resume."""
-    plain = (bool, int, float, str, np.generic)
-    keys = [k for k, v in logger.name_to_value.items() if isinstance(v, plain)]
-    return {"values": {k: yaml_safe(logger.name_to_value[k]) for k in keys},
-            "counts": {k: int(logger.name_to_count[k]) for k in keys if k in logger.name_to_count},
-            "excluded": {k: yaml_safe(logger.name_to_excluded[k]) for k in keys if k in logger.name_to_excluded}}
-
-
-def _set_pending_logs(logger: Logger, pending: dict[str, Any]) -> None:
-    logger.name_to_value.update(pending["values"])
-    logger.name_to_count.update(pending["counts"])
-    logger.name_to_excluded.update({k: tuple(v) if isinstance(v, list) else v
-                                    for k, v in pending["excluded"].items()})  # fmt: skip
-
-
-def _next_episodes(env: VecEnv) -> list[int] | None:
-    """Each training env's next episode index (:class:`SeededEpisodes`), or None when they are not wrapped."""
-    try:
-        return [int(n) for n in env.env_method("get_next_episode")]
-    except AttributeError:
-        return None
-
-
-def at_episode_boundary(model: Any) -> bool:
-    """Whether every env has just finished an episode (true before the first step of ``learn``, too)."""
-    starts = model._rollout_starts
-    return starts is None or bool(np.all(starts))
-
-
-def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    """The newest complete checkpoint folder of a run (the one ``latest.json`` names), or None."""
-    pointer = Path(run_dir) / CHECKPOINTS / LATEST
-    if not pointer.is_file():
-        return None
-    folder = pointer.parent / json.loads(pointer.read_text())["dir"]
-    missing = [name for name in ("model.zip", "replay.npz", "state.json") if not (folder / name).is_file()]
-    if missing:
-        raise FileNotFoundError(f"checkpoint {folder} named by {pointer} lacks {', '.join(missing)}")
-    return folder
-
-
-def latest_step(run_dir: str | Path) -> int | None:
-    """The step of the newest complete checkpoint, or None."""
-    pointer = Path(run_dir) / CHECKPOINTS / LATEST
-    return int(json.loads(pointer.read_text())["num_timesteps"]) if pointer.is_file() else None
-
-
-def _prune_checkpoints(run_dir: Path, keep: Path | None) -> None:
-    """Delete every checkpoint folder but ``keep`` (older ones, and half-written ones of a killed run)."""
-    for folder in (run_dir / CHECKPOINTS).glob("step_*"):
-        if folder.is_dir() and (keep is None or folder.name != keep.name):
-            shutil.rmtree(folder, ignore_errors=True)
-
-
-def _csv_format(logger: Logger) -> CSVOutputFormat | None:
-    return next((f for f in logger.output_formats if isinstance(f, CSVOutputFormat)), None)
-
-
-def _csv_rows(logger: Logger) -> int:
-    csv = _csv_format(logger)
-    if csv is None:
-        return 0
-    csv.file.flush()
-    return max(0, len(Path(csv.file.name).read_text().splitlines()) - 1)
-
-
-def save_checkpoint(model: Any, run_dir: Path, evaluation: RunEvalCallback | None) -> Path:
-    """Write a complete resumable state into ``checkpoints/step_<N>/``, then point ``latest.json`` at it."""
-    step = int(model.num_timesteps)
-    folder = run_dir / CHECKPOINTS / f"step_{step:09d}"
-    try:
-        return _write_checkpoint(model, run_dir, folder, step, evaluation)
-    except OSError as err:
-        if err.errno != errno.ENOSPC:
-            raise
-        if latest_step(run_dir) != step:
-            shutil.rmtree(folder, ignore_errors=True)  # the half-written one; frees its space
-        kept = latest_step(run_dir)
-        if kept is None:
-            old = "no earlier checkpoint exists: free space and start the run again"
-        else:
-            old = (f"the previous checkpoint (step {kept}, {run_dir / CHECKPOINTS / LATEST}) is intact: free space, "
-                   f"then `vmbrl3 train --resume {run_dir}` continues from it")
-        raise OSError(errno.ENOSPC, f"disk full while writing checkpoint {folder} (step {step}) on "
-                                    f"{_mount_of(run_dir)}; {old}") from err  # fmt: skip
-
-
-def _mount_of(path: Path) -> str:
-    """The mount point holding ``path`` (where space must be freed)."""
-    path = path.resolve()
-    while not path.is_mount() and path != path.parent:
-        path = path.parent
-    return str(path)
-
-
-def _write_checkpoint(model: Any, run_dir: Path, folder: Path, step: int, evaluation: RunEvalCallback | None) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    atomic_write(folder / "model.zip", model.save)
-    model.save_replay_buffer(folder / "replay.npz")
-    state = {
-        "format": CHECKPOINT_FORMAT,
-        "num_timesteps": step,
-        "n_updates": int(model._n_updates),
-        "episode_num": int(model._episode_num),
-        "at_episode_boundary": at_episode_boundary(model),
-        "next_episodes": _next_episodes(model.env),
-        "guard": _guard_state(model.guard),
-        "rng": _rng_state(model),
-        "evaluation": evaluation.position() if evaluation is not None else None,
-        "logger": {"csv_rows": _csv_rows(model.logger), "pending": _pending_logs(model.logger)},
-    }
-    atomic_write_bytes(folder / "state.json", json.dumps(state).encode())
-    pointer = {"dir": folder.name, "num_timesteps": step, "files": ["model.zip", "replay.npz", "state.json"]}
-    atomic_write_bytes(run_dir / CHECKPOINTS / LATEST, json.dumps(pointer, indent=1).encode())
-    _prune_checkpoints(run_dir, folder)
-    return folder
-
-
-class CheckpointEveryCallback(BaseCallback):
-    """A complete checkpoint (:func:`save_checkpoint`) at the first episode boundary at or after every ``freq`` steps.
-
-    The boundary is a rollout start at which every env has just finished an episode, so that resuming is
-    exact; when none comes within ``freq`` steps after the multiple, the checkpoint is taken there anyway.
-    """
-
-    def __init__(self, run_dir: Path, freq: int, evaluation: RunEvalCallback | None) -> None:
-        super().__init__()
-        self.run_dir, self.freq, self.evaluation = run_dir, freq, evaluation
-        self.next_step = freq
-
-    def _init_callback(self) -> None:
-        self.next_step = (self.model.num_timesteps // self.freq + 1) * self.freq
-
-    def _on_rollout_start(self) -> None:
-        step = self.model.num_timesteps
-        if step >= self.next_step and (at_episode_boundary(self.model) or step >= self.next_step + self.freq):
-            save_checkpoint(self.model, self.run_dir, self.evaluation)
-            self.next_step = (step // self.freq + 1) * self.freq
-
-    def _on_step(self) -> bool:
-        return True
 
 
 class RunEvalCallback(EvalCallback):
@@ -475,7 +288,7 @@ def _clear_outputs(run_dir: Path) -> None:
     for path in [run_dir / "evaluations.npz", run_dir / "progress.csv", run_dir / FINAL_MODEL,
                  *run_dir.glob("events.out.tfevents.*")]:  # fmt: skip
         path.unlink(missing_ok=True)
-    _prune_checkpoints(run_dir, None)
+    prune_checkpoints(run_dir, None)
 
 
 # ------------------------------------------------------------------------------------------ the run
@@ -570,9 +383,10 @@ def train(
                 shutil.rmtree(run_dir, ignore_errors=True)
             raise
         _write_config(run_dir, config)
-        callbacks = _callbacks(run_dir, eval_env, settings, state)
-        _learn(model, run_dir, int(settings["steps"]), CallbackList(callbacks), resumed=checkpoint is not None,
-               progress=sys.stdout.isatty() if progress is None else progress)  # fmt: skip
+        with _stop_request(run_dir, settings) as stop:
+            callbacks = _callbacks(run_dir, eval_env, settings, state, stop)
+            _learn(model, run_dir, int(settings["steps"]), CallbackList(callbacks), resumed=checkpoint is not None,
+                   progress=sys.stdout.isatty() if progress is None else progress)  # fmt: skip
         evaluation = next((c for c in callbacks if isinstance(c, RunEvalCallback)), None)
         atomic_write(run_dir / FINAL_MODEL, model.save)
         if settings["checkpoint_freq"] > 0 and latest_step(run_dir) != model.num_timesteps:
@@ -610,31 +424,19 @@ def _model(run_dir: Path, env: VecEnv, settings: dict[str, Any], agent: dict[str
         model.set_logger(make_logger(run_dir))
         return model, None
     model = VMBRL3.load(checkpoint / "model.zip", env=env, device=settings["device"])
-    model.load_replay_buffer(checkpoint / "replay.npz")
-    model.replay_buffer.end_episodes()  # the envs start new episodes after a resume (a no-op at a boundary)
-    state = json.loads((checkpoint / "state.json").read_text())
-    _set_rng_state(model, state["rng"])
-    if state.get("guard") is not None:
-        _set_guard_state(model.guard, state["guard"])
-    next_episodes = state.get("next_episodes")
-    if next_episodes is not None and len(next_episodes) == env.num_envs:
-        # At a boundary each env's current episode (already reset) is started again, as the uninterrupted run has it.
-        again = 1 if state.get("at_episode_boundary") else 0
-        for i, episode in enumerate(next_episodes):
-            env.env_method("set_next_episode", max(0, int(episode) - again), indices=[i])
-    else:
-        model.env.seed(seed + model.num_timesteps)  # new episodes, seeded by where the run is
+    state = restore_checkpoint(model, checkpoint, seed)
     model.set_logger(make_logger(run_dir, state["logger"]["csv_rows"]))
     if "pending" in state["logger"]:
-        _set_pending_logs(model.logger, state["logger"]["pending"])
+        set_pending_logs(model.logger, state["logger"]["pending"])
     now = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
     config["resumed"].append({"from": model.num_timesteps, "at": now})
     return model, state
 
 
-def _callbacks(run_dir: Path, eval_env: VecEnv, settings: dict[str, Any],
-               state: dict[str, Any] | None) -> list[BaseCallback]:  # fmt: skip
-    """Evaluations (with the imagination strip after each) and checkpoints, continuing from ``state``."""
+def _callbacks(run_dir: Path, eval_env: VecEnv, settings: dict[str, Any], state: dict[str, Any] | None,
+               stop: StopRequest | None) -> list[BaseCallback]:  # fmt: skip
+    """Evaluations (with the imagination strip after each) and checkpoints, continuing from ``state``; a requested
+    ``stop`` checkpoints at the next episode boundary and stops."""
     callbacks: list[BaseCallback] = []
     evaluation = None
     if settings["eval_freq"] > 0:
@@ -648,12 +450,26 @@ def _callbacks(run_dir: Path, eval_env: VecEnv, settings: dict[str, Any],
             evaluation.restore(state["evaluation"])
         callbacks.append(evaluation)
     if settings["checkpoint_freq"] > 0:
-        callbacks.append(CheckpointEveryCallback(run_dir, int(settings["checkpoint_freq"]), evaluation))
+        callbacks.append(CheckpointEveryCallback(run_dir, int(settings["checkpoint_freq"]), evaluation, stop))
     return callbacks
 
 
+def _stop_request(run_dir: Path, settings: dict[str, Any]) -> contextlib.AbstractContextManager[StopRequest | None]:
+    """A :class:`StopRequest` for the run when it checkpoints (else signals stop it at once, as by default)."""
+    if int(settings["checkpoint_freq"]) <= 0:
+        return contextlib.nullcontext(None)
+
+    def notice(name: str) -> str:
+        step = latest_step(run_dir)
+        now = f"from step {step}" if step is not None else "from the start"
+        return (f"vmbrl3 train: {name}: training on to the end of the current episode to write a checkpoint there, "
+                f"then stopping; {name} again stops at once (`--resume` then goes on {now})")  # fmt: skip
+
+    return StopRequest(notice)
+
+
 def _learn(model: Any, run_dir: Path, steps: int, callback: BaseCallback, resumed: bool, progress: bool) -> None:
-    """``learn`` up to ``steps`` in all; on Ctrl-C say where ``--resume`` would go on from."""
+    """``learn`` up to ``steps`` in all; on Ctrl-C / SIGTERM say where ``--resume`` would go on from."""
     remaining = steps - int(model.num_timesteps)
     if remaining <= 0:
         print(f"{run_dir} has already run {model.num_timesteps} of {steps} steps; raise --steps to train on",

@@ -1,0 +1,290 @@
+"""Resumable checkpoints of a ``vmbrl3 train`` run: what one keeps, when one is taken, how a run restores one.
+
+A checkpoint is a folder ``checkpoints/step_<N>/`` (``model.zip``: networks, optimizers, counters;
+``replay.npz``; ``state.json``: RNG states, logger and evaluation positions) and ``checkpoints/latest.json``,
+the pointer to the newest complete one, written last. Every file is written atomically, so a run killed at
+any moment resumes from its newest complete checkpoint.
+
+Exact resume: a checkpoint is taken between rollouts (after the updates of the last one) at an episode
+boundary: the first rollout start at or after each multiple of ``--checkpoint-freq`` at which every env has
+just finished an episode (with one env: the first episode end after the multiple that is also a rollout end;
+fixed-length episodes whose length ``train_freq`` divides end exactly there). Every reset of training env
+``i`` is seeded from ``(seed, i, episode index)`` (:class:`~vmbrl3_sb3.envs.SeededEpisodes`), and a
+checkpoint keeps the networks, optimizers, replay buffer (with its RNG), step/update/episode counters, the
+numerical guard's counters, the logger's position and pending values, and the torch/numpy/python/action-space
+RNG states. So a run resumed from step N resets its envs into the same episodes and computes the same losses
+and weights as an uninterrupted one (on the CPU, with a fixed seed). When no episode boundary comes within a
+whole ``--checkpoint-freq`` after the multiple (episodes of varying length), and at the end of a run that
+stops mid-episode, the checkpoint is taken where the run is: resuming from it ends the episodes in progress
+(also in the replay buffer) and starts new ones, so it continues deterministically but not as the
+uninterrupted run would.
+
+On Ctrl-C or SIGTERM (:class:`~vmbrl3_sb3.stopping.StopRequest`) the run trains on to the next episode
+boundary, at most until every env has finished the episode it is in, writes a checkpoint there and stops; so
+a stopped run loses no work and still resumes exactly. A second signal stops at once (the newest periodic
+checkpoint is where it goes on from).
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import random
+import shutil
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import CSVOutputFormat, Logger
+from stable_baselines3.common.vec_env import VecEnv
+
+from vmbrl3_sb3.hyperparams import yaml_safe
+from vmbrl3_sb3.io import atomic_write, atomic_write_bytes
+from vmbrl3_sb3.stopping import StopRequest
+
+CHECKPOINT_FORMAT = "vmbrl3-train-checkpoint-1"
+CHECKPOINTS = "checkpoints"
+LATEST = "latest.json"
+FILES = ("model.zip", "replay.npz", "state.json")
+
+
+class Evaluation(Protocol):
+    """What a checkpoint needs of the evaluation callback: its position (evaluations so far, call counter)."""
+
+    def position(self) -> dict[str, Any]: ...
+
+
+def _rng_state(model: Any) -> dict[str, Any]:
+    np_state = np.random.get_state(legacy=False)
+    np_state["state"]["key"] = np_state["state"]["key"].tolist()
+    cuda = [s.tolist() for s in torch.cuda.get_rng_state_all()] if torch.cuda.is_available() else []
+    return {"torch": torch.get_rng_state().tolist(), "cuda": cuda, "numpy": np_state, "python": list(random.getstate()),
+            "action_space": model.action_space.np_random.bit_generator.state}  # fmt: skip
+
+
+def _set_rng_state(model: Any, state: dict[str, Any]) -> None:
+    torch.set_rng_state(torch.tensor(state["torch"], dtype=torch.uint8))
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([torch.tensor(s, dtype=torch.uint8) for s in state["cuda"]])
+    np_state = state["numpy"]
+    np_state["state"]["key"] = np.asarray(np_state["state"]["key"], dtype=np.uint32)
+    np.random.set_state(np_state)
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    model.action_space.np_random.bit_generator.state = state["action_space"]
+
+
+def _guard_state(guard: Any) -> dict[str, Any]:
+    return {"updates": guard.updates, "consecutive": guard.consecutive, "total_skips": guard.total_skips,
+            "skips": dict(guard.skips), "streak": dict(guard._streak), "last_reason": guard._last_reason}  # fmt: skip
+
+
+def _set_guard_state(guard: Any, state: dict[str, Any]) -> None:
+    guard.updates, guard.consecutive = int(state["updates"]), int(state["consecutive"])
+    guard.total_skips, guard._last_reason = int(state["total_skips"]), str(state["last_reason"])
+    guard.skips.clear()
+    guard.skips.update(state["skips"])
+    guard._streak.clear()
+    guard._streak.update(state["streak"])
+
+
+def _pending_logs(logger: Logger) -> dict[str, Any]:
+    """The values recorded since the logger's last dump (plain ones only), to be dumped after a resume."""
+    plain = (bool, int, float, str, np.generic)
+    keys = [k for k, v in logger.name_to_value.items() if isinstance(v, plain)]
+    return {"values": {k: yaml_safe(logger.name_to_value[k]) for k in keys},
+            "counts": {k: int(logger.name_to_count[k]) for k in keys if k in logger.name_to_count},
+            "excluded": {k: yaml_safe(logger.name_to_excluded[k]) for k in keys if k in logger.name_to_excluded}}
+
+
+def set_pending_logs(logger: Logger, pending: dict[str, Any]) -> None:
+    logger.name_to_value.update(pending["values"])
+    logger.name_to_count.update(pending["counts"])
+    logger.name_to_excluded.update({k: tuple(v) if isinstance(v, list) else v
+                                    for k, v in pending["excluded"].items()})  # fmt: skip
+
+
+def _next_episodes(env: VecEnv) -> list[int] | None:
+    """Each training env's next episode index (:class:`SeededEpisodes`), or None when they are not wrapped."""
+    try:
+        return [int(n) for n in env.env_method("get_next_episode")]
+    except AttributeError:
+        return None
+
+
+def at_episode_boundary(model: Any) -> bool:
+    """Whether every env has just finished an episode (true before the first step of ``learn``, too)."""
+    starts = model._rollout_starts
+    return starts is None or bool(np.all(starts))
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    """The newest complete checkpoint folder of a run (the one ``latest.json`` names), or None."""
+    pointer = Path(run_dir) / CHECKPOINTS / LATEST
+    if not pointer.is_file():
+        return None
+    folder = pointer.parent / json.loads(pointer.read_text())["dir"]
+    missing = [name for name in FILES if not (folder / name).is_file()]
+    if missing:
+        raise FileNotFoundError(f"checkpoint {folder} named by {pointer} lacks {', '.join(missing)}")
+    return folder
+
+
+def latest_step(run_dir: str | Path) -> int | None:
+    """The step of the newest complete checkpoint, or None."""
+    pointer = Path(run_dir) / CHECKPOINTS / LATEST
+    return int(json.loads(pointer.read_text())["num_timesteps"]) if pointer.is_file() else None
+
+
+def prune_checkpoints(run_dir: Path, keep: Path | None) -> None:
+    """Delete every checkpoint folder but ``keep`` (older ones, and half-written ones of a killed run)."""
+    for folder in (run_dir / CHECKPOINTS).glob("step_*"):
+        if folder.is_dir() and (keep is None or folder.name != keep.name):
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+def _csv_format(logger: Logger) -> CSVOutputFormat | None:
+    return next((f for f in logger.output_formats if isinstance(f, CSVOutputFormat)), None)
+
+
+def _csv_rows(logger: Logger) -> int:
+    csv = _csv_format(logger)
+    if csv is None:
+        return 0
+    csv.file.flush()
+    return max(0, len(Path(csv.file.name).read_text().splitlines()) - 1)
+
+
+def save_checkpoint(model: Any, run_dir: Path, evaluation: Evaluation | None) -> Path:
+    """Write a complete resumable state into ``checkpoints/step_<N>/``, then point ``latest.json`` at it."""
+    step = int(model.num_timesteps)
+    folder = run_dir / CHECKPOINTS / f"step_{step:09d}"
+    try:
+        return _write_checkpoint(model, run_dir, folder, step, evaluation)
+    except OSError as err:
+        if err.errno != errno.ENOSPC:
+            raise
+        if latest_step(run_dir) != step:
+            shutil.rmtree(folder, ignore_errors=True)  # the half-written one; frees its space
+        kept = latest_step(run_dir)
+        if kept is None:
+            old = "no earlier checkpoint exists: free space and start the run again"
+        else:
+            old = (f"the previous checkpoint (step {kept}, {run_dir / CHECKPOINTS / LATEST}) is intact: free space, "
+                   f"then `vmbrl3 train --resume {run_dir}` continues from it")
+        raise OSError(errno.ENOSPC, f"disk full while writing checkpoint {folder} (step {step}) on "
+                                    f"{_mount_of(run_dir)}; {old}") from err  # fmt: skip
+
+
+def _mount_of(path: Path) -> str:
+    """The mount point holding ``path`` (where space must be freed)."""
+    path = path.resolve()
+    while not path.is_mount() and path != path.parent:
+        path = path.parent
+    return str(path)
+
+
+def _write_checkpoint(model: Any, run_dir: Path, folder: Path, step: int, evaluation: Evaluation | None) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write(folder / "model.zip", model.save)
+    model.save_replay_buffer(folder / "replay.npz")
+    state = {
+        "format": CHECKPOINT_FORMAT,
+        "num_timesteps": step,
+        "n_updates": int(model._n_updates),
+        "episode_num": int(model._episode_num),
+        "at_episode_boundary": at_episode_boundary(model),
+        "next_episodes": _next_episodes(model.env),
+        "guard": _guard_state(model.guard),
+        "rng": _rng_state(model),
+        "evaluation": evaluation.position() if evaluation is not None else None,
+        "logger": {"csv_rows": _csv_rows(model.logger), "pending": _pending_logs(model.logger)},
+    }
+    atomic_write_bytes(folder / "state.json", json.dumps(state).encode())
+    pointer = {"dir": folder.name, "num_timesteps": step, "files": list(FILES)}
+    atomic_write_bytes(run_dir / CHECKPOINTS / LATEST, json.dumps(pointer, indent=1).encode())
+    prune_checkpoints(run_dir, folder)
+    return folder
+
+
+class CheckpointEveryCallback(BaseCallback):
+    """A complete checkpoint (:func:`save_checkpoint`) at the first episode boundary at or after every ``freq`` steps,
+    and, once ``stop`` was requested, at the next boundary, after which it stops the run.
+
+    The boundary is a rollout start at which every env has just finished an episode, so that resuming is
+    exact; when none comes within ``freq`` steps after the multiple, the checkpoint is taken there anyway, and
+    a requested stop takes it once every env has finished the episode it was in when the stop came.
+
+    :param run_dir: the run folder (checkpoints go to ``run_dir/checkpoints/``).
+    :param freq: agent steps between periodic checkpoints (> 0).
+    :param evaluation: the run's evaluation callback, whose position the checkpoint keeps (or None).
+    :param stop: the run's :class:`~vmbrl3_sb3.stopping.StopRequest` (or None: signals stop the run at once).
+    """
+
+    def __init__(self, run_dir: Path, freq: int, evaluation: Evaluation | None,
+                 stop: StopRequest | None = None) -> None:  # fmt: skip
+        super().__init__()
+        self.run_dir, self.freq, self.evaluation, self.stop = run_dir, freq, evaluation, stop
+        self.next_step = freq
+        self._episodes_at_stop: list[int] | None = None
+
+    def _init_callback(self) -> None:
+        self.next_step = (self.model.num_timesteps // self.freq + 1) * self.freq
+
+    def _on_rollout_start(self) -> None:
+        step = self.model.num_timesteps
+        if self.stop is not None and self.stop.requested:
+            if at_episode_boundary(self.model) or self._episode_ended_since_stop():
+                save_checkpoint(self.model, self.run_dir, self.evaluation)
+                self.stop.stop()
+            return
+        if step >= self.next_step and (at_episode_boundary(self.model) or step >= self.next_step + self.freq):
+            save_checkpoint(self.model, self.run_dir, self.evaluation)
+            self.next_step = (step // self.freq + 1) * self.freq
+
+    def _episode_ended_since_stop(self) -> bool:
+        """Whether every env has begun a new episode since the first rollout start after the stop request."""
+        now = _episodes_begun(self.model)
+        if self._episodes_at_stop is None:
+            self._episodes_at_stop = now
+            return False
+        return all(n > s for n, s in zip(now, self._episodes_at_stop, strict=True))
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def _episodes_begun(model: Any) -> list[int]:
+    """Per env, the episodes begun so far (:class:`SeededEpisodes`' counters; else the run's episode count)."""
+    episodes = _next_episodes(model.env)
+    return episodes if episodes is not None else [int(model._episode_num)] * model.env.num_envs
+
+
+def restore_checkpoint(model: Any, checkpoint: Path, seed: int) -> dict[str, Any]:
+    """Load ``checkpoint``'s replay buffer, RNG and guard states into ``model`` (loaded from its ``model.zip``) and
+    point its envs at the episodes the uninterrupted run would reset into; returns the checkpoint's state.json
+    (the logger and evaluation positions are the caller's to restore)."""
+    model.load_replay_buffer(checkpoint / "replay.npz")
+    model.replay_buffer.end_episodes()  # the envs start new episodes after a resume (a no-op at a boundary)
+    state = json.loads((checkpoint / "state.json").read_text())
+    _set_rng_state(model, state["rng"])
+    if state.get("guard") is not None:
+        _set_guard_state(model.guard, state["guard"])
+    env = model.env
+    next_episodes = state.get("next_episodes")
+    if next_episodes is not None and len(next_episodes) == env.num_envs:
+        # At a boundary each env's current episode (already reset) is started again, as the uninterrupted run has it.
+        again = 1 if state.get("at_episode_boundary") else 0
+        for i, episode in enumerate(next_episodes):
+            env.env_method("set_next_episode", max(0, int(episode) - again), indices=[i])
+    else:
+        env.seed(seed + model.num_timesteps)  # new episodes, seeded by where the run is
+    return state
+
+
+__all__ = [
+    "CHECKPOINTS", "CheckpointEveryCallback", "Evaluation", "at_episode_boundary", "latest_checkpoint", "latest_step",
+    "prune_checkpoints", "restore_checkpoint", "save_checkpoint", "set_pending_logs",
+]  # fmt: skip
