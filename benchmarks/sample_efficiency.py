@@ -42,6 +42,7 @@ import fcntl
 import io
 import json
 import os
+import re
 import shlex
 import signal
 import subprocess
@@ -414,6 +415,28 @@ def frames_to_target(frames: np.ndarray, mean: np.ndarray, target: float) -> flo
     return float(frames[reached[0]]) if len(reached) else None
 
 
+def pace(invocations: list[dict[str, Any]], steps: int) -> list[dict[str, Any]]:
+    """A run's wall time per agent step for each ``OMP_NUM_THREADS`` its invocations ran with (from their commands),
+    and what the whole run of ``steps`` would take at that pace. Work redone after a stop (from the checkpoint on)
+    counts in the wall time but not in the steps, so a stopped-and-resumed pace is a little slow."""
+    groups: dict[int | None, list[float]] = {}
+    for invocation in invocations:
+        match = re.match(r"OMP_NUM_THREADS=(\d+) ", invocation.get("command") or "")
+        threads = int(match.group(1)) if match else None
+        done = int(invocation.get("steps_after") or 0) - int(invocation.get("steps_before") or 0)
+        total = groups.setdefault(threads, [0.0, 0.0, 0.0])  # steps, wall seconds, invocations
+        total[0] += max(done, 0)
+        total[1] += float(invocation["wall_seconds"])
+        total[2] += 1
+    rows = []
+    for threads, (done, wall, count) in sorted(groups.items(), key=lambda item: (item[0] is None, item[0] or 0)):
+        per_step = wall / done if done > 0 else None
+        rows.append({"threads": threads, "invocations": int(count), "steps": int(done), "wall_seconds": round(wall, 1),
+                     "seconds_per_1000_steps": None if per_step is None else round(1000 * per_step, 1),
+                     "run_seconds_at_this_pace": None if per_step is None else round(per_step * steps)})  # fmt: skip
+    return rows
+
+
 def _run_statuses(runs_dir: Path, plan: list[tuple[str, str, int]], steps: int,
                   ledger: dict[str, Any]) -> tuple[list[dict[str, Any]], dict[str, Path]]:  # fmt: skip
     """Per-run status of the plan and of every other run folder found; also the folders that have a config."""
@@ -455,6 +478,7 @@ def _run_statuses(runs_dir: Path, plan: list[tuple[str, str, int]], steps: int,
             "log": str(runs_dir / LOGS / f"{name}.log") if invocations else None,
             "status": status, "complete": complete, "steps_done": _steps_done(run_dir), "steps_target": target,
             "wall_seconds": round(sum(i["wall_seconds"] for i in invocations), 1) if invocations else None,
+            "pace": pace(invocations, target),
             "invocations": len(invocations), "last_exit_code": code, "stopped_by": last.get("stopped_by"),
             "error_tail": last.get("error_tail") if failed else None, "train_command": last.get("command"),
         })  # fmt: skip

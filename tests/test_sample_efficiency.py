@@ -15,7 +15,7 @@ import pytest
 import yaml
 
 import benchmarks.sample_efficiency as se
-from benchmarks.sample_efficiency import StudyLock, StudyLocked, main, planned_runs
+from benchmarks.sample_efficiency import StudyLock, StudyLocked, main, pace, planned_runs
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["--size", "tiny", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
@@ -105,6 +105,24 @@ def test_aggregation_frames_to_target_and_ratio(tmp_path, capsys):
     assert out.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_pace_per_thread_count():
+    """Wall time per agent step for each OMP_NUM_THREADS; a stopped invocation that redid work adds seconds only."""
+    invocations = [
+        {"command": "OMP_NUM_THREADS=1 python -m vmbrl3_sb3.cli train", "wall_seconds": 100.0, "steps_before": 0,
+         "steps_after": 1000},
+        {"command": "OMP_NUM_THREADS=2 python -m vmbrl3_sb3.cli train", "wall_seconds": 60.0, "steps_before": 1000,
+         "steps_after": 2000},
+        {"command": "OMP_NUM_THREADS=2 python -m vmbrl3_sb3.cli train", "wall_seconds": 10.0, "steps_before": 2000,
+         "steps_after": 2000},
+    ]  # fmt: skip
+    one, two = pace(invocations, 4000)
+    assert one == {"threads": 1, "invocations": 1, "steps": 1000, "wall_seconds": 100.0,
+                   "seconds_per_1000_steps": 100.0, "run_seconds_at_this_pace": 400}  # fmt: skip
+    assert two == {"threads": 2, "invocations": 2, "steps": 1000, "wall_seconds": 70.0,
+                   "seconds_per_1000_steps": 70.0, "run_seconds_at_this_pace": 280}  # fmt: skip
+    assert pace([], 4000) == []
+
+
 def test_seed_major_order():
     assert planned_runs(["A", "B"], ["vmbrl3", "scratch"], [0, 1])[:4] == [
         ("A", "vmbrl3", 0), ("A", "scratch", 0), ("B", "vmbrl3", 0), ("B", "scratch", 0)]  # fmt: skip
@@ -164,6 +182,7 @@ def test_tiny_study_stops_at_time_limit_resumes_and_skips_finished(tmp_path, tin
     for run in report["runs"]:
         assert run["complete"] and run["steps_done"] == 200 and run["last_exit_code"] == 0 and run["wall_seconds"] > 0
         assert "OMP_NUM_THREADS=1 python -m vmbrl3_sb3.cli train" in run["train_command"]
+        assert [(p["threads"], p["invocations"], p["steps"]) for p in run["pace"]] == [(1, run["invocations"], 200)]
     logs = {p.name: p.read_bytes() for p in (runs / "logs").iterdir()}
     assert b"final model:" in logs[f"{first}.log"] and b"final model:" in logs[f"{second}.log"]
 
