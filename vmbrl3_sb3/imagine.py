@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from vmbrl3_sb3.io import atomic_write_bytes
+from vmbrl3_sb3.images import to_uint8, write_png
 from vmbrl3_sb3.nets.rssm import State
 
 
@@ -68,7 +68,7 @@ def imagine(model: Any, frames: np.ndarray, actions: np.ndarray, context: int) -
         feats.append(state.feat())
     predicted = torch.cat([tc.representation(posterior.feat()), tc.representation(torch.stack(feats, 1))], 1)
     images = policy.encoder.decode(predicted[0])
-    return (images.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+    return to_uint8(images)
 
 
 def make_strip(observed: np.ndarray, imagined: np.ndarray, context: int) -> np.ndarray:
@@ -95,16 +95,6 @@ def imagination_strip(
     return make_strip(frames, imagine(model, frames, actions, context), context)
 
 
-def write_png(path: str | Path, image: np.ndarray) -> Path:
-    """Write an (H, W, 3) RGB uint8 image as PNG, atomically."""
-    import cv2
-
-    ok, data = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]))
-    if not ok:
-        raise ValueError(f"cannot encode a {image.shape} image as PNG")
-    return atomic_write_bytes(path, data.tobytes())
-
-
 def run_imagine(model_path: str | Path, env_id: str | None, out: str | Path, context: int = 5, horizon: int = 15,
                 seed: int = 0, device: str = "auto") -> Path:  # fmt: skip
     """``vmbrl3 imagine``: write the strip of the model at ``model_path`` in ``env_id`` as a PNG."""
@@ -120,4 +110,4 @@ def run_imagine(model_path: str | Path, env_id: str | None, out: str | Path, con
     return path
 
 
-__all__ = ["imagination_strip", "imagine", "make_strip", "rollout", "run_imagine", "write_png"]
+__all__ = ["imagination_strip", "imagine", "make_strip", "rollout", "run_imagine"]

@@ -48,6 +48,8 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from vmbrl3_sb3.allocator import keep_freed_memory
 from vmbrl3_sb3.checkpoint import load_pretrained, model_config, save_pretrained
 from vmbrl3_sb3.data import FrameDataset, SequenceDataset, VideoFolder
+from vmbrl3_sb3.images import grid as image_grid
+from vmbrl3_sb3.images import to_uint8, write_png
 from vmbrl3_sb3.io import atomic_write, atomic_write_bytes
 from vmbrl3_sb3.nets.encoders import ENCODER_KINDS, Encoder, make_encoder
 from vmbrl3_sb3.presets import PRESETS, get_preset
@@ -200,34 +202,6 @@ def _param_hash(*modules: nn.Module | None) -> str:
                 digest.update(name.encode())
                 digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
     return digest.hexdigest()
-
-
-def _png(image: np.ndarray) -> bytes:
-    """An (H, W, 3) uint8 RGB image as PNG bytes."""
-    import cv2
-
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    return buf.tobytes()
-
-
-def _to_uint8(images: torch.Tensor) -> np.ndarray:
-    """(N, 3, H, W) in [0, 1] or uint8 -> (N, H, W, 3) uint8."""
-    if images.dtype != torch.uint8:
-        images = (images.clamp(0, 1) * 255).round().to(torch.uint8)
-    return images.permute(0, 2, 3, 1).cpu().numpy()
-
-
-def _grid(rows: list[np.ndarray], pad: int = 2) -> np.ndarray:
-    """Rows of (N, H, W, 3) images -> one image with ``pad`` white pixels between cells."""
-    n, h, w = max(len(r) for r in rows), rows[0].shape[1], rows[0].shape[2]
-    out = np.full((len(rows) * (h + pad) + pad, n * (w + pad) + pad, 3), 255, np.uint8)
-    for i, row in enumerate(rows):
-        for j, img in enumerate(row):
-            y, x = pad + i * (h + pad), pad + j * (w + pad)
-            out[y : y + h, x : x + w] = img
-    return out
 
 
 def command_line(argv: Sequence[str] | None = None, given: str | None = None) -> str:
@@ -511,7 +485,7 @@ class Pretrainer:
         pixel_mask = mask.view(-1, 1, grid, grid).float()
         pixel_mask = nn.functional.interpolate(pixel_mask, size=frames.shape[-2:], mode="nearest").bool()
         masked = torch.where(pixel_mask, torch.full_like(frames, 128), frames)
-        image = _grid([_to_uint8(frames), _to_uint8(masked), _to_uint8(recon)])
+        image = image_grid([to_uint8(frames), to_uint8(masked), to_uint8(recon)])
         self._save_png("mae_recon.png", image)
 
     def _open_loop_png(self, windows: torch.Tensor) -> None:
@@ -524,14 +498,14 @@ class Pretrainer:
         blank = np.zeros((1, *windows.shape[-2:], 3), np.uint8)
         rows = []
         for b in range(len(windows)):
-            rows.append(_to_uint8(windows[b, cols]))
-            rows.append(_to_uint8(decode(tokens[b, cols])))
-            rows.append(np.concatenate([blank if c < context else _to_uint8(decode(pred[b, c - context][None]))
+            rows.append(to_uint8(windows[b, cols]))
+            rows.append(to_uint8(decode(tokens[b, cols])))
+            rows.append(np.concatenate([blank if c < context else to_uint8(decode(pred[b, c - context][None]))
                                         for c in cols]))  # fmt: skip
-        self._save_png("open_loop.png", _grid(rows))
+        self._save_png("open_loop.png", image_grid(rows))
 
     def _save_png(self, name: str, image: np.ndarray) -> None:
-        atomic_write_bytes(self.log_dir / name, _png(image))
+        write_png(self.log_dir / name, image)
         self.writer.add_image(name.removesuffix(".png"), image, self.total_step, dataformats="HWC")
 
     @property

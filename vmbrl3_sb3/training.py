@@ -229,7 +229,8 @@ class ImaginationCallback(BaseCallback):
         self.env: gym.Env | None = None
 
     def _on_step(self) -> bool:
-        from vmbrl3_sb3.imagine import imagination_strip, write_png
+        from vmbrl3_sb3.images import write_png
+        from vmbrl3_sb3.imagine import imagination_strip
 
         if self.env is None:
             self.env = make_env(self.env_id)
