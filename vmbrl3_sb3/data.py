@@ -226,6 +226,7 @@ class VideoFolder:
 
     @property
     def num_frames(self) -> int:
+        """Frames of all videos together."""
         return int(self.offsets[-1])
 
     def frames(self, index: int) -> np.ndarray:

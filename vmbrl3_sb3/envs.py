@@ -118,6 +118,8 @@ class SeededEpisodes(gym.Wrapper):
 
 
 def monitored_env(env_id: str, seed: int | None = None, index: int = 0) -> gym.Env:
+    """``env_id`` with success tracking (:class:`AnySuccess`) in SB3's ``Monitor``; with ``seed`` its resets are
+    seeded per episode (:class:`SeededEpisodes`, env ``index`` of a vectorised set)."""
     env: gym.Env = AnySuccess(make_env(env_id))
     if seed is not None:
         env = SeededEpisodes(env, seed, index)

@@ -44,6 +44,7 @@ class Curve:
 
     @property
     def final(self) -> float:
+        """The last evaluation's score."""
         return float(self.scores[-1])
 
 

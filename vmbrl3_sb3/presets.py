@@ -56,6 +56,7 @@ class SizePreset:
     patch_size: int = 8
 
     def to_dict(self) -> dict:
+        """The preset's fields as a plain dict (for configs and checkpoints)."""
         return dataclasses.asdict(self)
 
 

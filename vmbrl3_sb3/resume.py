@@ -100,6 +100,8 @@ def _pending_logs(logger: Logger) -> dict[str, Any]:
 
 
 def set_pending_logs(logger: Logger, pending: dict[str, Any]) -> None:
+    """Put a checkpoint's not-yet-dumped logger values back, so the next dump writes the row the uninterrupted run
+    would have written."""
     logger.name_to_value.update(pending["values"])
     logger.name_to_count.update(pending["counts"])
     logger.name_to_excluded.update({k: tuple(v) if isinstance(v, list) else v

@@ -152,6 +152,7 @@ class TaskConditionalModel(nn.Module):
         self.continuation = mlp(feat, 1, preset.mlp_units, preset.mlp_layers) if use_continuation else None
 
     def predict_reward(self, feat: torch.Tensor) -> torch.Tensor:
+        """Predicted reward of a model state's features, (..., F) -> (...)."""
         return self.reward(feat).squeeze(-1)
 
     def predict_continuation(self, feat: torch.Tensor) -> torch.Tensor:
@@ -211,9 +212,12 @@ class WorldModel(nn.Module):
 
     @property
     def stacked(self) -> bool:
+        """Whether a task-agnostic model sits under this one (the VMBRL3 stack; False for ``naive_finetune``)."""
         return self.task_agnostic is not None
 
     def embed(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Encoder tokens (..., L, D) -> the posterior's embedding (..., E), by the task-agnostic model's token
+        encoder when stacked (one token encoder for both models), else by this model's own."""
         encoder = self.task_agnostic.token_encoder if self.stacked else self.token_encoder
         return encoder(tokens)
 

@@ -70,6 +70,7 @@ def registry() -> dict[str, dict[str, Any]]:
 
 
 def sha256_of(path: str | Path) -> str:
+    """The hex sha256 of a file, read 1 MiB at a time."""
     digest = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -78,6 +79,7 @@ def sha256_of(path: str | Path) -> str:
 
 
 def build_hint(entry: dict[str, Any]) -> str:
+    """The registry entry's commands that rebuild its checkpoint, one indented line each."""
     commands = entry.get("commands") or []
     return "\n".join(f"  {c}" for c in commands) or "  (the registry gives no command)"
 

@@ -85,6 +85,7 @@ def init_linear(module: nn.Module) -> None:
 
 
 def param_count(module: nn.Module) -> int:
+    """Number of parameters of ``module``."""
     return sum(p.numel() for p in module.parameters())
 
 

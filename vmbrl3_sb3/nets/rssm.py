@@ -33,6 +33,7 @@ class State(NamedTuple):
         return torch.cat([self.deter, self.stoch.flatten(-2)], -1)
 
     def detach(self) -> State:
+        """The same state cut from the autograd graph."""
         return State(self.deter.detach(), self.stoch.detach())
 
     def flatten(self) -> State:
@@ -95,9 +96,11 @@ class RSSM(nn.Module):
 
     @property
     def feat_dim(self) -> int:
+        """Size of :meth:`State.feat`: deterministic plus flattened one-hot stochastic state."""
         return self.deter_dim + self.stoch * self.classes
 
     def initial(self, batch: int, device: torch.device | str | None = None) -> State:
+        """The all-zero state of ``batch`` sequences: deter (B, H), stoch (B, S, C)."""
         device = device or self.gru.weight_hh.device
         return State(
             torch.zeros(batch, self.deter_dim, device=device),
@@ -135,9 +138,12 @@ class RSSM(nn.Module):
         return self.gru(self.img_in(x), prev.deter)
 
     def prior_logits(self, deter: torch.Tensor) -> torch.Tensor:
+        """Logits of the prior p(z_t | h_t): (..., H) -> (..., S, C)."""
         return self._logits(self.prior_net(deter))
 
     def posterior_logits(self, deter: torch.Tensor, x_proj: torch.Tensor) -> torch.Tensor:
+        """Logits of the posterior q(z_t | h_t, x_t) from the deterministic state and the projected input:
+        (..., H), (..., hidden) -> (..., S, C)."""
         return self._logits(self.post_out(self.post_h(deter) + x_proj))
 
     def obs_step(
