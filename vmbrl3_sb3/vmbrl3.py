@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import io
 import warnings
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
@@ -443,7 +444,8 @@ class VMBRL3(OffPolicyAlgorithm):
                              progress_bar)
 
     # -- saving and loading ---------------------------------------------------------------------------
-    def save(self, path, exclude=None, include=None) -> None:  # type: ignore[override]
+    def save(self, path: safe_zip.PathOrFile, exclude: Iterable[str] | None = None,  # type: ignore[override]
+             include: Iterable[str] | None = None) -> None:  # fmt: skip
         """SB3's zip plus a pickle-free copy of every pickled value, written atomically."""
         buffer = io.BytesIO()
         super().save(buffer, exclude, include)
@@ -452,7 +454,7 @@ class VMBRL3(OffPolicyAlgorithm):
     @classmethod
     def load(  # type: ignore[override]
         cls: type[SelfVMBRL3],
-        path,
+        path: safe_zip.PathOrFile,
         env: GymEnv | None = None,
         device: torch.device | str = "auto",
         custom_objects: dict[str, Any] | None = None,
