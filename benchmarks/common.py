@@ -81,8 +81,9 @@ def _cpu_times() -> list[int] | None:
 
 
 def _own_cpu_seconds() -> float:
+    """CPU seconds of this process and of its children that have been waited for (a study's training runs)."""
     times = os.times()
-    return times.user + times.system
+    return times.user + times.system + times.children_user + times.children_system
 
 
 class StealMeter:
@@ -91,7 +92,8 @@ class StealMeter:
     ``fraction``: share of all CPUs' time stolen by the hypervisor (a virtual CPU wanted to run,
     the host ran something else; it slows timings without showing in ``ps``), 0..1 (0.5 on 2 cores
     is one core's worth). ``seconds``: the stolen CPU-seconds. ``others_fraction``: share of all
-    CPUs' time that other processes of this machine used. All are ``None`` without /proc/stat.
+    CPUs' time that other processes of this machine used (not this one, nor its children that ended and
+    were waited for inside the block). All are ``None`` without /proc/stat.
 
     Example::
 

@@ -674,7 +674,6 @@ def main() -> int:
         wall = time.monotonic() - wall
     times = os.times()
     child_cpu = (times.children_user - children.children_user) + (times.children_system - children.children_system)
-    cpus = os.cpu_count() or 1
     memory = soak.memory_report()
     kills_ok = len(soak.kills) == args.kills and all(k["passed"] for k in soak.kills)
     final_ok = bool(final["files"] and final["files"]["ok"] and final["exit_code"] == 130
@@ -715,10 +714,7 @@ def main() -> int:
             packages=("torch", "numpy", "mujoco", "dm-control", "gymnasium", "stable-baselines3")
         ),  # fmt: skip
         **steal.as_dict(),
-        "training_cpu_seconds": round(child_cpu, 1),
-        "others_cpu_fraction_without_training": None
-        if steal.others_fraction is None
-        else round(max(0.0, steal.others_fraction - child_cpu / (wall * cpus)), 4),  # fmt: skip
+        "training_cpu_seconds": round(child_cpu, 1),  # others_cpu_fraction leaves the (waited-for) training out
         "seconds": round(wall, 1),
         "settings": settings,
         "all_passed": all(checks.values()),

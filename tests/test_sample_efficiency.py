@@ -5,6 +5,7 @@ import fcntl
 import json
 import os
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -423,3 +424,13 @@ def test_tiny_study_two_workers_time_limit_stops_both_and_resumes(tmp_path, tiny
     for run in report["runs"]:
         assert run["complete"] and run["steps_done"] == 200 and run["last_exit_code"] == 0
     assert report["sessions"][-1]["stopped_by"] is None and report["sessions"][-1]["workers"] == 2
+
+
+def test_steal_meter_counts_waited_children_as_ours():
+    """A study's training runs are its children: their CPU time is not "other processes" in the session's steal."""
+    from benchmarks.common import _own_cpu_seconds
+
+    before = _own_cpu_seconds()
+    burn = "import time\nend = time.process_time() + 0.4\nwhile time.process_time() < end: pass"
+    subprocess.run([sys.executable, "-c", burn], check=True)
+    assert _own_cpu_seconds() - before >= 0.4
