@@ -65,7 +65,8 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     a("--eval-freq", type=int, default=from_cfg, help="evaluate every F env steps, 0: never (default 10000)")
     a("--eval-episodes", type=int, default=from_cfg, help="episodes per evaluation (default 5)")
     a("--checkpoint-freq", type=int, default=from_cfg,
-      help="write a resumable checkpoint every C env steps, 0: never (default 25000)")
+      help="write a resumable checkpoint every C env steps, 0: never (default 25000); Ctrl-C / SIGTERM then "
+      "train on to the episode end and checkpoint there (a second one stops at once)")
     a("--resume", nargs="?", const=True, default=None, metavar="RUN_DIR",
       help="continue RUN_DIR, or the run the other flags name (a new one if none), from its newest checkpoint")
     a("--device", default=from_cfg, help="auto (CUDA when present), cpu, cuda, ... (default auto)")
