@@ -8,10 +8,9 @@ study can stop (``--time-limit``, Ctrl-C, SIGTERM) and go on later by running th
 
 ``--workers N`` trains up to N runs at the same time, each with ``OMP_NUM_THREADS=--threads``, starting the next
 unfinished run of the plan whenever one ends. With ``--workers 2 --threads 1`` two runs share a 2-core machine;
-each run's wall time then includes the contention, and the ledger's session records workers and threads. A stop
-reaches every running run once (SIGINT for Ctrl-C, SIGTERM otherwise); each trains on to its next episode
-boundary to write an exact checkpoint, and gets SIGKILL on a second Ctrl-C / SIGTERM or ``STOP_GRACE_S`` after.
-A study holds ``RUNS_DIR/.study.lock`` (flock) while it trains, so two never write one runs dir.
+each run's wall time then includes the contention, and the ledger's session records workers and threads. The runs are
+trained by ``benchmarks/study_runner.py``: how a stop reaches them (each trains on to its next episode boundary
+to write an exact checkpoint), the ledger, the logs, and the runs-dir lock that keeps two studies apart.
 
 After every run and at the end, all run folders under ``RUNS_DIR`` are aggregated into ``--out`` (JSON) and a
 PNG beside it: per task and variant the mean curve over seeds on a common frame grid (frames = agent steps x
@@ -35,31 +34,32 @@ this budget gave. Run from the repository root::
 from __future__ import annotations
 
 import argparse
-import ctypes
-import datetime
 import difflib
-import fcntl
 import io
-import json
 import os
 import re
 import shlex
-import signal
-import subprocess
 import sys
-import time
-from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
-from benchmarks.common import ENV_VARS, StealMeter, command_line, machine_info, write_json
+from benchmarks.common import ENV_VARS, command_line, machine_info, write_json
+from benchmarks.study_runner import (
+    LOGS,
+    PlannedRun,
+    Study,
+    StudyLock,
+    StudyLocked,
+    failed_exit,
+    read_ledger,
+    run_finished,
+    steps_done,
+)
 from vmbrl3_sb3.plotting import Curve, _on_common_grid, bootstrap_band, figure, load_curve
-from vmbrl3_sb3.training import FINAL_MODEL, latest_step, read_config, run_name
+from vmbrl3_sb3.training import read_config, run_name
 
-ROOT = Path(__file__).resolve().parent.parent
 RESULTS = Path(__file__).resolve().parent / "results"
 RUNS = Path(__file__).resolve().parent / "runs" / "sample_efficiency"
 VARIANTS = ("vmbrl3", "scratch", "naive_finetune")
@@ -68,12 +68,6 @@ DEFAULT_TASKS = ("DMC-cheetah-run", "MW-drawer-open")
 DEFAULT_STEPS = 10_000
 DEFAULT_EVAL_FREQ = 2_000
 DEFAULT_EVAL_EPISODES = 5
-LEDGER = "ledger.json"
-LOGS = "logs"
-LOCK = ".study.lock"
-POLL_S = 0.5
-TAIL_LINES = 30
-STOPPED_CODES = (130, 143, -signal.SIGINT, -signal.SIGTERM)
 PACKAGES = ("torch", "numpy", "mujoco", "dm-control", "metaworld", "gymnasium", "stable-baselines3")
 BUDGET_WHY = (
     "a budget a 2-core CPU finishes: the small preset takes ~1.0 s per update at batch 16x50 with 2 threads, "
@@ -86,11 +80,6 @@ BUDGET_NOTE = (
     "results at this budget on this CPU, as measured; not the paper's budget (the paper preset on a GPU, longer "
     "runs; e.g. it reports drawer-open at 100% success by 30k steps), so they neither confirm nor refute its claims"
 )
-PR_SET_PDEATHSIG = 1
-# On its first SIGINT / SIGTERM ``vmbrl3 train`` trains on to the next episode boundary (at most one episode:
-# minutes on one core at the small preset, longer when runs share the cores) to write an exact checkpoint, then
-# exits (143 for SIGTERM, 130 for SIGINT); a run still alive this long after its signal gets SIGKILL.
-STOP_GRACE_S = 900.0
 
 
 # ------------------------------------------------------------------------------------------ the plan
@@ -99,19 +88,6 @@ STOP_GRACE_S = 900.0
 def planned_runs(tasks: list[str], variants: list[str], seeds: list[int]) -> list[tuple[str, str, int]]:
     """(task, variant, seed) of every run, seed-major: every variant of a seed before the next seed."""
     return [(task, variant, seed) for seed in seeds for task in tasks for variant in variants]
-
-
-def _steps_done(run_dir: Path) -> int:
-    """The step of the run's newest complete checkpoint (0 when there is none or it is unreadable)."""
-    try:
-        return int(latest_step(run_dir) or 0)
-    except (OSError, ValueError, KeyError):
-        return 0
-
-
-def run_finished(run_dir: Path, steps: int) -> bool:
-    """Whether a run has its final model and a checkpoint at ``steps`` or more."""
-    return (run_dir / FINAL_MODEL).is_file() and _steps_done(run_dir) >= steps
 
 
 def train_command(task: str, variant: str, seed: int, args: argparse.Namespace) -> list[str]:
@@ -127,283 +103,12 @@ def train_command(task: str, variant: str, seed: int, args: argparse.Namespace) 
     return [*cmd, "--resume"]
 
 
-def _now() -> str:
-    return datetime.datetime.now().astimezone().isoformat(timespec="seconds")
-
-
-def failed_exit(code: int | None, stopped_by: str | None) -> bool:
-    """Whether a run's exit code is a failure: not 0, not a stop by SIGINT/SIGTERM, not our own SIGKILL."""
-    if code is None:
-        return False
-    return not (code == 0 or code in STOPPED_CODES or (stopped_by is not None and code == -signal.SIGKILL))
-
-
-def read_ledger(runs_dir: Path) -> dict[str, Any]:
-    """``RUNS_DIR/ledger.json``: the study's sessions and every run's subprocess invocations (empty if none)."""
-    path = Path(runs_dir) / LEDGER
-    if path.is_file():
-        try:
-            ledger = json.loads(path.read_text())
-            if isinstance(ledger, dict):
-                ledger.setdefault("sessions", [])
-                ledger.setdefault("runs", {})
-                return ledger
-        except ValueError:
-            pass
-    return {"format": "sample-efficiency-ledger-1", "sessions": [], "runs": {}}
-
-
-def _log_tail(path: Path, offset: int, lines: int = TAIL_LINES) -> str:
-    try:
-        with open(path, "rb") as f:
-            f.seek(offset)
-            text = f.read().decode(errors="replace")
-    except OSError:
-        return ""
-    return "\n".join(text.splitlines()[-lines:])
-
-
-def _libc() -> Any:
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        return libc if hasattr(libc, "prctl") else None
-    except OSError:
-        return None
-
-
-# ------------------------------------------------------------------------------------------ the study
-
-
-class StudyLocked(RuntimeError):
-    """Another study holds the runs dir's lock."""
-
-
-class StudyLock:
-    """An exclusive ``flock`` on ``RUNS_DIR/.study.lock``: two studies in one runs dir would overwrite each
-    other's ledger. Non-blocking (:class:`StudyLocked` if held); the file says who holds it (pid, command).
-    Released on exit, or when the process and the training runs it started (they inherit it) are gone."""
-
-    def __init__(self, runs_dir: Path, command: str) -> None:
-        self.runs_dir, self.command = Path(runs_dir), command
-        self.path = self.runs_dir / LOCK
-        self.fd: int | None = None
-
-    def acquire(self) -> StudyLock:
-        """Take the lock and write this process' pid and command into the file; :class:`StudyLocked` if held."""
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            raise StudyLocked(f"--runs-dir {self.runs_dir} is in use by another study ({self._holder()}; lock "
-                              f"{self.path}): wait for it, stop it, or use another --runs-dir") from None  # fmt: skip
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n{self.command}\n".encode())
-        self.fd = fd
-        return self
-
-    def _holder(self) -> str:
-        try:
-            pid_line, _, command = self.path.read_text().partition("\n")
-            pid = int(pid_line)
-        except (OSError, ValueError):
-            return "pid unknown"
-        try:
-            os.kill(pid, 0)
-            gone = ""
-        except ProcessLookupError:
-            gone = ", no longer running: the training runs it started hold the lock until they stop"
-        except PermissionError:
-            gone = ""
-        return f"pid {pid}{gone}" + (f": {command.strip()}" if command.strip() else "")
-
-    def release(self) -> None:
-        """Close the file, which releases the lock (the file stays)."""
-        if self.fd is not None:
-            os.close(self.fd)
-            self.fd = None
-
-    def __enter__(self) -> StudyLock:
-        return self if self.fd is not None else self.acquire()
-
-    def __exit__(self, *exc: object) -> None:
-        self.release()
-
-
-@dataclass(eq=False)
-class _Run:
-    """One training subprocess: what its ledger record needs, and how far its stop has gone."""
-
-    task: str
-    variant: str
-    seed: int
-    run_dir: Path
-    log: Path
-    offset: int
-    shown: str
-    steps_before: int
-    started: str
-    start: float
-    out: IO[bytes]
-    process: subprocess.Popen[bytes]
-    stopped_by: str | None = None
-    signalled_at: float | None = None
-    killed: bool = False
-
-
-class Study:
-    """Runs the plan, up to ``--workers`` subprocesses at a time, stopping at ``--time-limit``, Ctrl-C or
-    SIGTERM."""
-
-    def __init__(self, args: argparse.Namespace, command: str, lock: StudyLock | None = None) -> None:
-        self.args, self.command = args, command
-        self.runs_dir = Path(args.runs_dir)
-        self.plan = planned_runs(args.tasks, args.variants, args.seeds)
-        self.ledger = read_ledger(self.runs_dir)
-        self.started = time.monotonic()
-        self.deadline = None if args.time_limit is None else self.started + 60.0 * args.time_limit
-        self.stop_reason: str | None = None
-        self.signal_code = 0
-        self.signals = 0
-        self.running: list[_Run] = []
-        self.failed_now = 0
-        self.lock = lock
-        self.machine = machine_info(packages=PACKAGES)
-        self.session: dict[str, Any] = {"started": _now(), "command": command, "cpu_model": self.machine["cpu_model"],
-                                        "cpu_count": self.machine["cpu_count"],
-                                        "torch": self.machine["packages"].get("torch"), "threads": args.threads,
-                                        "workers": args.workers, "seconds": None, "stopped_by": None,
-                                        "runs_started": 0}  # fmt: skip
-        self._libc = _libc()
-
-    def _on_signal(self, signum: int, frame: Any) -> None:
-        """Ctrl-C / SIGTERM: note it; :meth:`_stop_running` forwards the first to the runs, kills them on a
-        second."""
-        self.signals += 1
-        if self.signals == 1:
-            self.stop_reason = signal.Signals(signum).name
-            self.signal_code = 130 if signum == signal.SIGINT else 143
-
-    def _child_setup(self) -> None:
-        os.setpgrp()  # Ctrl-C in the terminal reaches this script only, which forwards it once
-        if self._libc is not None:
-            self._libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)  # the run stops (resumable) if this script dies
-
-    def _time_up(self) -> bool:
-        return self.deadline is not None and time.monotonic() >= self.deadline
-
-    def run(self) -> None:
-        """Train every unfinished run of the plan, in plan order, up to ``--workers`` at a time, aggregating after
-        each; on a stop start no new run and stop the running ones."""
-        handlers = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            with StealMeter() as steal:
-                todo = iter(self.plan)
-                while True:
-                    for run in [r for r in self.running if r.process.poll() is not None]:
-                        self._finish(run)
-                        self.write(final=False)
-                    if self.stop_reason is None and self._time_up():
-                        self.stop_reason = "time limit"
-                    if self.stop_reason is None:
-                        self._fill(todo)
-                    else:
-                        self._stop_running()
-                    if not self.running:
-                        break
-                    time.sleep(POLL_S)
-            self.session["steal"] = steal.as_dict()
-        finally:
-            for sig, handler in handlers.items():
-                signal.signal(sig, handler)
-            for run in self.running:
-                if run.process.poll() is None:
-                    run.process.kill()
-                    run.process.wait()
-                run.out.close()
-
-    def _fill(self, todo: Iterator[tuple[str, str, int]]) -> None:
-        """Start the next unfinished runs of the plan while a worker slot is free."""
-        while len(self.running) < self.args.workers:
-            item = next(todo, None)
-            if item is None:
-                return
-            task, variant, seed = item
-            run_dir = self.runs_dir / run_name(task, variant, seed)
-            if not run_finished(run_dir, self.args.steps):
-                self.running.append(self._start(task, variant, seed, run_dir))
-
-    def _start(self, task: str, variant: str, seed: int, run_dir: Path) -> _Run:
-        name = run_dir.name
-        cmd = train_command(task, variant, seed, self.args)
-        log = self.runs_dir / LOGS / f"{name}.log"
-        log.parent.mkdir(parents=True, exist_ok=True)
-        path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
-        env = {**os.environ, "OMP_NUM_THREADS": str(self.args.threads), "PYTHONPATH": path}
-        shown = f"OMP_NUM_THREADS={self.args.threads} python {shlex.join(cmd[1:])}"
-        before, started = _steps_done(run_dir), _now()
-        offset = log.stat().st_size if log.is_file() else 0
-        print(f"[{_now()}] {name}: from step {before} to {self.args.steps} (log {log})", flush=True)
-        # the runs inherit the lock: if this script dies, no other study starts in the runs dir before they stop
-        inherit = () if self.lock is None or self.lock.fd is None else (self.lock.fd,)
-        start = time.monotonic()
-        out = open(log, "ab")  # closed in _finish, or in run's finally
-        try:
-            out.write(f"\n=== {_now()} {shown}\n".encode())
-            out.flush()
-            process = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                       preexec_fn=self._child_setup, pass_fds=inherit)  # fmt: skip
-        except BaseException:
-            out.close()
-            raise
-        self.session["runs_started"] += 1
-        return _Run(task, variant, seed, run_dir, log, offset, shown, before, started, start, out, process)
-
-    def _finish(self, run: _Run) -> None:
-        """Record an ended run's invocation in the ledger."""
-        self.running.remove(run)
-        run.out.close()
-        code = run.process.returncode
-        wall = time.monotonic() - run.start
-        name, stopped_by = run.run_dir.name, run.stopped_by
-        failed = failed_exit(code, stopped_by)
-        record = {"started": run.started, "command": run.shown, "wall_seconds": round(wall, 1), "exit_code": code,
-                  "stopped_by": stopped_by, "steps_before": run.steps_before, "steps_after": _steps_done(run.run_dir),
-                  "error_tail": _log_tail(run.log, run.offset) if failed else None}  # fmt: skip
-        entry = self.ledger["runs"].setdefault(name, {"task": run.task, "variant": run.variant, "seed": run.seed})
-        entry.setdefault("invocations", [])
-        entry["invocations"].append(record)
-        status = "failed" if failed else "stopped" if stopped_by else "done"
-        print(f"[{_now()}] {name}: {status} (exit {code}) at step {record['steps_after']}, {wall:.0f} s", flush=True)
-        if failed:
-            self.failed_now += 1
-            print(record["error_tail"], file=sys.stderr, flush=True)
-        self._save_ledger()
-
-    def _stop_running(self) -> None:
-        """Forward the stop to every running run once (SIGINT for SIGINT, SIGTERM otherwise); SIGKILL on a second
-        signal to this script or ``STOP_GRACE_S`` after."""
-        now = time.monotonic()
-        for run in self.running:
-            if run.signalled_at is None:
-                run.process.send_signal(signal.SIGINT if self.stop_reason == "SIGINT" else signal.SIGTERM)
-                run.signalled_at, run.stopped_by = now, self.stop_reason
-            elif not run.killed and (self.signals > 1 or now - run.signalled_at > STOP_GRACE_S):
-                run.process.kill()
-                run.killed = True
-
-    def _save_ledger(self) -> None:
-        self.session["seconds"] = round(time.monotonic() - self.started, 1)
-        self.session["stopped_by"] = self.stop_reason
-        sessions = self.ledger["sessions"]
-        if not sessions or sessions[-1] is not self.session:
-            sessions.append(self.session)
-        write_json(self.runs_dir / LEDGER, self.ledger)
-
-    def write(self, final: bool) -> dict[str, Any]:
-        """Aggregate the runs dir into the JSON and PNG (the ledger first)."""
-        self._save_ledger()
-        return write_report(self.args, self.command, self.machine, self.ledger, final=final)
+def study_plan(args: argparse.Namespace) -> list[PlannedRun]:
+    """The runs of the study, in :func:`planned_runs` order, each with its folder and :func:`train_command`."""
+    runs_dir = Path(args.runs_dir)
+    return [PlannedRun(task, variant, seed, runs_dir / run_name(task, variant, seed),
+                       train_command(task, variant, seed, args))
+            for task, variant, seed in planned_runs(args.tasks, args.variants, args.seeds)]  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------------ aggregation
@@ -476,7 +181,7 @@ def _run_statuses(runs_dir: Path, plan: list[tuple[str, str, int]], steps: int,
         statuses.append({
             "run": name, "task": task, "variant": variant, "seed": seed, "run_dir": str(run_dir),
             "log": str(runs_dir / LOGS / f"{name}.log") if invocations else None,
-            "status": status, "complete": complete, "steps_done": _steps_done(run_dir), "steps_target": target,
+            "status": status, "complete": complete, "steps_done": steps_done(run_dir), "steps_target": target,
             "wall_seconds": round(sum(i["wall_seconds"] for i in invocations), 1) if invocations else None,
             "pace": pace(invocations, target),
             "invocations": len(invocations), "last_exit_code": code, "stopped_by": last.get("stopped_by"),
@@ -769,8 +474,11 @@ def main(argv: list[str] | None = None) -> int:
     except StudyLocked as err:
         print(f"{build_parser().prog}: error: {err}", file=sys.stderr)
         return 2
+    machine = machine_info(packages=PACKAGES)
     with lock:  # the ledger is read and written under it
-        study = Study(args, command, lock)
+        study = Study(study_plan(args), Path(args.runs_dir), args.steps, args.workers, args.threads, args.time_limit,
+                      command, machine, lambda ledger, final: write_report(args, command, machine, ledger, final),
+                      lock)  # fmt: skip
         try:
             study.run()
         finally:

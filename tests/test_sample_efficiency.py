@@ -1,4 +1,5 @@
-"""``benchmarks.sample_efficiency``: the aggregation on hand-made runs, bad input, and a tiny study end to end."""
+"""``benchmarks.sample_efficiency`` and its runner ``benchmarks.study_runner``: the aggregation on hand-made
+runs, bad input, the scheduler on stand-in runs, and a tiny study end to end."""
 
 import datetime
 import fcntl
@@ -16,6 +17,7 @@ import pytest
 import yaml
 
 import benchmarks.sample_efficiency as se
+import benchmarks.study_runner as study_runner
 from benchmarks.sample_efficiency import StudyLock, StudyLocked, main, pace, planned_runs
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -315,8 +317,8 @@ def test_workers_ctrl_c_reaches_every_running_run_once_and_a_second_kills(tmp_pa
 def test_workers_time_limit_sends_sigterm_once_then_sigkill_after_the_grace(tmp_path, monkeypatch):
     runs, notes = tmp_path / "runs", tmp_path / "notes"
     _stand_in_runs(monkeypatch, notes, runs, dict.fromkeys(("vmbrl3", "scratch", "naive_finetune"), 60.0))
-    assert se.STOP_GRACE_S == 900.0  # room for vmbrl3 train to finish its episode and write a checkpoint
-    monkeypatch.setattr(se, "STOP_GRACE_S", 1.0)
+    assert study_runner.STOP_GRACE_S == 900.0  # room for vmbrl3 train to finish its episode and write a checkpoint
+    monkeypatch.setattr(study_runner, "STOP_GRACE_S", 1.0)
     assert main(_stand_in_argv(runs, tmp_path / "se.json", "--workers", "2", "--time-limit", "0.05")) == 0
     ledger = _ledger(runs)
     assert len(ledger["runs"]) == 2 and ledger["sessions"][-1]["stopped_by"] == "time limit"
