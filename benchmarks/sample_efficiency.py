@@ -34,12 +34,14 @@ this budget gave. Run from the repository root::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import difflib
 import io
 import os
 import re
 import shlex
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -212,66 +214,93 @@ def _variant_summary(runs: list[Curve], complete: dict[tuple[str, int], bool], f
     }
 
 
-def summarize_tasks(curves: list[Curve], statuses: list[dict[str, Any]],
-                    variant_order: list[str]) -> dict[str, dict[str, Any]]:  # fmt: skip
-    """Per task: each variant's mean curve and final scores, the scratch target, frames to it and the ratios."""
+def _task_summary(variants: dict[str, list[Curve]], complete: dict[tuple[str, int], bool], steps: dict[str, int],
+                  variant_order: list[str], action_repeat: int) -> dict[str, Any]:  # fmt: skip
+    """One task's curves of one metric: each variant's summary, the scratch target, frames to it, the ratios."""
     order = {v: i for i, v in enumerate(variant_order)}
+    ordered = sorted(variants.items(), key=lambda kv: (order.get(kv[0], len(order)), kv[0]))
+    summaries = {v: _variant_summary(sorted(runs, key=lambda c: c.seed), complete, steps.get(v, 0) * action_repeat)
+                 for v, runs in ordered}  # fmt: skip
+    scratch = summaries.get(TARGET_VARIANT)
+    target = None
+    if scratch is not None:
+        seeds = len(scratch["seeds"])
+        target = {"variant": TARGET_VARIANT, "score": scratch["final_score_mean"], "frames": scratch["final_frames"],
+                  "seeds": seeds, "complete": scratch["seeds_complete"] == seeds}  # fmt: skip
+        for summary in summaries.values():
+            curve = summary["curve"]
+            summary["frames_to_target"] = frames_to_target(np.asarray(curve["frames"]), np.asarray(curve["mean"]),
+                                                           target["score"])  # fmt: skip
+        base = scratch["frames_to_target"]
+        for summary in summaries.values():
+            own = summary["frames_to_target"]
+            summary["sample_efficiency_ratio"] = base / own if base is not None and own else None
+    first = [s["frames_to_target"] == s["curve"]["frames"][0] for s in summaries.values()]
+    return {
+        "metric": next(iter(variants.values()))[0].metric,
+        "target": target,
+        "target_trivial": bool(all(first)) if target is not None and len(summaries) > 1 else None,
+        "variants": summaries,
+    }
+
+
+def _by_task(curves: list[Curve]) -> dict[str, dict[str, list[Curve]]]:
     by_task: dict[str, dict[str, list[Curve]]] = {}
     for curve in curves:
         by_task.setdefault(curve.env, {}).setdefault(curve.variant, []).append(curve)
+    return by_task
+
+
+def summarize_tasks(curves: list[Curve], statuses: list[dict[str, Any]], variant_order: list[str],
+                    return_curves: Sequence[Curve] = ()) -> dict[str, dict[str, Any]]:  # fmt: skip
+    """Per task: each variant's mean curve and final scores, the scratch target, frames to it and the ratios, of
+    ``curves``' metric; where that is the success rate, the same of the return (``return_curves``) under
+    ``"return"``, since a success rate that stays 0 for every variant says nothing about which learns faster."""
+    returns = _by_task(return_curves)
     tasks: dict[str, dict[str, Any]] = {}
-    for task, variants in by_task.items():
+    for task, variants in _by_task(curves).items():
         complete = {(s["variant"], s["seed"]): s["complete"] for s in statuses if s["task"] == task}
         steps = {s["variant"]: s["steps_target"] for s in statuses if s["task"] == task}
         any_run = next(iter(variants.values()))[0]
         action_repeat = int(read_config(any_run.run_dir).get("action_repeat", 1))
-        ordered = sorted(variants.items(), key=lambda kv: (order.get(kv[0], len(order)), kv[0]))
-        summaries = {v: _variant_summary(sorted(runs, key=lambda c: c.seed), complete, steps.get(v, 0) * action_repeat)
-                     for v, runs in ordered}  # fmt: skip
-        scratch = summaries.get(TARGET_VARIANT)
-        target = None
-        if scratch is not None:
-            target = {"variant": TARGET_VARIANT, "score": scratch["final_score_mean"],
-                      "frames": scratch["final_frames"], "seeds": len(scratch["seeds"]),
-                      "complete": scratch["seeds_complete"] == len(scratch["seeds"])}  # fmt: skip
-            for summary in summaries.values():
-                curve = summary["curve"]
-                summary["frames_to_target"] = frames_to_target(np.asarray(curve["frames"]), np.asarray(curve["mean"]),
-                                                               target["score"])  # fmt: skip
-            base = scratch["frames_to_target"]
-            for summary in summaries.values():
-                own = summary["frames_to_target"]
-                summary["sample_efficiency_ratio"] = base / own if base is not None and own else None
-        first = [s["frames_to_target"] == s["curve"]["frames"][0] for s in summaries.values()]
-        tasks[task] = {
-            "metric": any_run.metric,
-            "action_repeat": action_repeat,
-            "target": target,
-            "target_trivial": bool(all(first)) if target is not None and len(summaries) > 1 else None,
-            "variants": summaries,
-        }
+        tasks[task] = {"action_repeat": action_repeat,
+                       **_task_summary(variants, complete, steps, variant_order, action_repeat)}  # fmt: skip
+        if any_run.metric != "return" and task in returns:
+            tasks[task]["return"] = _task_summary(returns[task], complete, steps, variant_order, action_repeat)
     return tasks
 
 
-def _load_curves(found: dict[str, Path]) -> list[Curve]:
-    curves = []
+def _load_curves(found: dict[str, Path]) -> tuple[list[Curve], list[Curve]]:
+    """Each run's curve of its main metric, and, for the runs whose main metric is not the return, of the return."""
+    curves, returns = [], []
     for folder in found.values():
         try:
-            curves.append(load_curve(folder))
+            curve = load_curve(folder)
+            if curve.metric != "return":
+                returns.append(load_curve(folder, metric="return"))
         except (OSError, ValueError, KeyError):
             continue  # no evaluation yet
-    return curves
+        curves.append(curve)
+    return curves, returns
 
 
-def write_png(curves: list[Curve], tasks: dict[str, dict[str, Any]], path: Path) -> Path | None:
-    """The curves (plotting.figure) with each task's target as a dashed line; None without curves."""
+def _return_panels(returns: list[Curve]) -> list[Curve]:
+    """The return curves as panels of their own, titled ``<task> (return)``."""
+    return [dataclasses.replace(c, env=f"{c.env} (return)") for c in returns]
+
+
+def write_png(curves: list[Curve], tasks: dict[str, dict[str, Any]], path: Path,
+              returns: Sequence[Curve] = ()) -> Path | None:  # fmt: skip
+    """The curves (plotting.figure), then the ``returns`` in panels of their own, with each panel's target as a
+    dashed line; None without curves."""
     from vmbrl3_sb3.io import atomic_write_bytes
 
     if not curves:
         return None
-    fig = figure(curves)
+    fig = figure([*curves, *_return_panels(list(returns))])
+    targets = {**tasks, **{f"{name} (return)": t["return"] for name, t in tasks.items() if "return" in t}}
     for ax in fig.axes:
-        task = tasks.get(ax.get_title())
+        task = targets.get(ax.get_title())
         if task is None or task["target"] is None:
             continue
         ax.axhline(task["target"]["score"], color="0.4", linestyle="--", linewidth=1, label="target: scratch final")
@@ -287,40 +316,47 @@ def summary_line(report: dict[str, Any]) -> str:
     parts = [f"sample_efficiency: {status['complete']}/{status['total']} runs complete "
              f"({report['budget']['steps']} steps, {report['budget']['size']})"]  # fmt: skip
     for task, summary in report["tasks"].items():
-        target = summary["target"]
-        if target is None:
-            parts.append(f"{task}: no scratch run, no target")
-            continue
-        items = []
-        for variant, v in summary["variants"].items():
-            reach = "never" if v["frames_to_target"] is None else f"{v['frames_to_target']:.0f} frames"
-            ratio = "" if v["sample_efficiency_ratio"] is None else f" (ratio {v['sample_efficiency_ratio']:.2f})"
-            items.append(f"{variant} final {v['final_score_mean']:.3g}, target at {reach}{ratio}")
-        trivial = " [trivial target]" if summary["target_trivial"] else ""
-        parts.append(f"{task} {summary['metric']}: target {target['score']:.3g}{trivial}; " + "; ".join(items))
+        parts.append(_metric_line(task, summary))
+        if "return" in summary:
+            parts.append(_metric_line(task, summary["return"]))
     return " | ".join(parts)
 
 
-def aggregate(args: argparse.Namespace, ledger: dict[str, Any]) -> tuple[dict[str, Any], list[Curve]]:
-    """Status of every run, and the per-task summaries of the run folders' evaluations."""
+def _metric_line(task: str, summary: dict[str, Any]) -> str:
+    target = summary["target"]
+    if target is None:
+        return f"{task}: no scratch run, no target"
+    items = []
+    for variant, v in summary["variants"].items():
+        reach = "never" if v["frames_to_target"] is None else f"{v['frames_to_target']:.0f} frames"
+        ratio = "" if v["sample_efficiency_ratio"] is None else f" (ratio {v['sample_efficiency_ratio']:.2f})"
+        items.append(f"{variant} final {v['final_score_mean']:.3g}, target at {reach}{ratio}")
+    trivial = " [trivial target]" if summary["target_trivial"] else ""
+    return f"{task} {summary['metric']}: target {target['score']:.3g}{trivial}; " + "; ".join(items)
+
+
+def aggregate(args: argparse.Namespace,
+              ledger: dict[str, Any]) -> tuple[dict[str, Any], list[Curve], list[Curve]]:  # fmt: skip
+    """Status of every run, the per-task summaries of the run folders' evaluations, and their curves (the main
+    metric's, and the return's where that is another)."""
     runs_dir = Path(args.runs_dir)
     plan = planned_runs(args.tasks, args.variants, args.seeds)
     statuses, found = _run_statuses(runs_dir, plan, args.steps, ledger)
-    curves = _load_curves(found)
-    tasks = summarize_tasks(curves, statuses, list(args.variants))
+    curves, returns = _load_curves(found)
+    tasks = summarize_tasks(curves, statuses, list(args.variants), returns)
     counts = {key: sum(s["status"] == key for s in statuses) for key in ("complete", "partial", "failed")}
     counts["not_started"] = sum(s["status"] == "not started" for s in statuses)
     walls = [s["wall_seconds"] for s in statuses if s["wall_seconds"] is not None]
     status = {"total": len(statuses), **counts, "study_complete": counts["complete"] == len(statuses),
               "wall_hours_measured": round(sum(walls) / 3600, 3)}  # fmt: skip
-    return {"status": status, "tasks": tasks, "runs": statuses}, curves
+    return {"status": status, "tasks": tasks, "runs": statuses}, curves, returns
 
 
 def write_report(args: argparse.Namespace, command: str, machine: dict[str, Any], ledger: dict[str, Any],
                  final: bool = True) -> dict[str, Any]:  # fmt: skip
     """Aggregate and write ``args.out`` (JSON) and the PNG beside it; returns the report."""
     out = Path(args.out)
-    parts, curves = aggregate(args, ledger)
+    parts, curves, returns = aggregate(args, ledger)
     frames = {task: args.steps * summary["action_repeat"] for task, summary in parts["tasks"].items()}
     report = {
         "benchmark": "sample_efficiency",
@@ -344,7 +380,7 @@ def write_report(args: argparse.Namespace, command: str, machine: dict[str, Any]
     }  # fmt: skip
     report["summary"] = summary_line(report)
     write_json(out, report)
-    write_png(curves, parts["tasks"], out.with_suffix(".png"))
+    write_png(curves, parts["tasks"], out.with_suffix(".png"), returns)
     return report
 
 

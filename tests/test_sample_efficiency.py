@@ -27,8 +27,9 @@ DOT = "tests.envs:DotEnv"
 
 
 def _run(runs_dir: Path, env: str, variant: str, seed: int, scores: list[float], complete: bool,
-         success: bool, steps: int = 4000, episodes: int = 5) -> None:  # fmt: skip
-    """A run folder as ``vmbrl3 train`` leaves it: evaluations every 1000 steps with these mean scores."""
+         success: bool, steps: int = 4000, episodes: int = 5, returns: list[float] | None = None) -> None:  # fmt: skip
+    """A run folder as ``vmbrl3 train`` leaves it: evaluations every 1000 steps with these mean scores (success
+    rates if ``success``, with ``returns`` as the returns, else returns)."""
     name = f"{env}_{variant}_s{seed}"
     run_dir = runs_dir / name
     (run_dir / "checkpoints").mkdir(parents=True)
@@ -39,7 +40,7 @@ def _run(runs_dir: Path, env: str, variant: str, seed: int, scores: list[float],
     arrays = {"timesteps": timesteps, "ep_lengths": np.full((len(scores), episodes), 250)}
     if success:  # round(score * episodes) of the episodes succeed
         arrays["successes"] = np.array([[k < round(s * episodes) for k in range(episodes)] for s in scores])
-        arrays["results"] = np.zeros((len(scores), episodes))
+        arrays["results"] = np.repeat(np.asarray(returns or [0.0] * len(scores))[:, None], episodes, axis=1)
     else:
         arrays["results"] = np.repeat(np.asarray(scores, dtype=np.float64)[:, None], episodes, axis=1)
     np.savez(run_dir / "evaluations.npz", **arrays)
@@ -92,6 +93,10 @@ def test_aggregation_frames_to_target_and_ratio(tmp_path, capsys):
     assert task["variants"]["vmbrl3"]["frames_to_target"] == 2000
     assert task["variants"]["vmbrl3"]["sample_efficiency_ratio"] == pytest.approx(2.0)
     assert "naive_finetune" not in task["variants"]
+    assert "return" not in task  # the return is its main metric
+
+    by_return = report["tasks"][mw]["return"]  # the returns of the success-rate task are all 0 here: trivial
+    assert by_return["metric"] == "return" and by_return["target_trivial"] is True
 
     runs_by_name = {r["run"]: r for r in report["runs"]}
     assert runs_by_name[f"{mw}_naive_finetune_s1"]["status"] == "partial"
@@ -436,3 +441,41 @@ def test_steal_meter_counts_waited_children_as_ours():
     burn = "import time\nend = time.process_time() + 0.4\nwhile time.process_time() < end: pass"
     subprocess.run([sys.executable, "-c", burn], check=True)
     assert _own_cpu_seconds() - before >= 0.4
+
+
+def test_success_rate_task_also_summarized_by_return(tmp_path, capsys):
+    """All success rates 0 (a trivial target) but the returns differ: the return block has the ratio."""
+    runs, out = tmp_path / "runs", tmp_path / "se.json"
+    mw = "MW-drawer-open"
+    _run(runs, mw, "scratch", 0, [0.0] * 4, True, True, returns=[100.0, 200.0, 300.0, 400.0])
+    _run(runs, mw, "vmbrl3", 0, [0.0] * 4, True, True, returns=[200.0, 400.0, 450.0, 500.0])
+    argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", mw,
+            "--variants", "vmbrl3", "scratch", "--seeds", "0", "--steps", "4000", "--eval-freq", "1000"]  # fmt: skip
+    assert main(argv) == 0
+    task = json.loads(out.read_text())["tasks"][mw]
+    assert task["metric"] == "success rate" and task["target_trivial"] is True
+    assert task["variants"]["vmbrl3"]["sample_efficiency_ratio"] == pytest.approx(1.0)
+    by_return = task["return"]
+    assert by_return["metric"] == "return" and by_return["target"]["score"] == 400.0
+    assert by_return["target_trivial"] is False
+    assert by_return["variants"]["scratch"]["frames_to_target"] == 8000
+    assert by_return["variants"]["vmbrl3"]["frames_to_target"] == 4000
+    assert by_return["variants"]["vmbrl3"]["sample_efficiency_ratio"] == pytest.approx(2.0)
+    assert f"{mw} return: target 400; vmbrl3 final 500, target at 4000 frames (ratio 2.00)" in capsys.readouterr().out
+    assert out.with_suffix(".png").stat().st_size > 0
+
+
+def test_load_curve_picks_a_metric_and_says_when_it_cannot(tmp_path):
+    from vmbrl3_sb3.plotting import load_curve
+
+    _run(tmp_path, "MW-drawer-open", "scratch", 0, [0.2, 0.4], True, True, returns=[10.0, 30.0])
+    _run(tmp_path, "DMC-cheetah-run", "scratch", 0, [5.0, 7.0], True, False)
+    mw, dmc = tmp_path / "MW-drawer-open_scratch_s0", tmp_path / "DMC-cheetah-run_scratch_s0"
+    assert load_curve(mw).metric == "success rate" and load_curve(mw).scores == pytest.approx([0.2, 0.4])
+    by_return = load_curve(mw, metric="return")
+    assert by_return.metric == "return" and by_return.scores == pytest.approx([10.0, 30.0])
+    assert load_curve(dmc).metric == "return"
+    with pytest.raises(KeyError, match="holds no successes"):
+        load_curve(dmc, metric="success rate")
+    with pytest.raises(ValueError, match="metric must be"):
+        load_curve(mw, metric="reward")

@@ -48,16 +48,22 @@ class Curve:
         return float(self.scores[-1])
 
 
-def load_curve(run_dir: str | Path) -> Curve:
-    """The curve of a ``vmbrl3 train`` run folder."""
+def load_curve(run_dir: str | Path, metric: str | None = None) -> Curve:
+    """The curve of a ``vmbrl3 train`` run folder: its success rate where the env reports successes (Meta-world),
+    else its return; ``metric="return"`` or ``"success rate"`` picks one."""
     run_dir = Path(run_dir)
     config = read_config(run_dir)
     path = run_dir / "evaluations.npz"
     if not path.is_file():
         raise FileNotFoundError(f"{run_dir} has no evaluations.npz yet (it is written at each --eval-freq)")
+    if metric not in (None, "return", "success rate"):
+        raise ValueError(f"metric must be None, 'return' or 'success rate', got {metric!r}")
     with np.load(path) as data:
         timesteps = np.asarray(data["timesteps"], dtype=np.float64)
-        if "successes" in data.files and len(data["successes"]):
+        has_successes = "successes" in data.files and len(data["successes"])
+        if metric == "success rate" and not has_successes:
+            raise KeyError(f"{path} holds no successes (the env reports none); use metric='return'")
+        if metric != "return" and has_successes:
             scores, metric = np.asarray(data["successes"], dtype=np.float64).mean(1), "success rate"
         else:
             scores, metric = np.asarray(data["results"], dtype=np.float64).mean(1), "return"
