@@ -34,6 +34,7 @@ this budget gave. Run from the repository root::
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
 import difflib
 import io
@@ -71,6 +72,11 @@ DEFAULT_STEPS = 10_000
 DEFAULT_EVAL_FREQ = 2_000
 DEFAULT_EVAL_EPISODES = 5
 PACKAGES = ("torch", "numpy", "mujoco", "dm-control", "metaworld", "gymnasium", "stable-baselines3")
+# What the world model and the actor-critic had learned at the end of a run (the last value of progress.csv, mean
+# over seeds, in the JSON's ``final_train``): the reward loss is comparable between variants; ``rep_loss`` is not
+# (each variant predicts its own encoder's tokens), so it is left out.
+TRAIN_KEYS = ("train/reward_loss", "train/kl", "train/actor_entropy", "train/value_mean", "train/imagined_reward_mean",
+              "train/n_updates")  # fmt: skip
 BUDGET_WHY = (
     "a budget a 2-core CPU finishes: the small preset takes ~1.0 s per update at batch 16x50 with 2 threads, "
     "~1.8 s with one (benchmarks/results/train_throughput.json); with the zoo's 1,000 prefill steps, 100 updates "
@@ -192,6 +198,28 @@ def _run_statuses(runs_dir: Path, plan: list[tuple[str, str, int]], steps: int,
     return statuses, found
 
 
+def last_logged(run_dir: Path, keys: Sequence[str] = TRAIN_KEYS) -> dict[str, float]:
+    """The last value ``progress.csv`` of a run holds for each of ``keys`` (those it never logged are left out)."""
+    path = Path(run_dir) / "progress.csv"
+    last: dict[str, float] = {}
+    try:
+        with open(path, newline="") as f:
+            for row in csv.DictReader(f):
+                last.update({k: float(row[k]) for k in keys if row.get(k) not in (None, "")})
+    except (OSError, ValueError):
+        return {}
+    return last
+
+
+def _train_means(runs: list[Curve]) -> dict[str, float]:
+    """The mean over seeds of each :data:`TRAIN_KEYS` value at the end of the runs that logged it."""
+    values: dict[str, list[float]] = {}
+    for curve in runs:
+        for key, value in last_logged(curve.run_dir).items():
+            values.setdefault(key, []).append(value)
+    return {key.removeprefix("train/"): float(np.mean(v)) for key, v in values.items()}
+
+
 def _variant_summary(runs: list[Curve], complete: dict[tuple[str, int], bool], frames_budget: int) -> dict[str, Any]:
     grid, values = _on_common_grid(runs)
     low, high = bootstrap_band(values)
@@ -211,6 +239,7 @@ def _variant_summary(runs: list[Curve], complete: dict[tuple[str, int], bool], f
         "final_score_mean": float(mean[-1]),
         "frames_to_target": None,
         "sample_efficiency_ratio": None,
+        "final_train": _train_means(runs),
     }
 
 

@@ -479,3 +479,21 @@ def test_load_curve_picks_a_metric_and_says_when_it_cannot(tmp_path):
         load_curve(dmc, metric="success rate")
     with pytest.raises(ValueError, match="metric must be"):
         load_curve(mw, metric="reward")
+
+
+def test_final_train_is_the_mean_over_seeds_of_the_last_logged_values(tmp_path):
+    runs, out = tmp_path / "runs", tmp_path / "se.json"
+    dmc = "DMC-cheetah-run"
+    for seed, losses in ((0, ("0.5", "", "0.25")), (1, ("0.75", "0.5", ""))):
+        _run(runs, dmc, "scratch", seed, [1.0, 2.0], True, False)
+        rows = ["time/total_timesteps,train/reward_loss,eval/mean_reward"]
+        rows += [f"{1000 * (i + 1)},{loss},1.0" for i, loss in enumerate(losses)]
+        (runs / f"{dmc}_scratch_s{seed}" / "progress.csv").write_text("\n".join(rows) + "\n")
+    assert se.last_logged(runs / f"{dmc}_scratch_s0") == {"train/reward_loss": 0.25}  # blank cells skipped
+    assert se.last_logged(runs / f"{dmc}_scratch_s1") == {"train/reward_loss": 0.5}
+    assert se.last_logged(tmp_path / "nowhere") == {}
+    argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", dmc, "--variants", "scratch",
+            "--seeds", "0", "1", "--steps", "2000", "--eval-freq", "1000"]  # fmt: skip
+    assert main(argv) == 0
+    final_train = json.loads(out.read_text())["tasks"][dmc]["variants"]["scratch"]["final_train"]
+    assert final_train == {"reward_loss": pytest.approx(0.375)}
