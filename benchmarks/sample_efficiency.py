@@ -60,7 +60,7 @@ from benchmarks.study_runner import (
     run_finished,
     steps_done,
 )
-from vmbrl3_sb3.plotting import Curve, _on_common_grid, bootstrap_band, figure, load_curve
+from vmbrl3_sb3.plotting import Curve, bootstrap_band, figure, load_curve, on_common_grid
 from vmbrl3_sb3.training import read_config, run_name
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -221,7 +221,7 @@ def _train_means(runs: list[Curve]) -> dict[str, float]:
 
 
 def _variant_summary(runs: list[Curve], complete: dict[tuple[str, int], bool], frames_budget: int) -> dict[str, Any]:
-    grid, values = _on_common_grid(runs)
+    grid, values = on_common_grid(runs)
     low, high = bootstrap_band(values)
     mean = values.mean(0)
     curve = {"frames": grid.tolist(), "mean": mean.tolist(), "ci95_low": low.tolist(), "ci95_high": high.tolist()}

@@ -90,7 +90,7 @@ def interquartile_mean(values: Sequence[float]) -> float:
     return float(ordered[cut : len(ordered) - cut].mean())
 
 
-def _on_common_grid(curves: list[Curve]) -> tuple[np.ndarray, np.ndarray]:
+def on_common_grid(curves: list[Curve]) -> tuple[np.ndarray, np.ndarray]:
     """Frames of the sparsest run, within every run's range, and each run's scores there (S, X)."""
     end = min(c.frames[-1] for c in curves)
     grid = min(curves, key=lambda c: len(c.frames)).frames
@@ -120,7 +120,7 @@ def figure(curves: list[Curve]) -> Figure:
     for ax, (env, variants) in zip(axes, groups.items(), strict=False):
         metrics = {c.metric for runs in variants.values() for c in runs}
         for variant, runs in sorted(variants.items(), key=lambda item: names.index(item[0])):
-            grid, values = _on_common_grid(runs)
+            grid, values = on_common_grid(runs)
             low, high = bootstrap_band(values)
             color = colors[variant]
             ax.plot(grid, values.mean(0), color=color, label=f"{variant} ({len(runs)} seed{'s' * (len(runs) > 1)})")
