@@ -239,8 +239,20 @@ def _variant_summary(runs: list[Curve], complete: dict[tuple[str, int], bool], f
         "final_score_mean": float(mean[-1]),
         "frames_to_target": None,
         "sample_efficiency_ratio": None,
+        "separate_from_target_at": None,
         "final_train": _train_means(runs),
     }
+
+
+def separate_from(curve: dict[str, list[float]], other: dict[str, list[float]]) -> list[float]:
+    """The frames, of those both curves were evaluated at, where their 95% bands do not overlap: where the
+    difference of the means is more than the spread over seeds (empty: indistinguishable at this many seeds)."""
+    theirs = {f: (lo, hi) for f, lo, hi in zip(other["frames"], other["ci95_low"], other["ci95_high"], strict=True)}
+    apart = []
+    for frames, low, high in zip(curve["frames"], curve["ci95_low"], curve["ci95_high"], strict=True):
+        if frames in theirs and (low > theirs[frames][1] or high < theirs[frames][0]):
+            apart.append(frames)
+    return apart
 
 
 def _task_summary(variants: dict[str, list[Curve]], complete: dict[tuple[str, int], bool], steps: dict[str, int],
@@ -264,6 +276,7 @@ def _task_summary(variants: dict[str, list[Curve]], complete: dict[tuple[str, in
         for summary in summaries.values():
             own = summary["frames_to_target"]
             summary["sample_efficiency_ratio"] = base / own if base is not None and own else None
+            summary["separate_from_target_at"] = separate_from(summary["curve"], scratch["curve"])
     first = [s["frames_to_target"] == s["curve"]["frames"][0] for s in summaries.values()]
     return {
         "metric": next(iter(variants.values()))[0].metric,
@@ -359,6 +372,8 @@ def _metric_line(task: str, summary: dict[str, Any]) -> str:
     for variant, v in summary["variants"].items():
         reach = "never" if v["frames_to_target"] is None else f"{v['frames_to_target']:.0f} frames"
         ratio = "" if v["sample_efficiency_ratio"] is None else f" (ratio {v['sample_efficiency_ratio']:.2f})"
+        if variant != TARGET_VARIANT and v["separate_from_target_at"] == []:
+            ratio += f", 95% bands overlap {TARGET_VARIANT}'s everywhere"
         items.append(f"{variant} final {v['final_score_mean']:.3g}, target at {reach}{ratio}")
     trivial = " [trivial target]" if summary["target_trivial"] else ""
     return f"{task} {summary['metric']}: target {target['score']:.3g}{trivial}; " + "; ".join(items)
@@ -393,7 +408,10 @@ def write_report(args: argparse.Namespace, command: str, machine: dict[str, Any]
         "description": "vmbrl3 (pre-trained) against scratch and naive_finetune: learning curves (mean over seeds, "
         "95% bootstrap band over seeds, on the frames every seed reached), final scores, the scratch variant's "
         "final mean score as the target, the first evaluation frames at which each variant's mean curve reaches "
-        "it, and the sample-efficiency ratio = scratch's frames to target / the variant's (> 1: fewer frames)",
+        "it, and the sample-efficiency ratio = scratch's frames to target / the variant's (> 1: fewer frames); "
+        "separate_from_target_at: the frames where a variant's 95% band and scratch's do not overlap (empty: the "
+        "difference is within the spread over seeds); final_train: the last logged training metrics, mean over "
+        "seeds",
         "machine": machine,
         "budget": {"steps": args.steps, "frames": frames, "eval_freq_steps": args.eval_freq,
                    "eval_every_frames": {t: args.eval_freq * s["action_repeat"] for t, s in parts["tasks"].items()},

@@ -81,6 +81,9 @@ def test_aggregation_frames_to_target_and_ratio(tmp_path, capsys):
     assert scratch["frames_to_target"] == 8000 and scratch["sample_efficiency_ratio"] == pytest.approx(1.0)
     assert vmbrl3["final_score_mean"] == pytest.approx(0.9)
     assert vmbrl3["frames_to_target"] == 4000 and vmbrl3["sample_efficiency_ratio"] == pytest.approx(2.0)
+    # the bands of 2 seeds span the 2 seeds' scores: vmbrl3 [.2 .2], [.4 .6] ... against scratch [0 .2], [.2 .2] ...
+    assert vmbrl3["separate_from_target_at"] == [4000, 6000, 8000]  # at 2000 frames both bands hold .2
+    assert scratch["separate_from_target_at"] == []
     assert naive["frames_to_target"] is None and naive["sample_efficiency_ratio"] is None
     assert naive["seeds"] == [0, 1] and naive["seeds_complete"] == 1 and naive["frames_common"] == 6000
     assert naive["frames_budget"] == 8000 and naive["final_score_mean"] == pytest.approx(0.2)
@@ -461,7 +464,11 @@ def test_success_rate_task_also_summarized_by_return(tmp_path, capsys):
     assert by_return["variants"]["scratch"]["frames_to_target"] == 8000
     assert by_return["variants"]["vmbrl3"]["frames_to_target"] == 4000
     assert by_return["variants"]["vmbrl3"]["sample_efficiency_ratio"] == pytest.approx(2.0)
-    assert f"{mw} return: target 400; vmbrl3 final 500, target at 4000 frames (ratio 2.00)" in capsys.readouterr().out
+    assert by_return["variants"]["vmbrl3"]["separate_from_target_at"] == [2000, 4000, 6000, 8000]  # 1 seed each
+    out_text = capsys.readouterr().out
+    assert f"{mw} return: target 400; vmbrl3 final 500, target at 4000 frames (ratio 2.00);" in out_text
+    # the success rates are the same everywhere: the summary says the ratio is within the spread
+    assert "vmbrl3 final 0, target at 2000 frames (ratio 1.00), 95% bands overlap scratch's everywhere" in out_text
     assert out.with_suffix(".png").stat().st_size > 0
 
 
@@ -497,3 +504,12 @@ def test_final_train_is_the_mean_over_seeds_of_the_last_logged_values(tmp_path):
     assert main(argv) == 0
     final_train = json.loads(out.read_text())["tasks"][dmc]["variants"]["scratch"]["final_train"]
     assert final_train == {"reward_loss": pytest.approx(0.375)}
+
+
+def test_separate_from_compares_only_the_shared_frames():
+    curve = {"frames": [2000, 4000, 6000], "ci95_low": [0.0, 5.0, 9.0], "ci95_high": [1.0, 6.0, 10.0]}
+    other = {"frames": [2000, 4000], "ci95_low": [0.5, 1.0], "ci95_high": [2.0, 4.9]}
+    assert se.separate_from(curve, other) == [4000]  # 2000 overlaps; 6000 is not in the other's curve
+    assert se.separate_from(other, curve) == [4000]
+    below = {"frames": [2000], "ci95_low": [-3.0], "ci95_high": [-0.1]}
+    assert se.separate_from(below, curve) == [2000]
