@@ -27,7 +27,6 @@ import argparse
 import contextlib
 import dataclasses
 import hashlib
-import itertools
 import json
 import math
 import os
@@ -43,7 +42,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
+from torch.utils.data import DataLoader, Dataset
 
 from vmbrl3_sb3.allocator import keep_freed_memory
 from vmbrl3_sb3.checkpoint import load_pretrained, model_config, save_pretrained
@@ -53,6 +52,7 @@ from vmbrl3_sb3.images import to_uint8, write_png
 from vmbrl3_sb3.io import atomic_write, atomic_write_bytes
 from vmbrl3_sb3.nets.encoders import ENCODER_KINDS, Encoder, make_encoder
 from vmbrl3_sb3.presets import PRESETS, get_preset
+from vmbrl3_sb3.pretrain_data import LossOf, StreamSampler, TokenWindows, setup_distributed
 from vmbrl3_sb3.stopping import StopRequest
 from vmbrl3_sb3.world_model import TaskAgnosticModel
 
@@ -115,77 +115,6 @@ class PretrainConfig:
 # ------------------------------------------------------------------------------------------------ helpers
 
 
-@dataclass
-class _Dist:
-    rank: int = 0
-    world: int = 1
-    device: torch.device = torch.device("cpu")
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def _setup_distributed(device: str) -> _Dist:
-    """Join the process group when started by torchrun (gloo on CPU, nccl on CUDA); pick the device."""
-    world, rank, local = (int(os.environ.get(k, d)) for k, d in (("WORLD_SIZE", 1), ("RANK", 0), ("LOCAL_RANK", 0)))
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    dev = torch.device(device)
-    if dev.type == "cuda" and dev.index is None:
-        dev = torch.device("cuda", local if world > 1 else torch.cuda.current_device())
-    if dev.type == "cuda":
-        torch.cuda.set_device(dev)
-    if world > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
-    return _Dist(rank, world, dev)
-
-
-class StreamSampler(Sampler[int]):
-    """An endless stream of dataset indices: shuffled epochs of a ``DistributedSampler`` back to back.
-
-    This rank's stream is a function of ``seed`` alone; ``start`` skips that many indices, so a resumed run
-    draws exactly the batches the uninterrupted run would have drawn.
-    """
-
-    def __init__(self, dataset: Dataset, rank: int, world: int, seed: int, start: int = 0) -> None:
-        self.inner = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=seed)
-        self.start = start
-
-    def __iter__(self) -> Iterator[int]:
-        epoch, skip = divmod(self.start, len(self.inner))
-        while True:
-            self.inner.set_epoch(epoch)
-            yield from itertools.islice(iter(self.inner), skip, None)
-            epoch, skip = epoch + 1, 0
-
-
-class TokenWindows(Dataset):
-    """Windows of cached encoder tokens: item k -> (T, L, D) float16, the tokens of ``windows[k]``'s frames."""
-
-    def __init__(self, windows: SequenceDataset, tokens: dict[int, torch.Tensor]) -> None:
-        self.windows, self.tokens = windows, tokens
-
-    def __len__(self) -> int:
-        return len(self.windows)
-
-    def __getitem__(self, item: int) -> torch.Tensor:
-        video, t = self.windows.locate(item)
-        return self.tokens[video][t : t + self.windows.seq_len]
-
-
-class _LossOf(nn.Module):
-    """Calls ``module.<method>(x, ...)`` as ``forward``, so DDP can wrap a loss that is not a forward pass."""
-
-    def __init__(self, module: nn.Module, method: str, **kwargs: Any) -> None:
-        super().__init__()
-        self.module, self.method, self.kwargs = module, method, kwargs
-
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        loss, metrics, *_ = getattr(self.module, self.method)(x, **self.kwargs)
-        return loss, metrics
-
-
 def _mae_optimizer(encoder: nn.Module, lr: float) -> torch.optim.Optimizer:
     """AdamW as MAE: betas (0.9, 0.95), weight decay 0.05 on matrices only (not on biases and norms)."""
     decay = [p for p in encoder.parameters() if p.ndim >= 2]
@@ -231,7 +160,7 @@ class Pretrainer:
 
     def __init__(self, config: PretrainConfig) -> None:
         self.cfg = cfg = config
-        self.dist = _setup_distributed(cfg.device)
+        self.dist = setup_distributed(cfg.device)
         if self.dist.device.type == "cpu":
             keep_freed_memory()
         self.out = Path(cfg.out)
@@ -531,8 +460,8 @@ class Pretrainer:
         cfg = self.cfg
         train_mae = name in ("mae", "joint")
         train_wm = name in ("wm", "joint")
-        mae = self._wrap(_LossOf(self.encoder, "loss", mask_ratio=cfg.mask_ratio)) if train_mae else None
-        wm = self._wrap(_LossOf(self.wm, "loss", kl_balance=cfg.kl_balance, free_nats=cfg.free_nats,
+        mae = self._wrap(LossOf(self.encoder, "loss", mask_ratio=cfg.mask_ratio)) if train_mae else None
+        wm = self._wrap(LossOf(self.wm, "loss", kl_balance=cfg.kl_balance, free_nats=cfg.free_nats,
                                 kl_scale=cfg.kl_scale)) if train_wm else None  # fmt: skip
         frames_it = seq_it = None
         if train_mae:
