@@ -26,19 +26,24 @@ def _evaluate(model, episodes=4, deterministic=True):
 def test_learns_to_beat_a_random_policy():
     env = DotEnv()
     random_returns = []
-    for seed in range(6):
+    for seed in range(6):  # seeded: an unseeded baseline made the test flaky (one random episode earned 41.6)
         env.reset(seed=seed)
+        env.action_space.seed(seed)
         total, done = 0.0, False
         while not done:
             _, r, term, trunc, _ = env.step(env.action_space.sample())
             total += r
             done = term or trunc
         random_returns.append(total)
-    model = VMBRL3(DotEnv(), seed=0, **{**FAST, "learning_starts": 200, "batch_size": 8})
+    settings = {**FAST, "learning_starts": 200, "batch_size": 8}
+    # the same agent untrained (same seed, same initial weights): its deterministic actor already pushes right
+    untrained = _evaluate(VMBRL3(DotEnv(), seed=0, **settings))
+    model = VMBRL3(DotEnv(), seed=0, **settings)
     model.learn(700)
     learned = _evaluate(model)
-    # Best return is ~45 (push right, stay at x=1); random ~0 +- 10.
-    assert learned > max(random_returns) + 10 and learned > 25, (learned, random_returns)
+    # Best return is ~48.6 (push right, stay at x=1); a random policy's episodes spread widely (-25 to 40, mean ~5).
+    assert learned > untrained + 5 and learned > np.mean(random_returns) + 20, (learned, untrained, random_returns)
+    assert learned > 45, learned  # near the best
 
 
 def test_same_seed_same_losses_and_actions():
