@@ -60,7 +60,7 @@ from benchmarks.study_runner import (
     run_finished,
     steps_done,
 )
-from vmbrl3_sb3.plotting import Curve, bootstrap_band, figure, load_curve, on_common_grid
+from vmbrl3_sb3.plotting import Curve, bootstrap_band, figure, group_curves, load_curve, on_common_grid
 from vmbrl3_sb3.training import read_config, run_name
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -286,21 +286,14 @@ def _task_summary(variants: dict[str, list[Curve]], complete: dict[tuple[str, in
     }
 
 
-def _by_task(curves: list[Curve]) -> dict[str, dict[str, list[Curve]]]:
-    by_task: dict[str, dict[str, list[Curve]]] = {}
-    for curve in curves:
-        by_task.setdefault(curve.env, {}).setdefault(curve.variant, []).append(curve)
-    return by_task
-
-
 def summarize_tasks(curves: list[Curve], statuses: list[dict[str, Any]], variant_order: list[str],
                     return_curves: Sequence[Curve] = ()) -> dict[str, dict[str, Any]]:  # fmt: skip
     """Per task: each variant's mean curve and final scores, the scratch target, frames to it and the ratios, of
     ``curves``' metric; where that is the success rate, the same of the return (``return_curves``) under
     ``"return"``, since a success rate that stays 0 for every variant says nothing about which learns faster."""
-    returns = _by_task(return_curves)
+    returns = group_curves(return_curves)
     tasks: dict[str, dict[str, Any]] = {}
-    for task, variants in _by_task(curves).items():
+    for task, variants in group_curves(curves).items():
         complete = {(s["variant"], s["seed"]): s["complete"] for s in statuses if s["task"] == task}
         steps = {s["variant"]: s["steps_target"] for s in statuses if s["task"] == task}
         any_run = next(iter(variants.values()))[0]

@@ -98,7 +98,8 @@ def on_common_grid(curves: list[Curve]) -> tuple[np.ndarray, np.ndarray]:
     return grid, np.stack([np.interp(grid, c.frames, c.scores) for c in curves])
 
 
-def _group(curves: list[Curve]) -> dict[str, dict[str, list[Curve]]]:
+def group_curves(curves: Sequence[Curve]) -> dict[str, dict[str, list[Curve]]]:
+    """{env: {variant: [curves]}}, in the order the curves come."""
     groups: dict[str, dict[str, list[Curve]]] = {}
     for curve in curves:
         groups.setdefault(curve.env, {}).setdefault(curve.variant, []).append(curve)
@@ -109,7 +110,7 @@ def figure(curves: list[Curve]) -> Figure:
     """The curves as a matplotlib ``Figure``: a panel of ``PANEL_INCHES`` at ``DPI`` per task, up to 3 a row."""
     from matplotlib.figure import Figure
 
-    groups = _group(curves)
+    groups = group_curves(curves)
     order = {v: i for i, v in enumerate(VARIANTS)}
     names = sorted({c.variant for c in curves}, key=lambda v: (order.get(v, len(order)), v))
     colors = {variant: f"C{i}" for i, variant in enumerate(names)}  # one color per variant in every panel
@@ -138,7 +139,7 @@ def figure(curves: list[Curve]) -> Figure:
 def score_table(curves: list[Curve]) -> str:
     """Markdown: final score per task and variant (mean +- std over seeds), then the IQM per variant."""
     lines = ["| task | variant | metric | seeds | final score (mean ± std) |", "| --- | --- | --- | --- | --- |"]
-    for env, variants in sorted(_group(curves).items()):
+    for env, variants in sorted(group_curves(curves).items()):
         for variant, runs in sorted(variants.items()):
             finals = np.array([c.final for c in runs])
             metrics = "/".join(sorted({c.metric for c in runs}))
