@@ -1,22 +1,40 @@
 """Gymnasium pixel envs for visual model-based RL: DeepMind Control and Meta-world.
 
-Importing this package picks a headless OpenGL backend (before MuJoCo is imported) and registers
-``DMC-<domain>-<task>`` and ``MW-<task>`` ids::
+Importing this package registers ``DMC-<domain>-<task>`` and ``MW-<task>`` ids and loads no simulator:
+dm_control, Meta-world and MuJoCo (and, with EGL, Mesa) load when the first env is made, after the
+headless OpenGL backend is chosen and ``triton`` (where installed) is imported::
 
     import wrappers
     env = wrappers.make("DMC-cheetah-run")  # or gym.make(...): obs (64, 64, 3) uint8, actions in [-1, 1]
 """
 
-from wrappers.rendering import configure_gl
+from __future__ import annotations
 
-GL_BACKEND = configure_gl()  # must run before anything imports mujoco or dm_control
+import importlib
+from typing import Any
 
-from wrappers.common import PixelEnv, UnknownEnvError  # noqa: E402
-from wrappers.dmc import DMCPixelEnv  # noqa: E402
-from wrappers.metaworld_env import METAWORLD_TASKS, MetaWorldPixelEnv  # noqa: E402
-from wrappers.registration import DMC_IDS, MW_IDS, make, register_envs  # noqa: E402
+from wrappers.common import PixelEnv, UnknownEnvError
+from wrappers.ids import DMC_IDS, METAWORLD_TASKS, MW_IDS
+from wrappers.registration import make, register_envs
 
 register_envs()
+
+_LAZY = {
+    "DMCPixelEnv": "wrappers.dmc",
+    "MetaWorldPixelEnv": "wrappers.metaworld_env",
+}
+
+
+def __getattr__(name: str) -> Any:
+    """The env classes import their simulator when first used; ``GL_BACKEND`` is chosen when first read."""
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    if name == "GL_BACKEND":
+        from wrappers.rendering import prepare_simulator
+
+        return prepare_simulator()
+    raise AttributeError(f"module 'wrappers' has no attribute {name!r}")
+
 
 __all__ = [
     "DMC_IDS",

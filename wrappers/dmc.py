@@ -4,13 +4,17 @@ from __future__ import annotations
 
 from typing import Any
 
-import mujoco
-import numpy as np
-from dm_control import suite
-from dm_control.rl.control import PhysicsError, flatten_observation
-from dm_control.suite import quadruped
+from wrappers.rendering import prepare_simulator
 
-from wrappers.common import PixelEnv, unknown
+prepare_simulator()  # triton and MUJOCO_GL before dm_control loads MuJoCo and Mesa
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from dm_control import suite  # noqa: E402
+from dm_control.rl.control import PhysicsError, flatten_observation  # noqa: E402
+from dm_control.suite import quadruped  # noqa: E402
+
+from wrappers.common import PixelEnv, unknown  # noqa: E402
 
 DEFAULT_CAMERAS = {"quadruped": 2}
 """Cameras that differ from the default camera 0 (as DreamerV2)."""

@@ -4,16 +4,17 @@ from __future__ import annotations
 
 from typing import Any
 
-import gymnasium as gym
-import metaworld  # noqa: F401  (registers the Meta-World/* ids)
-import mujoco
-import numpy as np
-from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+from wrappers.rendering import prepare_simulator
 
-from wrappers.common import PixelEnv, unknown
+prepare_simulator()  # triton and MUJOCO_GL before Meta-world loads MuJoCo (and its renderer Mesa)
 
-METAWORLD_TASKS: list[str] = [name.removesuffix("-v3") for name in ALL_V3_ENVIRONMENTS]
-"""Meta-world v3 task names without the ``-v3`` suffix, e.g. ``"drawer-open"``."""
+import gymnasium as gym  # noqa: E402
+import metaworld  # noqa: E402, F401  (registers the Meta-World/* ids)
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from wrappers.common import PixelEnv, unknown  # noqa: E402
+from wrappers.ids import METAWORLD_TASKS  # noqa: E402
 
 
 def make_cameras_upright(model: Any, data: Any) -> list[str]:

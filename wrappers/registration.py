@@ -1,28 +1,25 @@
-"""Gymnasium ids for the pixel envs: ``DMC-<domain>-<task>`` and ``MW-<task>``."""
+"""Gymnasium ids for the pixel envs: ``DMC-<domain>-<task>`` and ``MW-<task>``.
+
+Registration reads the static task lists of :mod:`wrappers.ids` and points each id at its env class
+by entry point, so registering imports no simulator: dm_control or Meta-world load when an env is made.
+"""
 
 from __future__ import annotations
 
 from typing import Any
 
 import gymnasium as gym
-from dm_control import suite
 
 from wrappers.common import unknown
-from wrappers.metaworld_env import METAWORLD_TASKS
-
-DMC_IDS: list[str] = [f"DMC-{domain}-{task}" for domain, task in suite.ALL_TASKS]
-"""One id per ``dm_control.suite.ALL_TASKS`` entry, e.g. ``"DMC-cheetah-run"``."""
-
-MW_IDS: list[str] = [f"MW-{task}" for task in METAWORLD_TASKS]
-"""One id per Meta-world v3 task, e.g. ``"MW-drawer-open"``."""
+from wrappers.ids import DMC_IDS, DMC_TASKS, METAWORLD_TASKS, MW_IDS
 
 
 def register_envs() -> None:
-    """Register :data:`DMC_IDS` and :data:`MW_IDS` with Gymnasium (again is harmless).
+    """Register :data:`~wrappers.ids.DMC_IDS` and :data:`~wrappers.ids.MW_IDS` with Gymnasium (again is harmless).
 
     The envs count their own frame limit, so no ``TimeLimit`` is added (``max_episode_steps=None``).
     """
-    for env_id, (domain, task) in zip(DMC_IDS, suite.ALL_TASKS, strict=True):
+    for env_id, (domain, task) in zip(DMC_IDS, DMC_TASKS, strict=True):
         if env_id not in gym.registry:
             gym.register(env_id, "wrappers.dmc:DMCPixelEnv", kwargs={"domain": domain, "task": task})
     for env_id, task in zip(MW_IDS, METAWORLD_TASKS, strict=True):

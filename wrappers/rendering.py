@@ -1,10 +1,11 @@
 """Headless OpenGL for MuJoCo: pick a backend before MuJoCo loads, and render frames fast.
 
-MuJoCo and dm_control read ``MUJOCO_GL`` once, when they are imported, so :func:`configure_gl`
-runs at ``import wrappers`` before either is imported. Each backend is probed in a short
-subprocess (about 30 ms): a broken driver cannot crash this process, and no Mesa/LLVM library is
-loaded here before ``triton`` (see :func:`preimport_triton`). The choice is written to
-``os.environ``, so child processes inherit it and skip the probe.
+MuJoCo and dm_control read ``MUJOCO_GL`` once, when they are imported, so the env modules
+(``wrappers.dmc``, ``wrappers.metaworld_env``) call :func:`prepare_simulator` before they import
+either; ``import wrappers`` itself loads no simulator. Each backend is probed in a short
+subprocess: a broken driver cannot crash this process, and no Mesa/LLVM library is loaded here
+before ``triton`` (see :func:`preimport_triton`). The choice is written to ``os.environ``, so
+child processes inherit it and skip the probe.
 """
 
 from __future__ import annotations
@@ -159,6 +160,7 @@ def select_gl_backend(
 GL_BACKEND: str | None = None
 """The backend :func:`configure_gl` chose (``None`` before it runs or when none works)."""
 _GL_ERROR: HeadlessGLError | None = None
+_CONFIGURED = False
 
 
 def configure_gl() -> str | None:
@@ -172,7 +174,8 @@ def configure_gl() -> str | None:
     Returns:
         The chosen backend, or ``None`` when none works.
     """
-    global GL_BACKEND, _GL_ERROR
+    global GL_BACKEND, _GL_ERROR, _CONFIGURED
+    _CONFIGURED = True
     early = not os.environ.get("MUJOCO_GL") and ("mujoco" in sys.modules or "dm_control._render" in sys.modules)
     try:
         GL_BACKEND, _GL_ERROR = select_gl_backend(), None
@@ -205,20 +208,28 @@ def _repoint_early_imports(backend: str) -> None:
         dm_render.BACKEND, dm_render.USING_GPU = backend, backend == "egl"
 
 
-_TRITON_CHECKED = False
-
-
 def preimport_triton() -> None:
-    """Import ``triton`` (when installed) before the first GL context exists.
+    """Import ``triton`` (when installed) before any Mesa library is loaded.
 
-    With PyPI's CUDA torch, importing triton for the first time after a Mesa context exists
-    segfaults (e.g. at the first ``torch.optim.Adam`` step); importing it first avoids that.
+    With PyPI's CUDA torch (which ships triton), importing triton after Mesa's EGL/LLVM libraries
+    are loaded segfaults, context or not; torch imports it late by itself (e.g. at the first
+    ``torch.optim.Adam`` step), and ``import dm_control.suite`` or a first ``mujoco.Renderer`` load
+    Mesa. Imported first, both live side by side.
     """
-    global _TRITON_CHECKED
-    if not _TRITON_CHECKED:
-        _TRITON_CHECKED = True
-        if importlib.util.find_spec("triton") is not None:
-            import triton  # noqa: F401
+    if "triton" not in sys.modules and importlib.util.find_spec("triton") is not None:
+        import triton  # noqa: F401
+
+
+def prepare_simulator() -> str | None:
+    """What must run before dm_control, Meta-world or a MuJoCo renderer load: triton, then ``MUJOCO_GL``.
+
+    Idempotent and cheap after the first call (the env modules call it at import).
+
+    Returns:
+        The GL backend (:data:`GL_BACKEND`), or ``None`` when none works.
+    """
+    preimport_triton()
+    return configure_gl() if not _CONFIGURED else GL_BACKEND
 
 
 _LIVE: weakref.WeakSet[FrameRenderer] = weakref.WeakSet()
@@ -244,9 +255,9 @@ class FrameRenderer:
 
     def __init__(self, model: Any, size: int, camera: int | str = -1, fast: bool = True) -> None:
         global _ATEXIT_REGISTERED
+        prepare_simulator()
         if _GL_ERROR is not None and not os.environ.get("MUJOCO_GL"):
             raise _GL_ERROR
-        preimport_triton()
         import mujoco
 
         camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) if isinstance(camera, str) else camera
