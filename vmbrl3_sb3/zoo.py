@@ -1,17 +1,22 @@
 """The zoo: hyperparameters per env id (``zoo_configs/vmbrl3.yml``) and named pre-trained checkpoints
 (``zoo_configs/pretrained.yml``).
 
-A checkpoint name resolves, in order, to the local cache (``$VMBRL3_HOME``, default ``~/.cache/vmbrl3``),
-then to the file shipped in the repository (``zoo_configs/pretrained/``), then to its ``url`` (downloaded
-once into the cache). Every file is checked against the registry's sha256 before use.
+``zoo_configs`` is a package of its own, installed with ``vmbrl3_sb3`` (its YAML and safetensors files are
+package data), so the zoo is there in a wheel install as in a checkout. A checkpoint name resolves, in order,
+to the local cache (``$VMBRL3_HOME``, default ``~/.cache/vmbrl3``), then to the file shipped in
+``zoo_configs/pretrained/``, then to its ``url`` (downloaded once into the cache). Every file is checked
+against the registry's sha256 before use.
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib.resources
 import os
 import shutil
 import urllib.request
+import warnings
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +24,8 @@ import yaml
 
 from vmbrl3_sb3.io import atomic_write
 
-ZOO_DIR = Path(__file__).resolve().parent.parent / "zoo_configs"
+ZOO_DIR = Path(str(importlib.resources.files("zoo_configs")))
+"""The installed ``zoo_configs`` package folder (a plain folder: wheels install unzipped)."""
 
 
 def zoo_dir() -> Path:
@@ -53,13 +59,51 @@ def env_group(env_id: str) -> str | None:
 
 
 def hyperparams(env_id: str) -> dict[str, Any]:
-    """``default``, then the env's group, then the env id's own entry of ``vmbrl3.yml``, merged."""
+    """``default``, then the env's group, then the env id's own entry of ``vmbrl3.yml``, merged.
+
+    ``pretrained`` may be a name or a mapping from size preset to name (the checkpoint of each preset).
+    """
     table = _read_yaml(zoo_dir() / "vmbrl3.yml")
     merged: dict[str, Any] = {}
     for key in ("default", env_group(env_id), env_id):
         if key is not None:
             merged.update(table.get(key) or {})
     return merged
+
+
+def is_none(value: Any) -> bool:
+    """``None``, or the string ``none`` in any case (as YAML files and ``-p pretrained=none`` spell it)."""
+    return value is None or (isinstance(value, str) and value.strip().lower() == "none")
+
+
+def zoo_arguments(env_id: str, explicit: Mapping[str, Any]) -> dict[str, Any]:
+    """The agent's arguments for ``env_id``: the zoo's (:func:`hyperparams`), then ``explicit``, which win.
+
+    The one merge of the zoo with a user's arguments (``VMBRL3(env_id, ...)``, ``VMBRL3.from_zoo`` and
+    ``vmbrl3 train`` all come here). The zoo's ``pretrained`` is taken for the final ``size`` when it maps
+    presets to names (a preset it does not name gets none), ``none`` means no checkpoint, and
+    ``variant="scratch"`` drops the zoo's checkpoint. A ``vmbrl3`` variant left without pre-trained weights
+    trains from scratch, so it is recorded as ``scratch`` (with a warning), as its results are.
+    """
+    zoo = hyperparams(env_id)
+    merged = {**zoo, **explicit}
+    pretrained = merged.get("pretrained")
+    if "pretrained" not in explicit:
+        if isinstance(pretrained, Mapping):
+            pretrained = pretrained.get(merged.get("size", "small"))
+        if merged.get("variant") == "scratch":
+            pretrained = None
+    merged["pretrained"] = None if is_none(pretrained) else pretrained
+    if merged.get("variant", "vmbrl3") == "vmbrl3" and merged["pretrained"] is None:
+        warnings.warn(no_pretrained_warning(f"{env_id} (size {merged.get('size', 'small')!r})"), stacklevel=3)
+        merged["variant"] = "scratch"
+    return merged
+
+
+def no_pretrained_warning(what: str) -> str:
+    """The warning for a ``vmbrl3`` agent that got no pre-trained checkpoint (it trains from scratch)."""
+    return (f"no pre-trained checkpoint for {what}: VMBRL3 trains from scratch and is recorded as "
+            "variant 'scratch'; pass pretrained=NAME|PATH (vmbrl3 zoo list) for the stacked, pre-trained model")
 
 
 # -- pre-trained checkpoints -------------------------------------------------------------------------
