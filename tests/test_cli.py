@@ -4,6 +4,7 @@ import csv
 import json
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -153,9 +154,12 @@ def test_several_envs_run_in_subprocesses(tmp_path, capsys, monkeypatch):
 
     args = ["train", "--env", DOT, "--pretrained", "none", *TINY, "--steps", "20", "--eval-freq", "0",
             "--checkpoint-freq", "0", "--log-dir", str(tmp_path)]  # fmt: skip
-    assert main([*args, "--n-envs", "2"]) == 0
-    model = VMBRL3.load(tmp_path / RUN / "final_model.zip")
-    assert model.num_timesteps == 20 and model.n_envs == 2
+    with pytest.warns(UserWarning, match="recorded as variant 'scratch'"):
+        assert main([*args, "--n-envs", "2"]) == 0
+    run_dir = tmp_path / "tests.envs-DotEnv_scratch_s0"  # no pre-trained weights: a scratch run, named so
+    model = VMBRL3.load(run_dir / "final_model.zip")
+    assert model.num_timesteps == 20 and model.n_envs == 2 and model.variant == "scratch"
+    assert yaml.safe_load((run_dir / "config.yml").read_text())["variant"] == "scratch"
 
     def workers_die(factories):
         raise EOFError
@@ -240,13 +244,16 @@ def test_zoo_list_show_and_hyperparams(zoo, capsys):
     assert main(["zoo", "hyperparams", "DMC-cheetah-run"]) == 0
     merged = yaml.safe_load(capsys.readouterr().out)
     assert merged["pretrained"] == "metaworld-small" and merged["concat_embed"] is True
+    assert main(["zoo", "hyperparams", "DMC-cheetah-run", "--size", "tiny"]) == 0
+    assert yaml.safe_load(capsys.readouterr().out)["pretrained"] == "metaworld-tiny"  # the preset's checkpoint
     assert main(["zoo", "hyperparams", "MW-drawer-open"]) == 0
     assert yaml.safe_load(capsys.readouterr().out)["concat_embed"] is False
     _error(capsys, ["zoo", "show", "tiny-tset"], "no pre-trained checkpoint 'tiny-tset' in the zoo; nearest: tiny-test")
 
 
 def test_vmbrl3_help_in_a_subprocess():
-    done = subprocess.run(["vmbrl3", "--help"], capture_output=True, text=True, timeout=60)
+    command = shutil.which("vmbrl3") or str(Path(sys.executable).with_name("vmbrl3"))  # the venv's, unactivated
+    done = subprocess.run([command, "--help"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     for command in ("collect", "pretrain", "train", "eval", "plot", "imagine", "zoo"):
         assert command in done.stdout

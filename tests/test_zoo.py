@@ -7,6 +7,7 @@ import yaml
 from envs import DotEnv
 
 from vmbrl3_sb3 import VMBRL3
+from vmbrl3_sb3.checkpoint import load_pretrained
 from vmbrl3_sb3.zoo import hyperparams, locate, registry, resolve_pretrained, sha256_of
 
 
@@ -118,3 +119,37 @@ def test_the_encoder_ablation_checkpoints_load_by_name(name):
         assert (model.policy.world_model.task_agnostic.state_dict()[key] == value).all(), key
     with pytest.raises(ValueError, match="encoder"):
         VMBRL3(DotEnv(), size="small", encoder="conv_mae", pretrained=name, buffer_size=1000)
+
+
+def test_an_id_takes_the_zoos_checkpoint_and_hyperparameters():
+    """``VMBRL3(env_id)``, the line users copy, is the zoo's pre-trained VMBRL3; explicit arguments win."""
+    model = VMBRL3("MW-drawer-open", buffer_size=1000)
+    assert model.pretrained == "metaworld-small" and model.variant == "vmbrl3" and model.frozen
+    assert not model.policy.world_model.concat_embed and model.learning_starts == 1000  # the zoo's MW settings
+    shipped = load_pretrained(resolve_pretrained("metaworld-small"))
+    for key, value in shipped.task_agnostic.items():
+        assert (model.policy.world_model.task_agnostic.state_dict()[key] == value).all(), key
+    model = VMBRL3("MW-drawer-open", concat_embed=True, learning_starts=7, buffer_size=1000)
+    assert model.policy.world_model.concat_embed and model.learning_starts == 7  # explicit arguments win
+
+
+def test_explicit_none_and_envs_without_an_id_train_from_scratch_and_say_so():
+    with pytest.warns(UserWarning, match="recorded as variant 'scratch'"):
+        model = VMBRL3("MW-drawer-open", pretrained=None, buffer_size=1000)
+    assert model.pretrained is None and model.variant == "scratch" and not model.frozen
+    with pytest.warns(UserWarning, match="no pre-trained checkpoint for this DotEnv"):
+        model = VMBRL3(DotEnv(), size="tiny", buffer_size=1000)
+    assert model.pretrained is None and model.variant == "scratch"
+    model = VMBRL3("MW-drawer-open", variant="scratch", buffer_size=1000)  # scratch drops the zoo's checkpoint
+    assert model.pretrained is None and model.variant == "scratch"
+
+
+def test_the_zoo_picks_the_checkpoint_of_the_size_preset():
+    from vmbrl3_sb3.zoo import zoo_arguments
+
+    assert zoo_arguments("DMC-cheetah-run", {})["pretrained"] == "metaworld-small"
+    assert zoo_arguments("DMC-cheetah-run", {"size": "tiny"})["pretrained"] == "metaworld-tiny"
+    with pytest.warns(UserWarning, match="size 'paper'"):
+        paper = zoo_arguments("DMC-cheetah-run", {"size": "paper"})
+    assert paper["pretrained"] is None and paper["variant"] == "scratch"
+    assert zoo_arguments("DMC-cheetah-run", {"pretrained": "x.safetensors"})["pretrained"] == "x.safetensors"

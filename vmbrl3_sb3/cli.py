@@ -144,6 +144,7 @@ def _add_zoo(p: argparse.ArgumentParser) -> None:
     show.add_argument("name")
     hyper = sub.add_parser("hyperparams", help="the merged hyperparameters of an env id (zoo_configs/vmbrl3.yml)")
     hyper.add_argument("env_id")
+    hyper.add_argument("--size", choices=("tiny", "small", "paper"), default=None, help="for this size preset")
 
 
 def _entry(name: str) -> dict[str, Any]:
@@ -170,8 +171,10 @@ def _run_zoo(args: argparse.Namespace) -> None:
 
             if args.env_id not in gym.registry:
                 wrappers.make(args.env_id)  # the error names the nearest ids
-        print(f"# {args.env_id}: zoo_configs/vmbrl3.yml default + group + own entry")
-        print(yaml.safe_dump(zoo.hyperparams(args.env_id), sort_keys=False), end="")
+        explicit = {"size": args.size} if args.size else {}
+        print(f"# {args.env_id}: zoo_configs/vmbrl3.yml default + group + own entry"
+              + (f", size {args.size}" if args.size else ""))  # fmt: skip
+        print(yaml.safe_dump(zoo.zoo_arguments(args.env_id, explicit), sort_keys=False), end="")
         return
     if args.zoo_command == "show":
         entry = _entry(args.name)

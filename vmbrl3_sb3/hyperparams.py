@@ -100,8 +100,12 @@ def parse_hyperparams(items: Sequence[str]) -> dict[str, Any]:
 
 
 def agent_arguments(env_id: str, settings: dict[str, Any]) -> dict[str, Any]:
-    """The agent's arguments: the zoo's, then ``-p`` overrides, then the shortcut flags (``--size`` etc.)."""
-    from vmbrl3_sb3.zoo import hyperparams
+    """The agent's arguments: the zoo's, then ``-p`` overrides, then the shortcut flags (``--size`` etc.).
+
+    The merge is :func:`vmbrl3_sb3.zoo.zoo_arguments`, as ``VMBRL3(env_id)``'s; the zoo's values are checked
+    against the agent's signature here, naming the file.
+    """
+    from vmbrl3_sb3.zoo import zoo_arguments
 
     overrides = dict(settings["hyperparams"])
     for key in SHORTCUT_FLAGS:
@@ -111,13 +115,10 @@ def agent_arguments(env_id: str, settings: dict[str, Any]) -> dict[str, Any]:
         if key in overrides and overrides[key] != value:
             raise ValueError(f"--{key} {value} and -p {key}={overrides[key]} disagree; give one")
         overrides[key] = value
-    zoo = {key: check_hyperparam(key, value, source=f"zoo_configs/vmbrl3.yml ({env_id}):")
-           for key, value in hyperparams(env_id).items()}  # fmt: skip
-    merged = {**zoo, **overrides}
-    pretrained = merged.get("pretrained")
-    if merged.get("variant") == "scratch" or pretrained is None or str(pretrained).lower() == "none":
-        merged["pretrained"] = None
-    return merged
+    merged = zoo_arguments(env_id, overrides)
+    return {key: value if key in overrides else
+            check_hyperparam(key, value, source=f"zoo_configs/vmbrl3.yml ({env_id}):")
+            for key, value in merged.items()}  # fmt: skip
 
 
 def yaml_safe(value: Any) -> Any:

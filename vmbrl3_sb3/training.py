@@ -421,7 +421,7 @@ def _model(run_dir: Path, env: VecEnv, settings: dict[str, Any], agent: dict[str
     seed = int(settings["seed"])
     if checkpoint is None:
         kwargs = {**agent, "pretrained": config["pretrained"]["path"] if config["pretrained"] else None}
-        model = VMBRL3.from_zoo(settings["env"], env=env, seed=seed, device=settings["device"], **kwargs)
+        model = VMBRL3(env, seed=seed, device=settings["device"], **kwargs)  # agent: the zoo merged with the flags
         model.set_logger(make_logger(run_dir))
         return model, None
     model = VMBRL3.load(checkpoint / "model.zip", env=env, device=settings["device"])

@@ -13,8 +13,10 @@ SB3 supplies the rest: the rollout loop, callbacks, logger, progress bar and the
 
 from __future__ import annotations
 
+import inspect
 import io
 import warnings
+from abc import ABCMeta
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
@@ -38,7 +40,7 @@ from vmbrl3_sb3.nets.common import autocast
 from vmbrl3_sb3.policies import VMBRL3Policy
 from vmbrl3_sb3.presets import get_preset
 from vmbrl3_sb3.world_model import VARIANTS, Observation, TaskAgnosticModel
-from vmbrl3_sb3.zoo import hyperparams, resolve_pretrained
+from vmbrl3_sb3.zoo import no_pretrained_warning, resolve_pretrained, zoo_arguments
 
 SelfVMBRL3 = TypeVar("SelfVMBRL3", bound="VMBRL3")
 AUTOCAST = ("auto", "bf16", "off")
@@ -69,14 +71,35 @@ def check_env_spaces(observation_space: spaces.Space, action_space: spaces.Space
         raise ValueError(f"VMBRL3 needs square frames with a side divisible by 8, got {shape}; resize them.")
 
 
-class VMBRL3(OffPolicyAlgorithm):
+class _ZooForIds(ABCMeta):
+    """``VMBRL3("DMC-cheetah-run", ...)`` takes the zoo's checkpoint and hyperparameters for the id.
+
+    The arguments given are bound to the signature and merged over the zoo's by
+    :func:`~vmbrl3_sb3.zoo.zoo_arguments` (the one merge ``from_zoo`` and the CLI use); they win.
+    """
+
+    def __call__(cls, *args: Any, **kwargs: Any) -> Any:
+        arguments = inspect.signature(cls.__init__).bind(None, *args, **kwargs).arguments
+        arguments.pop(next(iter(arguments)))  # self
+        if isinstance(arguments.get("env"), str) and arguments.get("_init_setup_model", True):
+            arguments = zoo_arguments(arguments["env"], arguments)
+        return super().__call__(**arguments)
+
+
+class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
     """Visual model-based RL with unsupervised pre-training (stacked world model + DreamerV2 behavior).
+
+    Given a registered id, the agent takes the zoo's checkpoint and hyperparameters for it
+    (``zoo_configs/vmbrl3.yml``), and the arguments passed win; given a ``gym.Env`` or VecEnv it takes
+    only what is passed. A ``vmbrl3`` agent left without pre-trained weights warns and is recorded as
+    ``scratch``.
 
     :param env: a registered id (``"DMC-cheetah-run"``), a ``gym.Env`` or a VecEnv with uint8 image
         observations and continuous actions.
     :param size: size preset: ``"tiny"`` (tests), ``"small"`` (CPU), ``"paper"`` (GPU).
     :param pretrained: a stage-1+2 checkpoint (``vmbrl3 pretrain``): a path or a name of
-        ``zoo_configs/pretrained.yml``; None trains from scratch.
+        ``zoo_configs/pretrained.yml``; None trains from scratch (for an id: the zoo's checkpoint of ``size``,
+        unless ``None`` is passed).
     :param variant: ``"vmbrl3"`` (stacked, pre-trained), ``"scratch"`` (stacked, no pre-trained weights)
         or ``"naive_finetune"`` (one model initialised from the task-agnostic one, no stack).
     :param encoder: ``"conv_mae"`` (default), ``"mae"`` or ``"cnn"``.
@@ -178,6 +201,9 @@ class VMBRL3(OffPolicyAlgorithm):
         if variant == "naive_finetune" and pretrained is None and _init_setup_model:
             warnings.warn("variant='naive_finetune' without pretrained weights starts from random ones.",
                           stacklevel=2)
+        if variant == "vmbrl3" and pretrained is None and _init_setup_model:
+            warnings.warn(no_pretrained_warning(f"this {type(env).__name__}"), stacklevel=3)
+            variant = "scratch"
         if isinstance(env, str):
             env = wrappers.make(env)
         if env is not None:
@@ -252,14 +278,12 @@ class VMBRL3(OffPolicyAlgorithm):
 
     @classmethod
     def from_zoo(cls: type[SelfVMBRL3], env_id: str, env: GymEnv | None = None, **overrides: Any) -> SelfVMBRL3:
-        """An agent for ``env_id`` with the hyperparameters of ``zoo_configs/vmbrl3.yml`` (``overrides`` win).
+        """An agent for ``env_id`` with the zoo's checkpoint and hyperparameters (``overrides`` win), on ``env``.
 
-        ``pretrained: none`` (or ``variant="scratch"``) trains without pre-trained weights.
+        ``env`` (a ``gym.Env`` or VecEnv) is what the agent trains on; by default the env ``env_id`` names.
+        ``pretrained=None`` (or ``"none"``, or ``variant="scratch"``) trains without pre-trained weights.
         """
-        params = {**hyperparams(env_id), **overrides}
-        if params.get("variant") == "scratch" or str(params.get("pretrained")).lower() == "none":
-            params["pretrained"] = None
-        return cls(env if env is not None else env_id, **params)
+        return cls(env if env is not None else env_id, **zoo_arguments(env_id, overrides))
 
     # -- set-up ---------------------------------------------------------------------------------------
     def load_pretrained(self, path: str | Path) -> None:

@@ -1,7 +1,9 @@
 # VMBRL3 hyperparameters per env id, rl-baselines3-zoo style.
 # Resolution: `default`, then the env's group (`dmc` for DMC-*, `metaworld` for MW-*), then the env id's
-# own entry; `VMBRL3.from_zoo(env_id, **overrides)` and `vmbrl3 train --env ID -p key=value` apply last.
-# Defaults follow DreamerV2's dmc_vision, APV and MWM (see DESIGN.md section 6).
+# own entry; the arguments of `VMBRL3(env_id, ...)`, `VMBRL3.from_zoo(env_id, **overrides)` and
+# `vmbrl3 train --env ID -p key=value` apply last. `pretrained` maps each size preset to its checkpoint
+# (zoo_configs/pretrained.yml); a preset it does not name trains from scratch.
+# Defaults follow DreamerV2's dmc_vision, APV and MWM.
 
 default:
   size: small
@@ -24,13 +26,13 @@ default:
   freeze_pretrained: true
 
 dmc:
-  pretrained: metaworld-small
+  pretrained: {tiny: metaworld-tiny, small: metaworld-small}
   concat_embed: true
   use_continuation: false
   actor_dist: trunc_normal
 
 metaworld:
-  pretrained: metaworld-small
+  pretrained: {tiny: metaworld-tiny, small: metaworld-small}
   concat_embed: false
   use_continuation: false
   actor_dist: trunc_normal
