@@ -153,3 +153,14 @@ def test_the_zoo_picks_the_checkpoint_of_the_size_preset():
         paper = zoo_arguments("DMC-cheetah-run", {"size": "paper"})
     assert paper["pretrained"] is None and paper["variant"] == "scratch"
     assert zoo_arguments("DMC-cheetah-run", {"pretrained": "x.safetensors"})["pretrained"] == "x.safetensors"
+
+
+def test_the_tiny_checkpoint_is_shipped_and_is_the_tiny_default():
+    """The quick check's checkpoint: shipped, verified, and what ``VMBRL3(id, size="tiny")`` loads."""
+    entry = registry()["metaworld-tiny"]
+    path = resolve_pretrained("metaworld-tiny")
+    assert sha256_of(path) == entry["sha256"] and path.stat().st_size == entry["bytes"]
+    model = VMBRL3("DMC-cheetah-run", size="tiny", buffer_size=1000)
+    assert model.pretrained == "metaworld-tiny" and model.variant == "vmbrl3" and model.frozen
+    for key, value in load_pretrained(path).task_agnostic.items():
+        assert (model.policy.world_model.task_agnostic.state_dict()[key] == value).all(), key

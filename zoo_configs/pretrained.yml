@@ -124,3 +124,54 @@ metaworld-small-cnn:
   - OMP_NUM_THREADS=1 vmbrl3 pretrain --data data/mw-pretrain --out ~/.cache/vmbrl3/pretrained/metaworld-small-cnn.safetensors
     --encoder cnn --size small --stage all --steps1 5000 --steps2 4000 --batch-size1 64 --batch-size2 16 --seq-len 50
     --eval-every 1000 --checkpoint-every 250 --seed 0
+# The quick check's checkpoint (README: "A quick check") and the tiny preset's zoo default: small data, few steps.
+metaworld-tiny:
+  description: 'tiny preset (8x8 patches: 64 tokens per frame, 8x8 latents), ConvMAE + action-free world model
+    pre-trained briefly on 44 Meta-world scripted-expert videos (camera corner2): for quick checks and tests
+    of the whole pipeline, not for results (its open-loop prediction is worse than copying the last frame)'
+  file: metaworld-tiny.safetensors
+  sha256: be189b04ca9cc9dc87b67befa353cb04d3ce3e52290cb7bb3ee65cb4ba2402cd
+  bytes: 1121272
+  size: tiny
+  encoder: conv_mae
+  image_size: 64
+  data:
+    source: metaworld scripted experts (metaworld.policies), action noise 0.1, action repeat 2
+    tasks: 44
+    cameras:
+    - corner2
+    videos: 44
+    frames: 11044
+  held_out_tasks:
+  - drawer-open
+  - lever-pull
+  - door-open
+  - button-press-topdown
+  - window-open
+  - hammer
+  steps:
+    stage1: 3000
+    stage2: 400
+    batch_stage1_frames: 64
+    batch_stage2:
+    - 16
+    - 50
+  validation:
+    val_mae_loss: 0.1103
+    val_tf_rep_loss: 4.792
+    val_tf_kl: 1.118
+    val_tf_loss: 5.91
+    val_open_loop_mse: 0.02301
+    val_open_loop_mse_copy_last: 0.01345
+  validation_before_training:
+    val_tf_rep_loss: 1237
+    val_open_loop_mse: 1.206
+  note: collecting took 148 s; pre-training about 15 min on one core of the 2-core machine while other work ran
+    (stage 1 ~10 steps/s, stage 2 ~0.7 steps/s). Stage 2 was stopped at step 115 of a planned 2,000 (SIGTERM, state
+    saved) and resumed with --steps2 400.
+  commands:
+  - vmbrl3 collect metaworld --out data/mw-tiny --tasks all --exclude drawer-open,lever-pull,door-open,button-press-topdown,window-open,hammer
+    --cameras corner2 --episodes-per-task 1 --noise 0.1 --seed 0
+  - OMP_NUM_THREADS=1 vmbrl3 pretrain --data data/mw-tiny --out ~/.cache/vmbrl3/pretrained/metaworld-tiny.safetensors
+    --size tiny --stage all --steps1 3000 --steps2 400 --batch-size1 64 --batch-size2 16 --seq-len 50 --eval-every 500
+    --checkpoint-every 100 --seed 0
