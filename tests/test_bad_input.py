@@ -20,7 +20,7 @@ from vmbrl3_sb3.zoo import ZOO_DIR, sha256_of
 
 ROOT = Path(__file__).resolve().parent.parent
 DOT = "tests.envs:DotEnv"
-RUN = "tests.envs-DotEnv_vmbrl3_s0"
+RUN = "tests.envs-DotEnv_scratch_s0"  # --pretrained none: a scratch run
 TINY = ["--size", "tiny", "--no-progress", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
         "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32", "-p", "buffer_size=5000",
         "--eval-freq", "0"]  # fmt: skip
@@ -203,7 +203,7 @@ def test_non_finite_reward_stops_with_the_checkpoint_intact(capsys, tmp_path):
     argv = _train(tmp_path, "--env", "test_bad_input:NanDot", "--pretrained", "none", "--steps", "200",
                   "--checkpoint-freq", "100")  # fmt: skip
     _error(capsys, argv, "the environment returned a non-finite reward [nan] at step 130", "fix the env's reward")
-    run = tmp_path / "runs" / "test_bad_input-NanDot_vmbrl3_s0"
+    run = tmp_path / "runs" / "test_bad_input-NanDot_scratch_s0"
     latest = json.loads((run / "checkpoints" / "latest.json").read_text())
     assert latest["num_timesteps"] == 100
     with zipfile.ZipFile(run / "checkpoints" / latest["dir"] / "model.zip") as zf:

@@ -1,12 +1,14 @@
 """Collect -> pre-train -> register by name -> VMBRL3(..., pretrained=name) learns on a Meta-world task."""
 
+import shutil
+
 import pytest
 import yaml
 
 from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.collect import collect_metaworld
 from vmbrl3_sb3.pretrain import main as pretrain_main
-from vmbrl3_sb3.zoo import resolve_pretrained, sha256_of
+from vmbrl3_sb3.zoo import ZOO_DIR, resolve_pretrained, sha256_of
 
 pytestmark = pytest.mark.filterwarnings("ignore:Constant.*may be too high")
 
@@ -21,6 +23,7 @@ def test_collect_pretrain_load_by_name_learn(tmp_path, monkeypatch):
                    "--eval-batches", "1", "--log-dir", str(tmp_path / "logs")])
     entry = {"file": ckpt.name, "sha256": sha256_of(ckpt), "size": "tiny", "encoder": "conv_mae"}
     (zoo / "pretrained.yml").write_text(yaml.safe_dump({"mine": entry}))
+    shutil.copy(ZOO_DIR / "vmbrl3.yml", zoo / "vmbrl3.yml")  # $VMBRL3_ZOO holds both files
     monkeypatch.setenv("VMBRL3_ZOO", str(zoo))
     monkeypatch.setenv("VMBRL3_HOME", str(tmp_path / "cache"))
     assert resolve_pretrained("mine") == ckpt

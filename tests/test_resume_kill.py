@@ -21,7 +21,7 @@ from vmbrl3_sb3.buffers import SequenceReplayBuffer
 from vmbrl3_sb3.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
-RUN = "tests.envs-DotEnv_vmbrl3_s0"
+RUN = "tests.envs-DotEnv_scratch_s0"  # --pretrained none: a scratch run
 TINY = ["--size", "tiny", "--no-progress", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
         "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32", "-p", "buffer_size=5000",
         "--env", "tests.envs:DotEnv", "--pretrained", "none", "--eval-freq", "0"]  # fmt: skip

@@ -115,6 +115,8 @@ def agent_arguments(env_id: str, settings: dict[str, Any]) -> dict[str, Any]:
         if key in overrides and overrides[key] != value:
             raise ValueError(f"--{key} {value} and -p {key}={overrides[key]} disagree; give one")
         overrides[key] = value
+    if overrides.get("variant") == "scratch":  # as before: --variant scratch trains without any checkpoint
+        overrides.pop("pretrained", None)
     merged = zoo_arguments(env_id, overrides)
     return {key: value if key in overrides else
             check_hyperparam(key, value, source=f"zoo_configs/vmbrl3.yml ({env_id}):")
