@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import wrappers  # first: picks the headless GL backend before MuJoCo loads  # isort: skip
+import wrappers.dmc  # first: importing it picks triton and MUJOCO_GL before MuJoCo loads  # isort: skip
 
 import gymnasium as gym
 import mujoco

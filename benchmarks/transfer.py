@@ -39,12 +39,11 @@ import zlib
 from pathlib import Path
 from typing import Any
 
-import wrappers  # first: picks the headless GL backend before MuJoCo loads  # isort: skip
-
 import gymnasium as gym
 import numpy as np
 import torch
 
+import wrappers
 from benchmarks.common import StealMeter, command_line, machine_info, write_json
 from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.buffers import SequenceBatch, SequenceReplayBuffer
