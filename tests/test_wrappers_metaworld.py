@@ -146,3 +146,48 @@ def test_unknown_task_and_camera_name_the_nearest():
         wrappers.MetaWorldPixelEnv("drawer-open-v3")
     with pytest.raises(ValueError, match="corner2"):
         wrappers.MetaWorldPixelEnv("reach", camera="corner_2")
+
+
+class ScriptedAgent:
+    """Meta-world's scripted policy behind SB3's ``predict``, reading the state the env put in ``info``."""
+
+    def __init__(self, venv, task: str) -> None:
+        self.venv, self.policy = venv, ENV_POLICY_MAP[f"{task}-v3"]()
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=False):
+        sim_state = self.venv.envs[0].unwrapped._state()
+        return np.clip(self.policy.get_action(sim_state), -1, 1)[None], state
+
+
+def test_sb3_reads_the_success_rate_from_is_success():
+    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    venv = DummyVecEnv([lambda: Monitor(wrappers.make("MW-drawer-open", size=16, time_limit=150))])
+    venv.seed(1)
+    callback = EvalCallback(venv, n_eval_episodes=2)  # SB3's own reader of info["is_success"]
+    read_success = callback._log_success_callback
+    evaluate_policy(ScriptedAgent(venv, "drawer-open"), venv, n_eval_episodes=2, callback=read_success)
+    assert callback._is_success_buffer == [True, True]  # the drawer opens at ~90 of the 150 frames
+
+    callback._is_success_buffer.clear()
+    idle = type("Idle", (), {"predict": lambda self, obs, state=None, **_: (np.zeros((1, 4)), state)})()
+    evaluate_policy(idle, venv, n_eval_episodes=1, callback=read_success)
+    assert callback._is_success_buffer == [False]
+    venv.close()
+
+
+def test_is_success_holds_once_any_step_of_the_episode_succeeded(drawer):
+    policy = ENV_POLICY_MAP["drawer-open-v3"]()
+    _, info = drawer.reset(seed=1)
+    assert info["is_success"] is False
+    while not info["success"]:
+        _, _, _, _, info = drawer.step(policy.get_action(info["state"]))
+        assert info["is_success"] == info["success"]
+    for _ in range(3):  # pushing back the other way: the episode has succeeded all the same
+        _, _, _, _, info = drawer.step(-np.ones(4))
+        assert info["is_success"] is True
+    _, info = drawer.reset(seed=2)
+    assert info["is_success"] is False and drawer.step(np.zeros(4))[4]["is_success"] is False

@@ -105,12 +105,14 @@ class MetaWorldPixelEnv(PixelEnv):
             frame_rate=1.0 / sim.dt,
         )
         self.task = task
+        self._episode_success = False
 
     def _reset_sim(self, seed: int) -> dict[str, Any]:
         # Meta-world ignores reset(seed=...): its RNG (goal and object positions) is seeded by seed().
         self.sim.seed(seed)
         self._last_state, _ = self.sim.reset()
-        return {"success": False}
+        self._episode_success = False
+        return {"success": False, "is_success": False}
 
     def _step_sim(self, action: np.ndarray) -> tuple[float, bool, dict[str, Any]]:
         self._last_state, reward, _, _, info = self.sim.step(action.astype(np.float32))
@@ -120,7 +122,9 @@ class MetaWorldPixelEnv(PixelEnv):
         return self._last_state
 
     def _merge_info(self, infos: list[dict[str, Any]]) -> dict[str, Any]:
-        return {**infos[-1], "success": any(info["success"] for info in infos)}
+        success = any(info["success"] for info in infos)
+        self._episode_success = self._episode_success or success
+        return {**infos[-1], "success": success, "is_success": self._episode_success}
 
     def close(self) -> None:
         """Free the render contexts and the Meta-world env."""
