@@ -1,5 +1,10 @@
 """The pre-trained-encoder observation wrappers feed SB3's model-free agents."""
 
+import re
+import subprocess
+import sys
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -48,3 +53,35 @@ def test_wrong_frames_are_a_clear_error(tiny_checkpoint):
     with pytest.raises(ValueError, match="output must be one of"):
         MAEFeatures(DotEnv(), tiny_checkpoint, output="cls")
     assert isinstance(gym.make("DMC-cheetah-run").observation_space, gym.spaces.Box)
+
+
+README = Path(__file__).resolve().parent.parent / "README.md"
+
+
+def test_wrappers_exports_the_encoder_wrappers_lazily():
+    code = ("import sys, wrappers\n"
+            "heavy = [m for m in ('torch', 'vmbrl3_sb3', 'stable_baselines3') if m in sys.modules]\n"
+            "assert not heavy, heavy\n"
+            "from wrappers import MAEFeatures, VecMAEFeatures\n"
+            "import wrappers.encoder as e\n"
+            "assert MAEFeatures is e.MAEFeatures and VecMAEFeatures is e.VecMAEFeatures and 'torch' in sys.modules")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    with pytest.raises(AttributeError, match="no attribute 'NoSuchWrapper'"):
+        import wrappers
+
+        wrappers.NoSuchWrapper  # noqa: B018
+
+
+def test_readme_sac_example_runs(tmp_path, monkeypatch):
+    """The README's SAC-on-MAE-features example, as written, with 300 steps instead of 100,000."""
+    text = README.read_text()
+    block = re.search(r"<!-- example: encoder-sac .*?-->\n```python\n(.*?)```", text, re.S).group(1)
+    assert "total_timesteps=100_000" in block
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    exec(compile(block.replace("total_timesteps=100_000", "total_timesteps=300"), "README.md", "exec"), namespace)
+    model, env = namespace["model"], namespace["env"]
+    assert env.observation_space.shape == (64,) and model.num_timesteps == 300 and model._n_updates > 0
+    assert np.isfinite(model.replay_buffer.observations[:300]).all() and (tmp_path / "sac_cheetah_mae.zip").is_file()
+    env.close()

@@ -30,3 +30,14 @@ __all__ = [
     "make",
     "register_envs",
 ]
+
+_LAZY = {"FeatureEncoder": "wrappers.encoder", "MAEFeatures": "wrappers.encoder", "VecMAEFeatures": "wrappers.encoder"}
+
+
+def __getattr__(name: str) -> object:
+    """``wrappers.MAEFeatures`` and the other encoder wrappers, imported at first use (they need torch)."""
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'wrappers' has no attribute {name!r}")
