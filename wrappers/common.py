@@ -1,15 +1,41 @@
-"""What the DMC and Meta-world pixel envs share: action repeat, frame limit, frames, rendering."""
+"""What the DMC and Meta-world pixel envs share: action repeat, frame limit, frames, rendering.
+
+The envs make their GL contexts at the first frame, not when they are built: ``gym.make_vec(id, n,
+vectorization_mode="async")`` builds one env in the parent to read its spaces and then forks the workers
+(multiprocessing's default ``fork`` on Linux), and Mesa's EGL hangs forever in a child forked after its
+parent created a context. A child forked after that raises :class:`ForkAfterGLError` at its first frame
+instead of hanging.
+"""
 
 from __future__ import annotations
 
 import difflib
+import os
+import sys
 from collections.abc import Iterable
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
 
+from wrappers import rendering
 from wrappers.rendering import FrameRenderer
+
+_FORKED_AFTER_EGL_CONTEXT = False
+"""Whether this process was forked from one that had created an EGL context (MuJoCo's ``mujoco.egl``)."""
+
+
+def _after_fork_in_child() -> None:
+    global _FORKED_AFTER_EGL_CONTEXT
+    egl = sys.modules.get("mujoco.egl")
+    _FORKED_AFTER_EGL_CONTEXT |= egl is not None and getattr(egl, "EGL_DISPLAY", None) is not None
+
+
+os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
+class ForkAfterGLError(RuntimeError):
+    """This process was forked after its parent made an EGL context: Mesa cannot make one here (it would hang)."""
 
 
 class UnknownEnvError(gym.error.NameNotFound, ValueError):
@@ -78,7 +104,10 @@ class PixelEnv(gym.Env[np.ndarray, np.ndarray]):
         self.metadata = {**self.metadata, "render_fps": max(1, round(frame_rate / action_repeat))}
         self.observation_space = gym.spaces.Box(0, 255, (size, size, 3), np.uint8)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (action_dim,), np.float32)
-        self._renderer = FrameRenderer(self.model, size, camera, fast=fast_render)
+        if getattr(rendering, "_GL_ERROR", None) is not None and not os.environ.get("MUJOCO_GL"):
+            raise rendering._GL_ERROR  # no headless backend: say what to install now, not at the first frame
+        _check_camera(self.model, camera)
+        self._renderer: FrameRenderer | None = None  # made at the first frame (see the module docstring)
         self._human_renderer: FrameRenderer | None = None
         self._frames = 0
 
@@ -112,7 +141,7 @@ class PixelEnv(gym.Env[np.ndarray, np.ndarray]):
         super().reset(seed=seed)
         self._frames = 0
         info = self._reset_sim(int(self.np_random.integers(2**31)))
-        return self._renderer.render(self.data), {**info, "frames": 0, "state": self._state()}
+        return self._observe(), {**info, "frames": 0, "state": self._state()}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict]:
         """Repeat ``action`` for ``action_repeat`` frames (or up to the frame limit), render once.
@@ -131,7 +160,13 @@ class PixelEnv(gym.Env[np.ndarray, np.ndarray]):
                 break
         truncated = not terminated and self._frames >= self.time_limit
         info = {**self._merge_info(infos), "frames": self._frames, "state": self._state()}
-        return self._renderer.render(self.data), reward, terminated, truncated, info
+        return self._observe(), reward, terminated, truncated, info
+
+    def _observe(self) -> np.ndarray:
+        """The observation frame; its renderer (a GL context) is made at the first one, not in ``__init__``."""
+        if self._renderer is None:
+            self._renderer = _new_renderer(self.model, self.size, self.camera, self.fast_render)
+        return self._renderer.render(self.data)
 
     def render(self) -> np.ndarray | None:
         """A ``render_size`` frame of the current state with full render quality (for videos).
@@ -141,7 +176,7 @@ class PixelEnv(gym.Env[np.ndarray, np.ndarray]):
         if self.render_mode != "rgb_array":
             return None
         if self._human_renderer is None:
-            self._human_renderer = FrameRenderer(self.model, self.render_size, self.camera, fast=False)
+            self._human_renderer = _new_renderer(self.model, self.render_size, self.camera, fast=False)
         return self._human_renderer.render(self.data)
 
     def close(self) -> None:
@@ -150,3 +185,25 @@ class PixelEnv(gym.Env[np.ndarray, np.ndarray]):
             if renderer is not None:
                 renderer.close()
         super().close()
+
+
+def _check_camera(model: Any, camera: int | str) -> None:
+    """A ValueError naming the model's cameras unless ``camera`` (an id, a name, or -1: the free camera) is one."""
+    import mujoco
+
+    camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) if isinstance(camera, str) else camera
+    if not -1 <= camera_id < model.ncam:
+        names = [model.camera(i).name for i in range(model.ncam)]
+        raise ValueError(f"Unknown camera {camera!r}: this model has cameras {names} (ids 0-{model.ncam - 1}).")
+
+
+def _new_renderer(model: Any, size: int, camera: int | str, fast: bool) -> FrameRenderer:
+    """A :class:`FrameRenderer`, or :class:`ForkAfterGLError` where making its context would hang."""
+    if _FORKED_AFTER_EGL_CONTEXT:
+        raise ForkAfterGLError(
+            "this process was forked (multiprocessing's 'fork' start method) after its parent had made an EGL "
+            "context, and Mesa's EGL hangs making one in such a child. Make and render the envs only in the "
+            "workers, or start them with 'forkserver' or 'spawn': gym.make_vec(id, n, vectorization_mode='async', "
+            "vector_kwargs={'context': 'forkserver'}), SubprocVecEnv(fns, start_method='forkserver')."
+        )
+    return FrameRenderer(model, size, camera, fast=fast)
