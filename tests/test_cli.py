@@ -6,7 +6,6 @@ import shutil
 import subprocess
 from pathlib import Path
 
-import cv2
 import matplotlib.image
 import numpy as np
 import pytest
@@ -167,21 +166,28 @@ def test_several_envs_run_in_subprocesses(tmp_path, capsys, monkeypatch):
 # ---------------------------------------------------------------------------------------------- eval, plot, imagine
 
 
-def test_eval_writes_video_and_json(run, tmp_path):
+def test_eval_writes_video_and_json(run, tmp_path, capsys):
+    import imageio_ffmpeg
+
+    from vmbrl3_sb3.video import video_codec
+
     video, result = tmp_path / "agent.mp4", tmp_path / "agent.json"
-    argv = ["eval", "--model", str(run), "--episodes", "2", "--deterministic", "--video", str(video)]
+    argv = ["eval", "--model", str(run), "--episodes", "2", "--video", str(video)]
     assert main([*argv, "--json", str(result)]) == 0
     data = json.loads(result.read_text())
     assert data["env"] == DOT and data["lengths"] == [50, 50] and data["success_rate"] is None
+    assert data["deterministic"] is True  # the default, as SB3's evaluate_policy and rl-zoo's enjoy
     assert data["mean_return"] == pytest.approx(np.mean(data["returns"]))
     assert data["std_return"] == pytest.approx(np.std(data["returns"]))
-    capture, frames = cv2.VideoCapture(str(video)), []
-    while True:
-        ok, frame = capture.read()
-        if not ok:
-            break
-        frames.append(frame)
-    assert len(frames) == 2 * 51 and frames[0].shape == (256, 256, 3)  # reset frame + 50 steps, upscaled 4x
+    assert video_codec(video) == "h264"  # browser-playable
+    assert imageio_ffmpeg.count_frames_and_secs(str(video))[0] == 2 * 51  # reset frame + 50 steps, per episode
+    reader = imageio_ffmpeg.read_frames(str(video))
+    assert next(reader)["size"] == (256, 256)  # upscaled 4x
+    reader.close()
+    err = capsys.readouterr().err
+    assert "episode 1/2: return" in err and "episode 2/2: return" in err and "video 102 frames" in err
+    assert main(["eval", "--model", str(run), "--episodes", "1", "--stochastic", "--json", str(result)]) == 0
+    assert json.loads(result.read_text())["deterministic"] is False
 
 
 def test_plot_curves_and_table(run, tmp_path):

@@ -93,8 +93,12 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="a model .zip, or a run folder (its final or newest model)")
     p.add_argument("--env", default=None, help=f"{ENV_HELP} (default: the run's, from config.yml)")
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--deterministic", action="store_true", help="act with the mode of the policy")
-    p.add_argument("--video", default=None, metavar="OUT.mp4", help="write the episodes as an mp4 video")
+    how = p.add_mutually_exclusive_group()
+    how.add_argument("--deterministic", dest="deterministic", action="store_true", default=True,
+                     help="act with the mode of the policy (the default, as SB3's evaluate_policy)")
+    how.add_argument("--stochastic", dest="deterministic", action="store_false",
+                     help="sample the actions from the policy instead")
+    p.add_argument("--video", default=None, metavar="OUT.mp4", help="write the episodes as an H.264 mp4 video")
     p.add_argument("--json", default=None, metavar="OUT.json", help="write the results as JSON")
     p.add_argument("--seed", type=int, default=0, help="episode k is reset with seed + k")
     p.add_argument("--device", default="auto")
@@ -248,7 +252,8 @@ COMMANDS: tuple[Command, ...] = (
         "vmbrl3 train --resume runs/DMC-cheetah-run_vmbrl3_s0 --steps 500000")),
     ("eval", _add_eval, _run_eval, (
         "evaluate a trained agent: returns, success rate, lengths, and a video",
-        "vmbrl3 eval --model runs/DMC-cheetah-run_vmbrl3_s0 --episodes 10 --deterministic",
+        "vmbrl3 eval --model runs/DMC-cheetah-run_vmbrl3_s0 --episodes 10",
+        "vmbrl3 eval --model runs/DMC-cheetah-run_vmbrl3_s0 --episodes 10 --stochastic",
         "vmbrl3 eval --model agent.zip --env MW-drawer-open --video drawer.mp4 --json drawer.json")),
     ("plot", _add_plot, _run_plot, (
         "learning curves over seeds (95% bootstrap bands) and a table of final scores",

@@ -1,19 +1,19 @@
 """``vmbrl3 eval``: returns, success rates and episode lengths of a trained agent, and a video of it.
 
-Episode ``k`` is reset with ``seed + k``, so an evaluation is reproducible. Meta-world counts an episode a
-success when ``info["success"]`` was true at any step. The video shows the episodes one after another at a
-watchable size: the env's ``render()`` with ``render_mode="rgb_array"`` (256x256 for the DMC and Meta-world
-envs), or the observation scaled up (nearest neighbour) for envs that do not render.
+Episode ``k`` is reset with ``seed + k``, so an evaluation is reproducible; the agent acts with its policy's
+mode unless asked to sample (``--stochastic``), as SB3's ``evaluate_policy`` and rl-zoo's ``enjoy``. Meta-world
+counts an episode a success when ``info["success"]`` was true at any step. The video (H.264 mp4,
+:mod:`vmbrl3_sb3.video`) shows the episodes one after another at a watchable size: the env's ``render()``
+with ``render_mode="rgb_array"`` (256x256 for the DMC and Meta-world envs), or the observation scaled up
+(nearest neighbour) for envs that do not render.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
-import secrets
+import sys
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 import gymnasium as gym
@@ -24,6 +24,7 @@ from vmbrl3_sb3.envs import make_env
 from vmbrl3_sb3.io import atomic_write_bytes
 from vmbrl3_sb3.resume import latest_checkpoint
 from vmbrl3_sb3.training import FINAL_MODEL, find_config
+from vmbrl3_sb3.video import VideoRecorder
 
 VIDEO_SIZE = 256
 
@@ -94,43 +95,14 @@ def video_frame(env: gym.Env, obs: np.ndarray, size: int = VIDEO_SIZE) -> np.nda
     return np.repeat(np.repeat(frame, scale, axis=0), scale, axis=1)
 
 
-class VideoRecorder:
-    """An mp4 (OpenCV ``mp4v``) written to a temp file beside ``path`` and renamed onto it when closed."""
+def evaluate(model: Any, env: gym.Env, episodes: int = 10, deterministic: bool = True, seed: int = 0,
+             recorder: VideoRecorder | None = None, progress: bool = False) -> dict[str, Any]:  # fmt: skip
+    """Run ``episodes`` episodes; returns, lengths and (where the env reports ``success``) successes.
 
-    def __init__(self, path: str | Path, fps: float) -> None:
-        self.path, self.fps = Path(path), fps
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = self.path.with_name(f".{self.path.stem}.{secrets.token_hex(4)}.tmp{self.path.suffix or '.mp4'}")
-        self.writer: Any = None
-        self.frames = 0
-
-    def add(self, frame: np.ndarray) -> None:
-        """Append an (H, W, 3) RGB uint8 frame (every frame must have the first one's size)."""
-        import cv2
-
-        if self.writer is None:
-            height, width = frame.shape[:2]
-            self.writer = cv2.VideoWriter(str(self.tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (width, height))
-            if not self.writer.isOpened():
-                raise ValueError(f"OpenCV cannot write an mp4v video to {self.path}")
-        self.writer.write(np.ascontiguousarray(frame[..., ::-1]))
-        self.frames += 1
-
-    def __enter__(self) -> VideoRecorder:
-        return self
-
-    def __exit__(self, kind: type[BaseException] | None, error: BaseException | None, tb: TracebackType | None) -> None:
-        if self.writer is not None:
-            self.writer.release()
-        if kind is None and self.frames:
-            os.replace(self.tmp, self.path)
-        else:
-            self.tmp.unlink(missing_ok=True)
-
-
-def evaluate(model: Any, env: gym.Env, episodes: int = 10, deterministic: bool = False, seed: int = 0,
-             recorder: VideoRecorder | None = None) -> dict[str, Any]:  # fmt: skip
-    """Run ``episodes`` episodes; returns, lengths and (where the env reports ``success``) successes."""
+    :param deterministic: act with the policy's mode (the default, as SB3's ``evaluate_policy``), else sample.
+    :param recorder: a video that gets every frame (the reset frame, then one per step).
+    :param progress: print a line per finished episode to stderr (return, length, video frames so far).
+    """
     if episodes < 1:
         raise ValueError(f"--episodes must be positive, got {episodes}")
     torch.manual_seed(seed)
@@ -152,6 +124,10 @@ def evaluate(model: Any, env: gym.Env, episodes: int = 10, deterministic: bool =
         returns.append(total)
         lengths.append(length)
         successes.append(success)
+        if progress:
+            video = f", video {recorder.frames} frames" if recorder is not None else ""
+            print(f"episode {episode + 1}/{episodes}: return {total:.2f}, length {length}{video}", file=sys.stderr,
+                  flush=True)  # fmt: skip
     return {
         "episodes": episodes,
         "deterministic": deterministic,
@@ -166,18 +142,19 @@ def evaluate(model: Any, env: gym.Env, episodes: int = 10, deterministic: bool =
     }
 
 
-def run_eval(model_path: str | Path, env_id: str | None = None, episodes: int = 10, deterministic: bool = False,
+def run_eval(model_path: str | Path, env_id: str | None = None, episodes: int = 10, deterministic: bool = True,
              video: str | Path | None = None, json_path: str | Path | None = None, seed: int = 0,
              device: str = "auto") -> dict[str, Any]:  # fmt: skip
-    """``vmbrl3 eval``: evaluate, print a summary, write the video and the JSON if asked."""
+    """``vmbrl3 eval``: evaluate (deterministic by default), print a line per episode and a summary, and write the
+    video (H.264 mp4) and the JSON if asked."""
     render_mode = "rgb_array" if video is not None else None
     model, env, env_id = load_for_env(model_path, env_id, device=device, render_mode=render_mode)
     try:
         if video is None:
-            result = evaluate(model, env, episodes, deterministic, seed)
+            result = evaluate(model, env, episodes, deterministic, seed, progress=True)
         else:
             with VideoRecorder(video, float(env.metadata.get("render_fps") or 30)) as recorder:
-                result = evaluate(model, env, episodes, deterministic, seed, recorder)
+                result = evaluate(model, env, episodes, deterministic, seed, recorder, progress=True)
     finally:
         env.close()
     result = {"env": env_id, "model": str(resolve_model(model_path)), **result,
@@ -188,7 +165,7 @@ def run_eval(model_path: str | Path, env_id: str | None = None, episodes: int = 
         line += f", success rate {100 * result['success_rate']:.0f}%"
     print(line)
     if video is not None:
-        print(f"video: {video}")
+        print(f"video: {video} ({recorder.frames} frames, H.264)")
     if json_path is not None:
         atomic_write_bytes(json_path, (json.dumps(result, indent=2) + "\n").encode())
         print(f"results: {json_path}")
