@@ -110,6 +110,9 @@ def test_train_writes_the_run_folder(run, zoo):
 
     model = VMBRL3.load(run / "final_model.zip")
     assert model.num_timesteps == 150 and model._n_updates > 0
+    with np.load(run / "evaluations.npz") as evaluations:  # saved at each "New best mean reward!": the first max
+        best_step = int(evaluations["timesteps"][np.argmax(evaluations["results"].mean(1))])
+    assert VMBRL3.load(run / "best_model.zip").num_timesteps == best_step
 
 
 def test_resume_continues_the_step_counter(run, tmp_path):
@@ -143,8 +146,47 @@ def test_resume_continues_the_step_counter(run, tmp_path):
 
 def test_resume_of_a_run_folder_refuses_other_settings(run, capsys):
     _error(capsys, ["train", "--resume", str(run), "--seed", "3"], "started with --seed 0, not 3")
-    _error(capsys, ["train", "--env", DOT, "--pretrained", "tiny-test", *TINY, "--log-dir", str(run.parent)],
-           "exists: pass --resume")  # fmt: skip
+    _error(capsys, ["train", "--resume", str(run), "--env-kwargs", "episode_length:30"],
+           "started with --env-kwargs {}, not {'episode_length': 30}")  # fmt: skip
+
+
+def test_another_run_of_the_same_flags_gets_a_numbered_folder(run, tmp_path, capsys):
+    log_dir = tmp_path / "runs"
+    shutil.copytree(run, log_dir / RUN)
+    args = ["train", "--env", DOT, "--pretrained", "tiny-test", *TINY, "--steps", "10", "--eval-freq", "0",
+            "--checkpoint-freq", "0", "--log-dir", str(log_dir)]  # fmt: skip
+    assert main(args) == 0 and main(args) == 0
+    assert f"{log_dir / RUN} exists: this run goes to {log_dir / (RUN + '_3')}" in capsys.readouterr().err
+    assert sorted(p.name for p in log_dir.iterdir()) == [RUN, f"{RUN}_2", f"{RUN}_3"]
+    assert yaml.safe_load((log_dir / f"{RUN}_3" / "config.yml").read_text())["settings"]["steps"] == 10
+    same = ["train", "--env", DOT, "--pretrained", "tiny-test", *TINY, *SCHEDULE, "--log-dir", str(log_dir)]
+    assert main([*same, "--resume", "--steps", "150"]) == 0  # --resume still means the flags' own folder
+    assert "has already run 150 of 150 steps" in capsys.readouterr().err
+    assert len(list(log_dir.iterdir())) == 3
+
+
+def test_env_kwargs_and_tensorboard_log(zoo, tmp_path, capsys):
+    log_dir, tensorboard = tmp_path / "runs", tmp_path / "tb"
+    args = ["train", "--env", DOT, "--env-kwargs", "episode_length:30", "--pretrained", "tiny-test", *TINY,
+            "--steps", "60", "--eval-freq", "30", "--eval-episodes", "1", "--checkpoint-freq", "0",
+            "--log-dir", str(log_dir), "--tensorboard-log", str(tensorboard)]  # fmt: skip
+    assert main(args) == 0
+    run = log_dir / RUN
+    assert yaml.safe_load((run / "config.yml").read_text())["settings"]["env_kwargs"] == {"episode_length": 30}
+    with np.load(run / "evaluations.npz") as evaluations:
+        assert (evaluations["ep_lengths"] == 30).all()  # the eval env got them too
+    assert list((tensorboard / RUN).glob("events.out.tfevents.*")) and not list(run.glob("events.out.tfevents.*"))
+    result = tmp_path / "eval.json"
+    assert main(["eval", "--model", str(run), "--episodes", "1", "--json", str(result)]) == 0
+    assert json.loads(result.read_text())["lengths"] == [30]  # the run's env kwargs by default
+    assert main(["eval", "--model", str(run), "--episodes", "1", "--env-kwargs", "episode_length:20",
+                 "--json", str(result)]) == 0  # fmt: skip
+    assert json.loads(result.read_text())["lengths"] == [20]
+    capsys.readouterr()
+    _error(capsys, [*args[:5], "nope:1", *args[5:], "--seed", "1"],
+           f"--env-kwargs {{'episode_length': 30, 'nope': 1}}: {DOT} does not take them")
+    _error(capsys, ["eval", "--model", str(run), "--env-kwargs", "episode_length"], "expected KEY:VALUE")
+    assert sorted(p.name for p in log_dir.iterdir()) == [RUN]  # the refused runs left no folder
 
 
 def test_several_envs_run_in_subprocesses(tmp_path, capsys, monkeypatch):

@@ -53,6 +53,8 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     from_cfg = argparse.SUPPRESS  # only the flags given are set: a resumed run compares them with its config
     a = p.add_argument
     a("--env", default=from_cfg, help=f"the task: {ENV_HELP}")
+    a("--env-kwargs", nargs="+", default=from_cfg, metavar="KEY:VALUE",
+      help="arguments of the env (YAML values), e.g. --env-kwargs size:84 action_repeat:4 (as rl-zoo)")
     a("--pretrained", default=from_cfg, metavar="NAME|PATH|none",
       help="stage-1+2 checkpoint: a zoo name (vmbrl3 zoo list), a .safetensors path, or none (default: the zoo's)")
     a("--variant", default=from_cfg, choices=("vmbrl3", "scratch", "naive_finetune"), help="default: the zoo's")
@@ -61,7 +63,11 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     a("--steps", type=int, default=from_cfg, help="total env steps (default 250000)")
     a("--seed", type=int, default=from_cfg, help="default 0")
     a("--n-envs", type=int, default=from_cfg, help="parallel envs, one process each when > 1 (default 1)")
-    a("--log-dir", default=from_cfg, help="runs go to LOG_DIR/<env>_<variant>_s<seed>/ (default runs)")
+    a("--log-dir", default=from_cfg,
+      help="runs go to LOG_DIR/<env>_<variant>_s<seed>/, another run of the same flags to ..._2/, ..._3/ "
+      "(default runs)")
+    a("--tensorboard-log", default=from_cfg, metavar="DIR",
+      help="write the tensorboard events to DIR/<run folder name>/ (default: the run folder)")
     a("--eval-freq", type=int, default=from_cfg, help="evaluate every F env steps, 0: never (default 10000)")
     a("--eval-episodes", type=int, default=from_cfg, help="episodes per evaluation (default 5)")
     a("--checkpoint-freq", type=int, default=from_cfg,
@@ -77,10 +83,13 @@ def _add_train(p: argparse.ArgumentParser) -> None:
 
 
 def _run_train(args: argparse.Namespace) -> None:
+    from vmbrl3_sb3.envs import parse_env_kwargs
     from vmbrl3_sb3.hyperparams import parse_hyperparams
     from vmbrl3_sb3.training import DEFAULTS, train
 
     options = {key: value for key, value in vars(args).items() if key in DEFAULTS}
+    if "env_kwargs" in options:
+        options["env_kwargs"] = parse_env_kwargs(options["env_kwargs"])
     if "hyperparams" in options:
         options["hyperparams"] = parse_hyperparams(options["hyperparams"])
     train(options, resume=args.resume, progress=args.progress, command=args.command_line)
@@ -92,6 +101,8 @@ def _run_train(args: argparse.Namespace) -> None:
 def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="a model .zip, or a run folder (its final or newest model)")
     p.add_argument("--env", default=None, help=f"{ENV_HELP} (default: the run's, from config.yml)")
+    p.add_argument("--env-kwargs", nargs="+", default=None, metavar="KEY:VALUE",
+                   help="arguments of the env (YAML values; default: the run's --env-kwargs)")
     p.add_argument("--episodes", type=int, default=10)
     how = p.add_mutually_exclusive_group()
     how.add_argument("--deterministic", dest="deterministic", action="store_true", default=True,
@@ -105,9 +116,12 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
 
 
 def _run_eval(args: argparse.Namespace) -> None:
+    from vmbrl3_sb3.envs import parse_env_kwargs
     from vmbrl3_sb3.evaluation import run_eval
 
-    run_eval(args.model, args.env, args.episodes, args.deterministic, args.video, args.json, args.seed, args.device)
+    env_kwargs = None if args.env_kwargs is None else parse_env_kwargs(args.env_kwargs)
+    run_eval(args.model, args.env, args.episodes, args.deterministic, args.video, args.json, args.seed, args.device,
+             env_kwargs)  # fmt: skip
 
 
 def _add_plot(p: argparse.ArgumentParser) -> None:
@@ -248,6 +262,7 @@ COMMANDS: tuple[Command, ...] = (
         "vmbrl3 train --env DMC-cheetah-run --steps 250000 --seed 0",
         "vmbrl3 train --env MW-drawer-open --pretrained none --variant scratch --n-envs 4",
         "vmbrl3 train --env DMC-walker-walk -p batch_size=32 -p learning_rate=1e-4 --size tiny",
+        "vmbrl3 train --env MW-drawer-open --env-kwargs camera:corner3 --tensorboard-log tb",
         "vmbrl3 train --env my_pkg.envs:MyPixelEnv --pretrained path/to/ckpt.safetensors",
         "vmbrl3 train --resume runs/DMC-cheetah-run_vmbrl3_s0 --steps 500000")),
     ("eval", _add_eval, _run_eval, (

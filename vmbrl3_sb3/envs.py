@@ -43,23 +43,54 @@ def _import_env(spec: str) -> Callable[..., gym.Env]:
         raise ValueError(f"--env {spec}: {module_name} has no {attr!r}") from err
 
 
-def make_env(env_id: str, render_mode: str | None = None) -> gym.Env:
+def parse_env_kwargs(pairs: list[str] | None) -> dict[str, Any]:
+    """``--env-kwargs`` as rl-zoo writes it, ``KEY:VALUE`` (or ``KEY=VALUE``) pairs -> a dict, values read as YAML.
+
+    >>> parse_env_kwargs(["size:84", "camera=corner"])
+    {'size': 84, 'camera': 'corner'}
+    """
+    import yaml
+
+    kwargs: dict[str, Any] = {}
+    for pair in pairs or []:
+        cut = min((i for i in (pair.find(":"), pair.find("=")) if i > 0), default=-1)
+        key, value = pair[:cut].strip(), pair[cut + 1 :]
+        if cut < 0 or not key.isidentifier():
+            raise ValueError(f"--env-kwargs {pair!r}: expected KEY:VALUE, e.g. --env-kwargs size:84 action_repeat:4")
+        try:
+            kwargs[key] = yaml.safe_load(value) if value.strip() else ""
+        except yaml.YAMLError as err:
+            raise ValueError(f"--env-kwargs {pair!r}: the value is not YAML ({err.problem})") from err
+    return kwargs
+
+
+def make_env(env_id: str, render_mode: str | None = None, env_kwargs: dict[str, Any] | None = None) -> gym.Env:
     """A registered id (``DMC-cheetah-run``) or any ``gym.Env`` class/factory by import path (``pkg.mod:MyEnv``).
 
-    ``render_mode="rgb_array"`` is passed where the env takes it (for videos).
+    ``render_mode="rgb_array"`` is passed where the env takes it (for videos); ``env_kwargs`` always (``--env-kwargs``).
     """
+    env_kwargs = dict(env_kwargs or {})
+    try:
+        return _make_env(env_id, render_mode, env_kwargs)
+    except TypeError as err:
+        if not env_kwargs or "argument" not in str(err):
+            raise
+        raise ValueError(f"--env-kwargs {env_kwargs}: {env_id} does not take them ({err})") from err
+
+
+def _make_env(env_id: str, render_mode: str | None, env_kwargs: dict[str, Any]) -> gym.Env:
     kwargs = {} if render_mode is None else {"render_mode": render_mode}
     if ":" not in env_id:
         import wrappers
 
-        return wrappers.make(env_id, **kwargs)
+        return wrappers.make(env_id, **kwargs, **env_kwargs)
     factory = _import_env(env_id)
     try:
         accepted = inspect.signature(factory).parameters
     except (TypeError, ValueError):
         accepted = {}
     takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in accepted.values())
-    env = factory(**{k: v for k, v in kwargs.items() if k in accepted or takes_any})
+    env = factory(**{k: v for k, v in kwargs.items() if k in accepted or takes_any}, **env_kwargs)
     if not isinstance(env, gym.Env):
         raise ValueError(f"--env {env_id} made a {type(env).__name__}, not a gymnasium.Env")
     return env
@@ -117,34 +148,37 @@ class SeededEpisodes(gym.Wrapper):
         return self.env.reset(seed=seed, options=options)
 
 
-def monitored_env(env_id: str, seed: int | None = None, index: int = 0) -> gym.Env:
+def monitored_env(env_id: str, seed: int | None = None, index: int = 0,
+                  env_kwargs: dict[str, Any] | None = None) -> gym.Env:  # fmt: skip
     """``env_id`` with success tracking (:class:`AnySuccess`) in SB3's ``Monitor``; with ``seed`` its resets are
     seeded per episode (:class:`SeededEpisodes`, env ``index`` of a vectorised set)."""
-    env: gym.Env = AnySuccess(make_env(env_id))
+    env: gym.Env = AnySuccess(make_env(env_id, env_kwargs=env_kwargs))
     if seed is not None:
         env = SeededEpisodes(env, seed, index)
     return Monitor(env)
 
 
-def _worker_env(env_id: str, seed: int | None, index: int) -> gym.Env:
+def _worker_env(env_id: str, seed: int | None, index: int, env_kwargs: dict[str, Any] | None = None) -> gym.Env:
     """:func:`monitored_env` in a ``SubprocVecEnv`` worker, which ignores Ctrl-C and SIGTERM: the training process
     handles them (it may train on to an episode boundary) and closes its workers (they also exit when it dies)."""
     for sig in STOP_SIGNALS:
         signal.signal(sig, signal.SIG_IGN)
-    return monitored_env(env_id, seed, index)
+    return monitored_env(env_id, seed, index, env_kwargs)
 
 
-def make_vec_env(env_id: str, n_envs: int = 1, seed: int | None = None) -> VecEnv:
+def make_vec_env(env_id: str, n_envs: int = 1, seed: int | None = None,
+                 env_kwargs: dict[str, Any] | None = None) -> VecEnv:  # fmt: skip
     """``n_envs`` monitored copies: ``DummyVecEnv`` for one, ``SubprocVecEnv`` (one process each) for more.
 
-    With ``seed``, every reset of env ``i`` is seeded from ``(seed, i, episode index)`` (:class:`SeededEpisodes`).
+    With ``seed``, every reset of env ``i`` is seeded from ``(seed, i, episode index)`` (:class:`SeededEpisodes`);
+    ``env_kwargs`` go to every copy.
     """
     if n_envs < 1:
         raise ValueError(f"--n-envs must be at least 1, got {n_envs}")
     if n_envs == 1:
-        return DummyVecEnv([functools.partial(monitored_env, env_id, seed, 0)])
+        return DummyVecEnv([functools.partial(monitored_env, env_id, seed, 0, env_kwargs)])
     try:
-        return SubprocVecEnv([functools.partial(_worker_env, env_id, seed, i) for i in range(n_envs)])
+        return SubprocVecEnv([functools.partial(_worker_env, env_id, seed, i, env_kwargs) for i in range(n_envs)])
     except (EOFError, ConnectionError, OSError) as err:
         raise ValueError(
             f"--n-envs {n_envs}: {env_id} cannot be vectorised: its worker processes died while starting "
@@ -154,4 +188,4 @@ def make_vec_env(env_id: str, n_envs: int = 1, seed: int | None = None) -> VecEn
         ) from err
 
 
-__all__ = ["AnySuccess", "SeededEpisodes", "action_repeat_of", "make_env", "make_vec_env"]
+__all__ = ["AnySuccess", "SeededEpisodes", "action_repeat_of", "make_env", "make_vec_env", "parse_env_kwargs"]

@@ -62,17 +62,24 @@ def check_fits(model: Any, env: gym.Env, model_path: Path, env_id: str) -> None:
 
 
 def load_for_env(model_path: str | Path, env_id: str | None = None, device: str = "auto",
-                 render_mode: str | None = None) -> tuple[Any, gym.Env, str]:  # fmt: skip
-    """The model, a fitting env (``env_id``, by default the one in the run's config.yml) and the env id."""
+                 render_mode: str | None = None, env_kwargs: dict[str, Any] | None = None,
+                 ) -> tuple[Any, gym.Env, str]:  # fmt: skip
+    """The model, a fitting env and the env id.
+
+    ``env_id`` and ``env_kwargs`` default to those of the run's config.yml (the run's ``--env-kwargs`` apply
+    whenever the env is the run's own).
+    """
     from vmbrl3_sb3.vmbrl3 import VMBRL3
 
     path = resolve_model(model_path)
+    config = find_config(path)
     if env_id is None:
-        config = find_config(path)
         if config is None:
             raise ValueError(f"pass --env: {path} has no run config.yml beside it to take the env id from")
         env_id = str(config["env"])
-    env = make_env(env_id, render_mode=render_mode)
+    if env_kwargs is None and config is not None and config["env"] == env_id:
+        env_kwargs = config["settings"].get("env_kwargs") or {}
+    env = make_env(env_id, render_mode=render_mode, env_kwargs=env_kwargs)
     try:
         model = VMBRL3.load(path, device=device)
         check_fits(model, env, path, env_id)
@@ -144,11 +151,12 @@ def evaluate(model: Any, env: gym.Env, episodes: int = 10, deterministic: bool =
 
 def run_eval(model_path: str | Path, env_id: str | None = None, episodes: int = 10, deterministic: bool = True,
              video: str | Path | None = None, json_path: str | Path | None = None, seed: int = 0,
-             device: str = "auto") -> dict[str, Any]:  # fmt: skip
+             device: str = "auto", env_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
     """``vmbrl3 eval``: evaluate (deterministic by default), print a line per episode and a summary, and write the
     video (H.264 mp4) and the JSON if asked."""
     render_mode = "rgb_array" if video is not None else None
-    model, env, env_id = load_for_env(model_path, env_id, device=device, render_mode=render_mode)
+    model, env, env_id = load_for_env(model_path, env_id, device=device, render_mode=render_mode,
+                                      env_kwargs=env_kwargs)  # fmt: skip
     try:
         if video is None:
             result = evaluate(model, env, episodes, deterministic, seed, progress=True)

@@ -18,7 +18,7 @@ import numpy as np
 import yaml
 
 #: Agent arguments that flags set, not ``-p``.
-NOT_HYPERPARAMS = {"env": "--env", "seed": "--seed", "device": "--device", "tensorboard_log": "--log-dir",
+NOT_HYPERPARAMS = {"env": "--env", "seed": "--seed", "device": "--device", "tensorboard_log": "--tensorboard-log",
                    "policy": None, "_init_setup_model": None}  # fmt: skip
 SHORTCUT_FLAGS = ("pretrained", "variant", "size", "encoder")
 

@@ -1,10 +1,12 @@
 """The ``vmbrl3 train`` run: run folder, config, logs, evaluations, resumable checkpoints.
 
-A run lives in ``LOG_DIR/<env>_<variant>_s<seed>/``::
+A run lives in ``LOG_DIR/<env>_<variant>_s<seed>/`` (another run of the same flags in ``..._2/``, ``..._3/``:
+:mod:`vmbrl3_sb3.run_folders`)::
 
     config.yml            everything used: settings, every agent argument, pretrained path + sha256, versions
-    progress.csv          SB3 logger (also printed), and tensorboard events beside it
+    progress.csv          SB3 logger (also printed), and tensorboard events beside it (or in --tensorboard-log)
     evaluations.npz       as SB3's EvalCallback writes it (timesteps, results, ep_lengths[, successes])
+    best_model.zip        the model at its best evaluation so far (EvalCallback's "New best mean reward!")
     imagination.png       the newest imagination strip (also a tensorboard image)
     checkpoints/
       step_000010000/     model.zip (networks, optimizers, counters), replay.npz, state.json (RNG states,
@@ -26,7 +28,6 @@ import functools
 import inspect
 import os
 import platform
-import re
 import shutil
 import sys
 from pathlib import Path
@@ -37,7 +38,13 @@ import numpy as np
 import torch
 import yaml
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
-from stable_baselines3.common.logger import CSVOutputFormat, Logger, TensorBoardOutputFormat, configure
+from stable_baselines3.common.logger import (
+    CSVOutputFormat,
+    Logger,
+    TensorBoardOutputFormat,
+    configure,
+    make_output_format,  # fmt: skip
+)
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecTransposeImage
 
 from vmbrl3_sb3.envs import action_repeat_of, make_env, make_vec_env, monitored_env
@@ -59,15 +66,18 @@ from vmbrl3_sb3.resume import (
     save_checkpoint,
     set_pending_logs,
 )
+from vmbrl3_sb3.run_folders import next_run_dir, run_name
 from vmbrl3_sb3.stopping import StopRequest
 
 RUN_FORMAT = "vmbrl3-run-1"
 CONFIG = "config.yml"
 FINAL_MODEL = "final_model.zip"
+BEST_MODEL = "best_model.zip"
 
 #: ``vmbrl3 train`` settings and their defaults (``hyperparams`` are the ``-p key=value`` overrides).
 DEFAULTS: dict[str, Any] = {
     "env": None,
+    "env_kwargs": {},
     "pretrained": None,
     "variant": None,
     "size": None,
@@ -80,19 +90,15 @@ DEFAULTS: dict[str, Any] = {
     "eval_episodes": 5,
     "checkpoint_freq": 25_000,
     "device": "auto",
+    "tensorboard_log": None,
     "hyperparams": {},
 }
 #: Settings a resumed run may change (``log_dir``: the run folder may have moved); the others must match config.yml.
-RESUMABLE_CHANGES = ("steps", "device", "log_dir")
+RESUMABLE_CHANGES = ("steps", "device", "log_dir", "tensorboard_log")
 
 
 
 # ------------------------------------------------------------------------------------------ run folder
-
-
-def run_name(env_id: str, variant: str, seed: int) -> str:
-    """``<env>_<variant>_s<seed>``, the env made file-name safe (``tests.envs:DotEnv`` -> ``tests.envs-DotEnv``)."""
-    return f"{re.sub(r'[^A-Za-z0-9._-]+', '-', env_id)}_{variant}_s{seed}"
 
 
 def read_config(run_dir: str | Path) -> dict[str, Any]:
@@ -170,21 +176,25 @@ class RunEvalCallback(EvalCallback):
     """SB3's ``EvalCallback`` writing ``evaluations.npz`` atomically, each evaluation's episodes seeded afresh.
 
     Evaluation ``k`` resets the eval env with ``seed + k``, so the episodes do not depend on what ran before
-    (a resumed run evaluates as an uninterrupted one).
+    (a resumed run evaluates as an uninterrupted one). At each new best mean return ("New best mean reward!")
+    the model is saved to ``best_model.zip``, atomically (SB3's ``best_model_save_path`` writes in place).
     """
 
     def __init__(self, eval_env: VecEnv, run_dir: Path, seed: int, **kwargs: Any) -> None:
         super().__init__(eval_env, log_path=str(run_dir / ".evaluations"), warn=False, **kwargs)
-        self.out, self.seed = run_dir / "evaluations.npz", seed
+        self.out, self.best, self.seed = run_dir / "evaluations.npz", run_dir / BEST_MODEL, seed
 
     def _on_step(self) -> bool:
         due = self.eval_freq > 0 and self.n_calls % self.eval_freq == 0
         if due:
             self.eval_env.seed(self.seed + len(self.evaluations_timesteps))
             Path(self.log_path).parent.mkdir(parents=True, exist_ok=True)
+        best = self.best_mean_reward
         keep_going = super()._on_step()
         if due:
             self.write()
+        if self.best_mean_reward > best:
+            atomic_write(self.best, self.model.save)
         return keep_going
 
     def write(self) -> None:
@@ -222,9 +232,10 @@ class RunEvalCallback(EvalCallback):
 class ImaginationCallback(BaseCallback):
     """After each evaluation: the imagination strip (:mod:`vmbrl3_sb3.imagine`) as a tensorboard image and PNG."""
 
-    def __init__(self, env_id: str, run_dir: Path, seed: int, context: int = 5, horizon: int = 15) -> None:
+    def __init__(self, env_id: str, run_dir: Path, seed: int, context: int = 5, horizon: int = 15,
+                 env_kwargs: dict[str, Any] | None = None) -> None:  # fmt: skip
         super().__init__()
-        self.env_id, self.run_dir, self.seed = env_id, run_dir, seed
+        self.env_id, self.run_dir, self.seed, self.env_kwargs = env_id, run_dir, seed, env_kwargs
         self.context, self.horizon = context, horizon
         self.env: gym.Env | None = None
 
@@ -233,7 +244,7 @@ class ImaginationCallback(BaseCallback):
         from vmbrl3_sb3.imagine import imagination_strip
 
         if self.env is None:
-            self.env = make_env(self.env_id)
+            self.env = make_env(self.env_id, env_kwargs=self.env_kwargs)
         try:
             image = imagination_strip(self.model, self.env, self.context, self.horizon, seed=self.seed)
         except ValueError as err:
@@ -265,15 +276,18 @@ class _ContinuedCSV(CSVOutputFormat):
         self.separator, self.quotechar = ",", '"'
 
 
-def make_logger(run_dir: Path, csv_rows: int | None = None) -> Logger:
-    """stdout, ``progress.csv`` and tensorboard in ``run_dir``; with ``csv_rows`` the CSV keeps that many old rows."""
+def make_logger(run_dir: Path, csv_rows: int | None = None, tensorboard_log: str | Path | None = None) -> Logger:
+    """stdout, ``progress.csv`` in ``run_dir`` and tensorboard (``tensorboard_log/<run folder name>/``, by default
+    ``run_dir``); with ``csv_rows`` the CSV keeps that many old rows."""
+    logger = configure(str(run_dir), ["stdout"])
     if csv_rows is None:
-        return configure(str(run_dir), ["stdout", "csv", "tensorboard"])
-    path = run_dir / "progress.csv"
-    lines = path.read_text().splitlines(keepends=True) if path.is_file() else []
-    kept = lines[: 1 + csv_rows] if lines and csv_rows > 0 else []
-    logger = configure(str(run_dir), ["stdout", "tensorboard"])
-    logger.output_formats.insert(1, _ContinuedCSV(str(path), kept))
+        logger.output_formats.append(make_output_format("csv", str(run_dir)))
+    else:
+        path = run_dir / "progress.csv"
+        lines = path.read_text().splitlines(keepends=True) if path.is_file() else []
+        logger.output_formats.append(_ContinuedCSV(str(path), lines[: 1 + csv_rows] if lines and csv_rows > 0 else []))
+    events = run_dir if tensorboard_log is None else Path(tensorboard_log) / run_dir.name
+    logger.output_formats.append(make_output_format("tensorboard", str(events)))
     return logger
 
 
@@ -286,7 +300,7 @@ def _remove_temp_files(run_dir: Path) -> None:
 
 def _clear_outputs(run_dir: Path) -> None:
     """Remove what a killed run left before its first checkpoint, before starting it over."""
-    for path in [run_dir / "evaluations.npz", run_dir / "progress.csv", run_dir / FINAL_MODEL,
+    for path in [run_dir / "evaluations.npz", run_dir / "progress.csv", run_dir / FINAL_MODEL, run_dir / BEST_MODEL,
                  *run_dir.glob("events.out.tfevents.*")]:  # fmt: skip
         path.unlink(missing_ok=True)
     prune_checkpoints(run_dir, None)
@@ -312,7 +326,7 @@ def _settings(options: dict[str, Any]) -> dict[str, Any]:
 
 def _check_same(options: dict[str, Any], config: dict[str, Any], run_dir: Path) -> dict[str, Any]:
     """The run's settings with the allowed changes of ``options``; a ValueError for any other difference."""
-    stored = dict(config["settings"])
+    stored = {**DEFAULTS, **config["settings"]}  # settings added since the run started take their defaults
     for key, value in options.items():
         if key not in RESUMABLE_CHANGES and key in stored and stored[key] != value:
             flag = "-p" if key == "hyperparams" else f"--{key.replace('_', '-')}"
@@ -323,18 +337,24 @@ def _check_same(options: dict[str, Any], config: dict[str, Any], run_dir: Path) 
 
 
 def locate_run(options: dict[str, Any], resume: str | bool | None) -> tuple[Path, dict[str, Any] | None]:
-    """The run folder and its existing config (None for a new run)."""
+    """The run folder and its existing config (None for a new run).
+
+    Without ``resume``, a run of flags whose run folder exists starts in the next numbered one (``..._2``).
+    """
     if isinstance(resume, str):
         run_dir = Path(resume)
         return run_dir, read_config(run_dir)
     settings = _settings(options)
     variant = agent_arguments(settings["env"], settings).get("variant", "vmbrl3")
-    run_dir = Path(settings["log_dir"]) / run_name(settings["env"], variant, settings["seed"])
+    name = run_name(settings["env"], variant, settings["seed"])
+    run_dir = Path(settings["log_dir"]) / name
     if not (run_dir / CONFIG).is_file():
         return run_dir, None
-    if not resume:
-        raise ValueError(f"run folder {run_dir} exists: pass --resume to continue it, or another --seed/--log-dir")
-    return run_dir, read_config(run_dir)
+    if resume:
+        return run_dir, read_config(run_dir)
+    new = next_run_dir(settings["log_dir"], name)
+    print(f"{run_dir} exists: this run goes to {new} (--resume continues {run_dir})", file=sys.stderr)
+    return new, None
 
 
 def train(
@@ -362,7 +382,8 @@ def train(
     else:
         settings = _settings(options)
     agent = agent_arguments(settings["env"], settings)
-    probe = make_env(settings["env"])
+    env_kwargs = settings["env_kwargs"]
+    probe = make_env(settings["env"], env_kwargs=env_kwargs)
     try:
         _check_spaces(settings["env"], probe)
         if checkpoint is None:
@@ -372,8 +393,9 @@ def train(
     finally:
         probe.close()
     created = not run_dir.exists()
-    env = make_vec_env(settings["env"], int(settings["n_envs"]), seed=int(settings["seed"]))
-    eval_env = VecTransposeImage(DummyVecEnv([functools.partial(monitored_env, settings["env"])]))
+    env = make_vec_env(settings["env"], int(settings["n_envs"]), seed=int(settings["seed"]), env_kwargs=env_kwargs)
+    eval_env = VecTransposeImage(DummyVecEnv([functools.partial(monitored_env, settings["env"],
+                                                                env_kwargs=env_kwargs)]))  # fmt: skip
     callbacks: list[BaseCallback] = []
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -422,11 +444,11 @@ def _model(run_dir: Path, env: VecEnv, settings: dict[str, Any], agent: dict[str
     if checkpoint is None:
         kwargs = {**agent, "pretrained": config["pretrained"]["path"] if config["pretrained"] else None}
         model = VMBRL3.from_zoo(settings["env"], env=env, seed=seed, device=settings["device"], **kwargs)
-        model.set_logger(make_logger(run_dir))
+        model.set_logger(make_logger(run_dir, tensorboard_log=settings["tensorboard_log"]))
         return model, None
     model = VMBRL3.load(checkpoint / "model.zip", env=env, device=settings["device"])
     state = restore_checkpoint(model, checkpoint, seed)
-    model.set_logger(make_logger(run_dir, state["logger"]["csv_rows"]))
+    model.set_logger(make_logger(run_dir, state["logger"]["csv_rows"], settings["tensorboard_log"]))
     if "pending" in state["logger"]:
         set_pending_logs(model.logger, state["logger"]["pending"])
     now = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
@@ -443,7 +465,8 @@ def _callbacks(run_dir: Path, eval_env: VecEnv, settings: dict[str, Any], state:
     if settings["eval_freq"] > 0:
         seed = int(settings["seed"])
         evaluation = RunEvalCallback(
-            eval_env, run_dir, seed + 10_000, callback_after_eval=ImaginationCallback(settings["env"], run_dir, seed),
+            eval_env, run_dir, seed + 10_000,
+            callback_after_eval=ImaginationCallback(settings["env"], run_dir, seed, env_kwargs=settings["env_kwargs"]),
             n_eval_episodes=int(settings["eval_episodes"]),
             eval_freq=max(1, int(settings["eval_freq"]) // int(settings["n_envs"])), deterministic=True, verbose=1,
         )  # fmt: skip
@@ -488,5 +511,5 @@ def _learn(model: Any, run_dir: Path, steps: int, callback: BaseCallback, resume
 __all__ = [
     "DEFAULTS", "CheckpointEveryCallback", "ImaginationCallback", "RunEvalCallback", "agent_arguments",
     "check_hyperparam", "find_config", "latest_checkpoint", "latest_step", "make_logger",
-    "parse_hyperparams", "read_config", "run_name", "save_checkpoint", "train",
+    "next_run_dir", "parse_hyperparams", "read_config", "run_name", "save_checkpoint", "train",
 ]  # fmt: skip
