@@ -187,6 +187,15 @@ def test_hyperparameter_override_unknown_key_or_wrong_type(capsys, tmp_path):
     _error(capsys, [*base, "-p", "seed=3"], "-p seed: set by --seed", "--seed")
 
 
+def test_env_kwargs_not_key_value_or_not_taken(capsys, tmp_path):
+    base = _train(tmp_path, "--env", DOT, "--pretrained", "none")
+    _error(capsys, [*base, "--env-kwargs", "episode_length"], "--env-kwargs 'episode_length': expected KEY:VALUE",
+           "e.g. --env-kwargs size:84")  # fmt: skip
+    _error(capsys, [*base, "--env-kwargs", "colour:red"], f"--env-kwargs {{'colour': 'red'}}: {DOT} does not take them",
+           "pass only arguments of the env")  # fmt: skip
+    assert not (tmp_path / "runs").exists()
+
+
 def test_several_envs_with_a_non_vectorisable_env(capsys, tmp_path, monkeypatch):
     def workers_die(factories):
         raise EOFError

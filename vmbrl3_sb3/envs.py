@@ -75,7 +75,8 @@ def make_env(env_id: str, render_mode: str | None = None, env_kwargs: dict[str, 
     except TypeError as err:
         if not env_kwargs or "argument" not in str(err):
             raise
-        raise ValueError(f"--env-kwargs {env_kwargs}: {env_id} does not take them ({err})") from err
+        raise ValueError(f"--env-kwargs {env_kwargs}: {env_id} does not take them ({err}); pass only arguments "
+                         "of the env, e.g. --env-kwargs size:84") from err  # fmt: skip
 
 
 def _make_env(env_id: str, render_mode: str | None, env_kwargs: dict[str, Any]) -> gym.Env:
