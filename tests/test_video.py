@@ -17,14 +17,14 @@ def frames_in(path) -> int:
 
 def test_gymnasium_record_video_writes_every_frame_of_an_episode(tmp_path):
     env = gym.make("DMC-cartpole-balance", render_mode="rgb_array", render_size=64, time_limit=20)
-    env = RecordVideo(env, str(tmp_path), episode_trigger=lambda episode: True, disable_logger=True)
+    env = RecordVideo(env, str(tmp_path / "videos"), episode_trigger=lambda episode: True, disable_logger=True)
     env.reset(seed=0)
     done = False
     while not done:
         *_, terminated, truncated, _ = env.step(env.action_space.sample())
         done = terminated or truncated
     env.close()
-    [video] = tmp_path.glob("*.mp4")
+    [video] = (tmp_path / "videos").glob("*.mp4")
     # the reset frame and 10 steps; MoviePy 2.2 sometimes drops the last frame (duration n / fps in floats)
     assert frames_in(video) in (10, 11) and video_codec(video) == "h264"
 

@@ -38,13 +38,7 @@ import numpy as np
 import torch
 import yaml
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
-from stable_baselines3.common.logger import (
-    CSVOutputFormat,
-    Logger,
-    TensorBoardOutputFormat,
-    configure,
-    make_output_format,  # fmt: skip
-)
+from stable_baselines3.common.logger import CSVOutputFormat, Logger, TensorBoardOutputFormat, make_output_format
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecTransposeImage
 
 from vmbrl3_sb3.envs import action_repeat_of, make_env, make_vec_env, monitored_env
@@ -279,15 +273,18 @@ class _ContinuedCSV(CSVOutputFormat):
 def make_logger(run_dir: Path, csv_rows: int | None = None, tensorboard_log: str | Path | None = None) -> Logger:
     """stdout, ``progress.csv`` in ``run_dir`` and tensorboard (``tensorboard_log/<run folder name>/``, by default
     ``run_dir``); with ``csv_rows`` the CSV keeps that many old rows."""
-    logger = configure(str(run_dir), ["stdout"])
+    run_dir.mkdir(parents=True, exist_ok=True)
+    formats = [make_output_format("stdout", str(run_dir))]
     if csv_rows is None:
-        logger.output_formats.append(make_output_format("csv", str(run_dir)))
+        formats.append(make_output_format("csv", str(run_dir)))
     else:
         path = run_dir / "progress.csv"
         lines = path.read_text().splitlines(keepends=True) if path.is_file() else []
-        logger.output_formats.append(_ContinuedCSV(str(path), lines[: 1 + csv_rows] if lines and csv_rows > 0 else []))
+        formats.append(_ContinuedCSV(str(path), lines[: 1 + csv_rows] if lines and csv_rows > 0 else []))
     events = run_dir if tensorboard_log is None else Path(tensorboard_log) / run_dir.name
-    logger.output_formats.append(make_output_format("tensorboard", str(events)))
+    formats.append(make_output_format("tensorboard", str(events)))
+    logger = Logger(str(run_dir), formats)
+    logger.log(f"Logging to {run_dir}")  # as SB3's configure
     return logger
 
 
