@@ -1,7 +1,8 @@
 """The README's Python blocks run as written, with shorter step counts, in a fresh interpreter.
 
-A block that needs what a test machine may lack (a hub, a GPU) is marked in the README with the line
-``<!-- readme-test: skip (the reason) -->`` just above it; every other block runs, in order, in one process.
+A block that needs what a test machine may lack (a hub, a GPU), or that another test runs with checks of its
+own, is marked in the README by an HTML comment holding ``readme-test: skip (the reason)`` on the line just above
+it; every other block runs, in order, in one process.
 """
 
 import os
@@ -11,7 +12,7 @@ import sys
 from pathlib import Path
 
 README = Path(__file__).resolve().parent.parent / "README.md"
-SKIP = re.compile(r"<!-- readme-test: skip \((.+)\) -->\s*$")
+SKIP = re.compile(r"<!--.*readme-test: skip \((.+)\) -->\s*$")
 #: What the test shortens, each to be found in the README (a README that changed fails here, not slowly).
 SHORTER = {
     "total_timesteps=100_000": "total_timesteps=120",
@@ -26,14 +27,15 @@ def python_blocks(text: str) -> list[tuple[str, str | None]]:
     for i, line in enumerate(lines):
         if line.strip() == "```python":
             end = lines.index("```", i + 1)
-            marker = SKIP.match(lines[i - 1]) if i else None
+            marker = SKIP.search(lines[i - 1]) if i else None
             blocks.append(("\n".join(lines[i + 1 : end]), marker.group(1) if marker else None))
     return blocks
 
 
 def test_finds_blocks_and_skip_markers():
-    blocks = python_blocks("x\n```python\na = 1\n```\n<!-- readme-test: skip (needs a GPU) -->\n```python\nb\n```\n")
-    assert blocks == [("a = 1", None), ("b", "needs a GPU")]
+    text = ("x\n```python\na = 1\n```\n<!-- readme-test: skip (needs a GPU) -->\n```python\nb\n```\n"
+            "<!-- example: e; readme-test: skip (run by t.py, with its checks) -->\n```python\nc\n```\n")
+    assert python_blocks(text) == [("a = 1", None), ("b", "needs a GPU"), ("c", "run by t.py, with its checks")]
 
 
 def test_the_readme_python_blocks_run(tmp_path):

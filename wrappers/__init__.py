@@ -22,11 +22,15 @@ register_envs()
 _LAZY = {
     "DMCPixelEnv": "wrappers.dmc",
     "MetaWorldPixelEnv": "wrappers.metaworld_env",
+    "FeatureEncoder": "wrappers.encoder",
+    "MAEFeatures": "wrappers.encoder",
+    "VecMAEFeatures": "wrappers.encoder",
 }
 
 
 def __getattr__(name: str) -> Any:
-    """The env classes import their simulator when first used; ``GL_BACKEND`` is chosen when first read."""
+    """Imported at first use: the env classes (they load their simulator) and the encoder wrappers (they need
+    torch and the agent); ``GL_BACKEND`` is chosen when first read."""
     if name in _LAZY:
         return getattr(importlib.import_module(_LAZY[name]), name)
     if name == "GL_BACKEND":
@@ -42,9 +46,12 @@ __all__ = [
     "METAWORLD_TASKS",
     "MW_IDS",
     "DMCPixelEnv",
+    "FeatureEncoder",
+    "MAEFeatures",
     "MetaWorldPixelEnv",
     "PixelEnv",
     "UnknownEnvError",
+    "VecMAEFeatures",
     "make",
     "register_envs",
 ]
