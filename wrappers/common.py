@@ -18,8 +18,7 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 
-from wrappers import rendering
-from wrappers.rendering import FrameRenderer
+from wrappers.rendering import FrameRenderer, check_gl, find_camera
 
 _FORKED_AFTER_EGL_CONTEXT = False
 """Whether this process was forked from one that had created an EGL context (MuJoCo's ``mujoco.egl``)."""
@@ -104,9 +103,8 @@ class PixelEnv(gym.Env[np.ndarray, np.ndarray]):
         self.metadata = {**self.metadata, "render_fps": max(1, round(frame_rate / action_repeat))}
         self.observation_space = gym.spaces.Box(0, 255, (size, size, 3), np.uint8)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (action_dim,), np.float32)
-        if getattr(rendering, "_GL_ERROR", None) is not None and not os.environ.get("MUJOCO_GL"):
-            raise rendering._GL_ERROR  # no headless backend: say what to install now, not at the first frame
-        _check_camera(self.model, camera)
+        check_gl()  # no headless backend: say what to install now, not at the first frame
+        find_camera(self.model, camera)
         self._renderer: FrameRenderer | None = None  # made at the first frame (see the module docstring)
         self._human_renderer: FrameRenderer | None = None
         self._frames = 0
@@ -185,16 +183,6 @@ class PixelEnv(gym.Env[np.ndarray, np.ndarray]):
             if renderer is not None:
                 renderer.close()
         super().close()
-
-
-def _check_camera(model: Any, camera: int | str) -> None:
-    """A ValueError naming the model's cameras unless ``camera`` (an id, a name, or -1: the free camera) is one."""
-    import mujoco
-
-    camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) if isinstance(camera, str) else camera
-    if not -1 <= camera_id < model.ncam:
-        names = [model.camera(i).name for i in range(model.ncam)]
-        raise ValueError(f"Unknown camera {camera!r}: this model has cameras {names} (ids 0-{model.ncam - 1}).")
 
 
 def _new_renderer(model: Any, size: int, camera: int | str, fast: bool) -> FrameRenderer:

@@ -232,6 +232,25 @@ def prepare_simulator() -> str | None:
     return configure_gl() if not _CONFIGURED else GL_BACKEND
 
 
+def check_gl() -> None:
+    """Raise :class:`HeadlessGLError` (what to install) when no backend works and ``MUJOCO_GL`` is unset."""
+    prepare_simulator()
+    if _GL_ERROR is not None and not os.environ.get("MUJOCO_GL"):
+        raise _GL_ERROR
+
+
+def find_camera(model: Any, camera: int | str) -> int:
+    """The id of ``camera`` (an id, a name, or -1: MuJoCo's free camera) in ``model``; a ValueError naming its
+    cameras if it has no such camera."""
+    import mujoco
+
+    camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) if isinstance(camera, str) else camera
+    if not -1 <= camera_id < model.ncam:
+        names = [model.camera(i).name for i in range(model.ncam)]
+        raise ValueError(f"Unknown camera {camera!r}: this model has cameras {names} (ids 0-{model.ncam - 1}).")
+    return camera_id
+
+
 _LIVE: weakref.WeakSet[FrameRenderer] = weakref.WeakSet()
 _ATEXIT_REGISTERED = False
 
@@ -255,15 +274,10 @@ class FrameRenderer:
 
     def __init__(self, model: Any, size: int, camera: int | str = -1, fast: bool = True) -> None:
         global _ATEXIT_REGISTERED
-        prepare_simulator()
-        if _GL_ERROR is not None and not os.environ.get("MUJOCO_GL"):
-            raise _GL_ERROR
+        check_gl()
         import mujoco
 
-        camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) if isinstance(camera, str) else camera
-        if not -1 <= camera_id < model.ncam:
-            names = [model.camera(i).name for i in range(model.ncam)]
-            raise ValueError(f"Unknown camera {camera!r}: this model has cameras {names} (ids 0-{model.ncam - 1}).")
+        camera_id = find_camera(model, camera)
         self._camera = mujoco.MjvCamera()
         if camera_id == -1:
             mujoco.mjv_defaultFreeCamera(model, self._camera)
