@@ -92,8 +92,8 @@ def test_train_writes_the_run_folder(run, zoo):
     assert config["settings"]["hyperparams"]["batch_length"] == 16
 
     with np.load(run / "evaluations.npz") as evaluations:
-        assert evaluations["timesteps"].tolist() == [50, 100, 150]
-        assert evaluations["results"].shape == evaluations["ep_lengths"].shape == (3, 1)
+        assert evaluations["timesteps"].tolist() == [0, 50, 100, 150]  # the untrained policy first
+        assert evaluations["results"].shape == evaluations["ep_lengths"].shape == (4, 1)
         assert (evaluations["ep_lengths"] == 50).all()
     rows = list(csv.DictReader((run / "progress.csv").open()))
     assert rows and {"eval/mean_reward", "time/total_timesteps"} <= set(rows[0])
@@ -107,7 +107,7 @@ def test_train_writes_the_run_folder(run, zoo):
     assert [p.name for p in (run / "checkpoints").glob("step_*")] == [latest["dir"]]  # older ones pruned
     state = json.loads((folder / "state.json").read_text())
     assert state["num_timesteps"] == 150 and {"torch", "numpy", "python", "action_space"} <= set(state["rng"])
-    assert state["evaluation"]["timesteps"] == [50, 100, 150] and state["logger"]["csv_rows"] == len(rows)
+    assert state["evaluation"]["timesteps"] == [0, 50, 100, 150] and state["logger"]["csv_rows"] == len(rows)
 
     model = VMBRL3.load(run / "final_model.zip")
     assert model.num_timesteps == 150 and model._n_updates > 0
@@ -131,7 +131,7 @@ def test_resume_continues_the_step_counter(run, tmp_path):
 
     model = VMBRL3.load(resumed / "final_model.zip")
     assert model.num_timesteps == 200 and model._n_updates > before._n_updates
-    assert _timesteps(resumed / "evaluations.npz") == [50, 100, 150, 200]
+    assert _timesteps(resumed / "evaluations.npz") == [0, 50, 100, 150, 200]  # no second step-0 evaluation on resume
     config = yaml.safe_load((resumed / "config.yml").read_text())
     assert config["resumed"][0]["from"] == 150 and config["settings"]["steps"] == 200
     steps = [int(r["time/total_timesteps"]) for r in csv.DictReader((resumed / "progress.csv").open())]

@@ -185,7 +185,7 @@ def test_tiny_study_stops_at_time_limit_resumes_and_skips_finished(tmp_path, tin
     task = report["tasks"][DOT]
     assert set(task["variants"]) == {"vmbrl3", "scratch"}
     for summary in task["variants"].values():
-        assert summary["curve"]["frames"] == [100, 200] and summary["seeds_complete"] == 1
+        assert summary["curve"]["frames"] == [0, 100, 200] and summary["seeds_complete"] == 1
         assert len(summary["curve"]["mean"]) == len(summary["curve"]["ci95_low"]) == 2
     scratch = task["variants"]["scratch"]
     assert task["target"]["score"] == scratch["final_score_mean"] == scratch["per_seed"][0]["final_score"]
@@ -408,7 +408,7 @@ def test_tiny_study_two_workers_run_at_once_and_match_one_worker(tmp_path, tiny_
     assert _ledger(alone / "runs")["sessions"][-1]["workers"] == 1
     with np.load(parallel / "runs" / names[1] / "evaluations.npz") as two, \
             np.load(alone / "runs" / names[1] / "evaluations.npz") as one:  # fmt: skip
-        assert list(two["timesteps"]) == list(one["timesteps"]) == [100, 200]
+        assert list(two["timesteps"]) == list(one["timesteps"]) == [0, 100, 200]  # the untrained policy first
         np.testing.assert_array_equal(two["results"], one["results"])
     final = json.loads((alone / "se.json").read_text())["tasks"][DOT]["variants"]["scratch"]["final_score_mean"]
     assert report["tasks"][DOT]["variants"]["scratch"]["final_score_mean"] == final

@@ -90,9 +90,11 @@ def imagination_strip(
     """Run ``model`` in ``env`` and return the strip (2H, (context + horizon) * W, 3) uint8."""
     if context < 1 or horizon < 1:
         raise ValueError(f"--context and --horizon must be positive, got {context} and {horizon}")
-    torch.manual_seed(0 if seed is None else seed)
-    frames, actions = rollout(model, env, context + horizon, seed=seed)
-    return make_strip(frames, imagine(model, frames, actions, context), context)
+    devices = [model.device] if model.device.type == "cuda" else []
+    with torch.random.fork_rng(devices=devices):  # seeded here, and training's random streams left as they were
+        torch.manual_seed(0 if seed is None else seed)
+        frames, actions = rollout(model, env, context + horizon, seed=seed)
+        return make_strip(frames, imagine(model, frames, actions, context), context)
 
 
 def run_imagine(model_path: str | Path, env_id: str | None, out: str | Path, context: int = 5, horizon: int = 15,

@@ -178,6 +178,12 @@ class RunEvalCallback(EvalCallback):
         super().__init__(eval_env, log_path=str(run_dir / ".evaluations"), warn=False, **kwargs)
         self.out, self.best, self.seed = run_dir / "evaluations.npz", run_dir / BEST_MODEL, seed
 
+    def _on_training_start(self) -> None:
+        """Evaluate the untrained policy first, so that every curve starts at step 0 (a resumed run has it)."""
+        super()._on_training_start()
+        if self.eval_freq > 0 and self.num_timesteps == 0 and not self.evaluations_timesteps:
+            self._on_step()  # n_calls is 0: due
+
     def _on_step(self) -> bool:
         due = self.eval_freq > 0 and self.n_calls % self.eval_freq == 0
         if due:
