@@ -186,7 +186,7 @@ def test_tiny_study_stops_at_time_limit_resumes_and_skips_finished(tmp_path, tin
     assert set(task["variants"]) == {"vmbrl3", "scratch"}
     for summary in task["variants"].values():
         assert summary["curve"]["frames"] == [0, 100, 200] and summary["seeds_complete"] == 1
-        assert len(summary["curve"]["mean"]) == len(summary["curve"]["ci95_low"]) == 2
+        assert len(summary["curve"]["mean"]) == len(summary["curve"]["ci95_low"]) == 3
     scratch = task["variants"]["scratch"]
     assert task["target"]["score"] == scratch["final_score_mean"] == scratch["per_seed"][0]["final_score"]
     assert scratch["frames_to_target"] is not None and scratch["sample_efficiency_ratio"] == pytest.approx(1.0)
