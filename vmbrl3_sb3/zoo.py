@@ -13,16 +13,14 @@ from __future__ import annotations
 import hashlib
 import importlib.resources
 import os
-import shutil
-import urllib.request
 import warnings
 from collections.abc import Mapping
-from pathlib import Path
+from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any
 
 import yaml
 
-from vmbrl3_sb3.io import atomic_write
+from vmbrl3_sb3.download import DownloadError, download
 
 ZOO_DIR = Path(str(importlib.resources.files("zoo_configs")))
 """The installed ``zoo_configs`` package folder (a plain folder: wheels install unzipped)."""
@@ -151,6 +149,27 @@ def locate(name: str) -> Path | None:
     return None
 
 
+def entry_file(name: str, entry: dict[str, Any]) -> str:
+    """The entry's ``file``, checked to be a plain file name: a registry entry cannot reach outside the cache."""
+    file = entry.get("file")
+    plain = (isinstance(file, str) and file not in ("", ".", "..") and PurePosixPath(file).name == file
+             and PureWindowsPath(file).name == file)  # fmt: skip
+    if not plain:
+        raise ValueError(f"zoo entry {name!r} has file {file!r}: it must be a plain file name (no folder, no '..', "
+                         f"not absolute), as it is stored in {cache_dir() / 'pretrained'}; fix pretrained.yml")
+    return file
+
+
+def download_entry(name: str, entry: dict[str, Any], target: Path) -> Path:
+    """Download the entry's ``url`` to ``target`` (atomic, sha256 and ``bytes`` checked before it is kept)."""
+    if not entry.get("sha256"):
+        raise ValueError(f"zoo entry {name!r} has a url but no sha256: a download cannot be verified; add its sha256")
+    try:
+        return download(str(entry["url"]), target, sha256=str(entry["sha256"]), size=entry.get("bytes"))
+    except DownloadError as err:
+        raise DownloadError(f"pre-trained checkpoint {name!r}: {err}") from err
+
+
 def resolve_pretrained(name_or_path: str | Path) -> Path:
     """A path to a verified checkpoint file for a registry name (or an existing path, as it is)."""
     path = Path(name_or_path)
@@ -165,20 +184,13 @@ def resolve_pretrained(name_or_path: str | Path) -> Path:
         raise ValueError(f"unknown pre-trained checkpoint {name!r}; the zoo knows: {known}. "
                          "Pass a registry name or a path to a .safetensors file.")
     entry = entries[name]
+    file_name = entry_file(name, entry)
     found = locate(name)
     if found is not None:
         return _verified(found, entry, name)
     url = entry.get("url")
     if url:
-        target = cache_dir() / "pretrained" / entry["file"]
-        target.parent.mkdir(parents=True, exist_ok=True)
-        with urllib.request.urlopen(url) as response:  # noqa: S310 (file:// and https:// by design)
-            atomic_write(target, lambda f: shutil.copyfileobj(response, f))
-        try:
-            return _verified(target, entry, name)
-        except ValueError:
-            target.unlink(missing_ok=True)
-            raise
+        return download_entry(name, entry, cache_dir() / "pretrained" / file_name)
     raise FileNotFoundError(
         f"pre-trained checkpoint {name!r} ({entry['file']}) is not in {cache_dir() / 'pretrained'} nor shipped in "
         f"{zoo_dir() / 'pretrained'}, and has no url. Build it with:\n{build_hint(entry)}"
