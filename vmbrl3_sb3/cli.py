@@ -138,13 +138,16 @@ def _run_imagine(args: argparse.Namespace) -> None:
 
 
 def _add_zoo(p: argparse.ArgumentParser) -> None:
-    sub = p.add_subparsers(dest="zoo_command", required=True, metavar="{list,show,hyperparams}")
+    sub = p.add_subparsers(dest="zoo_command", required=True, metavar="{list,show,hyperparams,rl-zoo,push,pull}")
     sub.add_parser("list", help="the pre-trained checkpoints of zoo_configs/pretrained.yml, present or not")
     show = sub.add_parser("show", help="one checkpoint's entry, where it is, or how to build it")
     show.add_argument("name")
     hyper = sub.add_parser("hyperparams", help="the merged hyperparameters of an env id (zoo_configs/vmbrl3.yml)")
     hyper.add_argument("env_id")
     hyper.add_argument("--size", choices=("tiny", "small", "paper"), default=None, help="for this size preset")
+    from vmbrl3_sb3.zoo_commands import add_zoo_commands
+
+    add_zoo_commands(sub)
 
 
 def _entry(name: str) -> dict[str, Any]:
@@ -162,7 +165,11 @@ def _run_zoo(args: argparse.Namespace) -> None:
     import yaml
 
     from vmbrl3_sb3 import zoo
+    from vmbrl3_sb3.zoo_commands import ZOO_COMMANDS
 
+    if args.zoo_command in ZOO_COMMANDS:
+        ZOO_COMMANDS[args.zoo_command](args)
+        return
     if args.zoo_command == "hyperparams":
         if ":" not in args.env_id:
             import gymnasium as gym
@@ -265,7 +272,11 @@ COMMANDS: tuple[Command, ...] = (
         "what the zoo holds: pre-trained checkpoints and hyperparameters",
         "vmbrl3 zoo list",
         "vmbrl3 zoo show metaworld-small",
-        "vmbrl3 zoo hyperparams DMC-cheetah-run")),
+        "vmbrl3 zoo hyperparams DMC-cheetah-run",
+        "vmbrl3 zoo rl-zoo --out hyperparams/vmbrl3.yml",
+        "vmbrl3 zoo push runs/DMC-cheetah-run_vmbrl3_s0/final_model.zip --repo-id me/vmbrl3-cheetah",
+        "vmbrl3 zoo pull me/vmbrl3-cheetah final_model.zip --out cheetah.zip",
+        "vmbrl3 zoo pull metaworld-small")),
 )  # fmt: skip
 
 

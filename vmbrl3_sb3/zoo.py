@@ -56,6 +56,11 @@ def env_group(env_id: str) -> str | None:
     return None
 
 
+def hyperparams_table() -> dict[str, Any]:
+    """``vmbrl3.yml`` as it is: ``default``, the groups and the env ids' own entries."""
+    return _read_yaml(zoo_dir() / "vmbrl3.yml")
+
+
 def hyperparams(env_id: str) -> dict[str, Any]:
     """``default``, then the env's group, then the env id's own entry of ``vmbrl3.yml``, merged.
 
