@@ -4,6 +4,10 @@ other run many times slower than 1), headless rendering chosen by ``wrappers``."
 import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+# No test reaches the internet: the Hugging Face client's default endpoint is a closed loopback port (hub tests
+# pass their own 127.0.0.1 server), and it sends no telemetry.
+os.environ["HF_ENDPOINT"] = "http://127.0.0.1:9"
+os.environ["HF_HUB_DISABLE_TELEMETRY"] = "1"
 
 import torch  # noqa: E402
 

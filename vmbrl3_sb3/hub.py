@@ -144,6 +144,32 @@ def _expected_sha256(hub: Any, repo_id: str, filename: str, revision: str | None
     return digest
 
 
+def _network_errors() -> tuple[type[BaseException], ...]:
+    """Connection failures of the HTTP client huggingface_hub uses (httpx2, httpx, or requests: by version)."""
+    errors: list[type[BaseException]] = [ConnectionError, TimeoutError]
+    for module, name in (("httpx2", "TransportError"), ("httpx", "TransportError"), ("requests", "ConnectionError"),
+                         ("requests", "Timeout")):
+        try:
+            errors.append(getattr(__import__(module), name))
+        except (ImportError, AttributeError):
+            continue
+    return tuple(errors)
+
+
+def _reachable(hub: Any, repo_id: str, filename: str, revision: str | None, endpoint: str | None,
+               token: str | None, what: str) -> None:  # fmt: skip
+    """One HEAD request without retries: no network fails now with one clear line, not after minutes of backoff."""
+    url = hub.hf_hub_url(repo_id, filename, revision=revision, endpoint=endpoint)
+    try:
+        hub.get_hf_file_metadata(url, token=token, timeout=30)
+    except hub.errors.HfHubHTTPError:
+        return  # the server answered: hf_hub_download reports what (no repo, no file) the usual way
+    except _network_errors() as err:
+        where = endpoint or hub.constants.ENDPOINT
+        raise HubError(f"{what}: cannot reach {where} ({type(err).__name__}: {err}; no network?); connect to the "
+                       "network and run again, or set HF_ENDPOINT to a hub you can reach") from err  # fmt: skip
+
+
 def pull(repo_id: str, filename: str, out: str | Path | None = None, revision: str | None = None,
          sha256: str | None = None, token: str | None = None, endpoint: str | None = None) -> Path:  # fmt: skip
     """Download ``filename`` of ``repo_id``, verify its sha256, and place it; returns where it is.
@@ -160,6 +186,7 @@ def pull(repo_id: str, filename: str, out: str | Path | None = None, revision: s
     what = f"cannot pull {filename} from {repo_id}"
     fix = "check the repo id, the file name and the network"
     try:
+        _reachable(hub, repo_id, filename, revision, endpoint, token, what)
         expected = (sha256 or "").lower() or _expected_sha256(hub, repo_id, filename, revision, endpoint, token, folder)
         downloaded = Path(hub.hf_hub_download(repo_id, filename, revision=revision, endpoint=endpoint, token=token,
                                               cache_dir=folder))  # fmt: skip
