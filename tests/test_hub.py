@@ -106,3 +106,12 @@ def test_no_network_is_one_line(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert err.startswith(f"vmbrl3: error: cannot pull tiny.safetensors from {REPO}: ") and "network" in err
     assert len(err.strip().splitlines()) == 1, err
+
+
+def test_push_without_network_is_one_line(tiny_checkpoint, monkeypatch, capsys):
+    monkeypatch.setenv("HF_ENDPOINT", refused_url("").rstrip("/"))
+    monkeypatch.setenv("HF_TOKEN", "hf_test_token")
+    assert main(["zoo", "push", str(tiny_checkpoint), "--repo-id", REPO]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"vmbrl3: error: cannot push {tiny_checkpoint} to {REPO}: ") and "network" in err
+    assert len(err.strip().splitlines()) == 1, err

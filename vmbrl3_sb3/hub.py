@@ -118,7 +118,7 @@ def push(path: str | Path, repo_id: str, path_in_repo: str | None = None, revisi
         api.create_repo(repo_id, private=private, exist_ok=True)
         commit = api.create_commit(repo_id, operations, commit_message=commit_message or f"Upload {name} ({kind})",
                                    revision=revision)  # fmt: skip
-    except (hub.errors.HfHubHTTPError, OSError, ValueError) as err:
+    except (hub.errors.HfHubHTTPError, OSError, ValueError, *_network_errors()) as err:
         raise _hub_error(err, what, "check the repo id, your write token (HF_TOKEN) and the network") from err
     url = hub.hf_hub_url(repo_id, name, revision=revision or "main", endpoint=endpoint)
     entry: dict[str, Any] = {}
