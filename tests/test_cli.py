@@ -217,13 +217,15 @@ def test_bootstrap_band_and_iqm():
     np.testing.assert_array_equal(same[0], same[1])
 
 
-def test_imagine_writes_a_two_row_strip(run, tmp_path):
+def test_imagine_writes_a_labelled_strip(run, tmp_path):
+    from vmbrl3_sb3.images import HEADER_HEIGHT, LABEL_WIDTH, MARK
+
     out = tmp_path / "strip.png"
     argv = ["imagine", "--model", str(run / "final_model.zip"), "--out", str(out), "--context", "3"]
     assert main([*argv, "--horizon", "4"]) == 0
-    image = matplotlib.image.imread(out)
-    assert image.shape == (2 * 64, 7 * 64, 3)
-    assert (image[64:, 3 * 64] == (1.0, 0.0, 0.0)).all()  # where imagination starts
+    image = (matplotlib.image.imread(out) * 255).round().astype(np.uint8)
+    assert image.shape == (HEADER_HEIGHT + 3 * 66 + 2, LABEL_WIDTH + 7 * 66 + 2, 3)  # truth / model / error rows
+    assert (image[HEADER_HEIGHT:, LABEL_WIDTH + 3 * 66] == MARK).all()  # where imagination starts
 
 
 # ---------------------------------------------------------------------------------------------- zoo, help, errors

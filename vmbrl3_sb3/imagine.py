@@ -4,8 +4,9 @@ The agent acts in the env for ``context + horizon`` steps, recording frames and 
 ``context`` frames are filtered by the world model (``WorldModel.observe``); from the last posterior state
 the task-conditional prior rolls forward with the recorded actions (``rssm.imagine_step``), its
 representation predictor gives the tokens of each imagined frame, and the encoder's decoder
-(``encoder.decode``) turns them into pixels. Top row: the observed frames; bottom row: the model's
-reconstruction of the context frames, then its imagined frames (a red line marks where imagination starts).
+(``encoder.decode``) turns them into pixels. Rows, as Dreamer's: truth (the observed frames), model (its
+reconstruction of the context frames, then its imagined frames) and error ((model - truth + 1) / 2: gray is
+exact); frame indices above, a red line where imagination starts.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from vmbrl3_sb3.images import to_uint8, write_png
+from vmbrl3_sb3.images import labeled_grid, to_uint8, write_png
 from vmbrl3_sb3.nets.rssm import State
 
 
@@ -39,6 +40,10 @@ def rollout(model: Any, env: gym.Env, steps: int, seed: int | None = 0,
 
 def _channel_first(frames: np.ndarray) -> np.ndarray:
     return frames if frames.shape[1] == 3 else frames.transpose(0, 3, 1, 2)
+
+
+def _channel_last(frames: np.ndarray) -> np.ndarray:
+    return frames if frames.shape[-1] == 3 else frames.transpose(0, 2, 3, 1)
 
 
 @torch.no_grad()
@@ -71,23 +76,30 @@ def imagine(model: Any, frames: np.ndarray, actions: np.ndarray, context: int) -
     return to_uint8(images)
 
 
+def error_frames(truth: np.ndarray, model: np.ndarray) -> np.ndarray:
+    """Dreamer's error row: (model - truth + 1) / 2 per pixel, so mid-gray is no error, brighter is too bright."""
+    diff = model.astype(np.int16) - truth.astype(np.int16)
+    return ((diff + 255) // 2).astype(np.uint8)
+
+
 def make_strip(observed: np.ndarray, imagined: np.ndarray, context: int) -> np.ndarray:
-    """Two rows, (2H, T*W, 3): observed frames on top, model frames below, a red line where imagination starts."""
+    """Dreamer's three labelled rows, truth / model / error, frame indices above, a red line where imagination
+    starts: (HEADER + 3 H + pads, LABEL + T W + pads, 3) uint8 (see :func:`vmbrl3_sb3.images.labeled_grid`)."""
     observed, imagined = _channel_last(observed), _channel_last(imagined)
-    top = np.concatenate(list(observed), axis=1)
-    bottom = np.concatenate(list(imagined), axis=1)
-    bottom[:, context * observed.shape[2]] = (255, 0, 0)
-    return np.concatenate([top, bottom], axis=0)
-
-
-def _channel_last(frames: np.ndarray) -> np.ndarray:
-    return frames if frames.shape[-1] == 3 else frames.transpose(0, 2, 3, 1)
+    steps = len(observed)
+    return labeled_grid(
+        [observed, imagined, error_frames(observed, imagined)],
+        ["truth", "model", "error\ngray = 0"],
+        col_labels=[str(t) for t in range(steps)],
+        spans=[(0, context, "context (filtered)"), (context, steps, "imagined open loop from the actions")],
+        divider=context,
+    )
 
 
 def imagination_strip(
     model: Any, env: gym.Env, context: int = 5, horizon: int = 15, seed: int | None = 0
 ) -> np.ndarray:
-    """Run ``model`` in ``env`` and return the strip (2H, (context + horizon) * W, 3) uint8."""
+    """Run ``model`` in ``env``; the labelled strip (:func:`make_strip`) of its ``context + horizon`` frames."""
     if context < 1 or horizon < 1:
         raise ValueError(f"--context and --horizon must be positive, got {context} and {horizon}")
     torch.manual_seed(0 if seed is None else seed)
@@ -110,4 +122,4 @@ def run_imagine(model_path: str | Path, env_id: str | None, out: str | Path, con
     return path
 
 
-__all__ = ["imagination_strip", "imagine", "make_strip", "rollout", "run_imagine"]
+__all__ = ["error_frames", "imagination_strip", "imagine", "make_strip", "rollout", "run_imagine"]

@@ -28,7 +28,6 @@ import contextlib
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import shlex
 import sys
@@ -407,15 +406,11 @@ class Pretrainer:
         return out
 
     def _mae_png(self, frames: torch.Tensor) -> None:
-        """Rows: input, masked input, reconstruction (visible patches pasted back)."""
-        frames = frames.to(self.dist.device)
-        recon, mask = self.encoder.reconstruct(frames, self.cfg.mask_ratio)
-        grid = math.isqrt(mask.shape[1])
-        pixel_mask = mask.view(-1, 1, grid, grid).float()
-        pixel_mask = nn.functional.interpolate(pixel_mask, size=frames.shape[-2:], mode="nearest").bool()
-        masked = torch.where(pixel_mask, torch.full_like(frames, 128), frames)
-        image = image_grid([to_uint8(frames), to_uint8(masked), to_uint8(recon)])
-        self._save_png("mae_recon.png", image)
+        """Rows: input, masked input, reconstruction (visible patches pasted back), labelled."""
+        from vmbrl3_sb3.mae_image import mae_reconstruction
+
+        self._save_png("mae_recon.png", mae_reconstruction(self.encoder, frames.to(self.dist.device),
+                                                           self.cfg.mask_ratio))  # fmt: skip
 
     def _open_loop_png(self, windows: torch.Tensor) -> None:
         """Per window: observed frames, the decoder's view of their tokens, frames decoded from predicted tokens."""
