@@ -107,15 +107,21 @@ def _run_eval(args: argparse.Namespace) -> None:
 
 
 def _add_plot(p: argparse.ArgumentParser) -> None:
-    p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run folders of vmbrl3 train")
-    p.add_argument("--out", required=True, metavar="OUT.png", help="the PNG to write")
-    p.add_argument("--table", action="store_true", help="also a markdown table of final scores (OUT.md)")
+    p.add_argument("runs", nargs="+", metavar="RUN_DIR|LOG_DIR",
+                   help="run folders of vmbrl3 train, or folders holding them (the --log-dir of vmbrl3 train)")
+    p.add_argument("--out", required=True, metavar="OUT.png|OUT.pdf|OUT.svg",
+                   help="the figure; its suffix sets the format")
+    p.add_argument("--table", action="store_true",
+                   help="also a markdown table of final scores, and their IQM with its 95%% stratified bootstrap CI "
+                   "(OUT.md)")
+    p.add_argument("--profile", action="store_true",
+                   help="also the performance profile of the final scores (OUT_profile.SUFFIX, rliable)")
 
 
 def _run_plot(args: argparse.Namespace) -> None:
     from vmbrl3_sb3.plotting import plot_runs
 
-    plot_runs(args.runs, args.out, table=args.table)
+    plot_runs(args.runs, args.out, table=args.table, profile=args.profile)
 
 
 def _add_imagine(p: argparse.ArgumentParser) -> None:
@@ -261,9 +267,9 @@ COMMANDS: tuple[Command, ...] = (
         "vmbrl3 eval --model runs/DMC-cheetah-run_vmbrl3_s0 --episodes 10 --deterministic",
         "vmbrl3 eval --model agent.zip --env MW-drawer-open --video drawer.mp4 --json drawer.json")),
     ("plot", _add_plot, _run_plot, (
-        "learning curves over seeds (95% bootstrap bands) and a table of final scores",
+        "learning curves over seeds (mean, 95% bootstrap CI of the mean over seeds), final scores and their IQM",
         "vmbrl3 plot runs/DMC-cheetah-run_* --out cheetah.png",
-        "vmbrl3 plot runs/*_s* --out all.png --table")),
+        "vmbrl3 plot runs --out curves.pdf --table --profile")),
     ("imagine", _add_imagine, _run_imagine, (
         "observed frames beside what the world model imagines from the same actions",
         "vmbrl3 imagine --model runs/DMC-cheetah-run_vmbrl3_s0 --out strip.png",
