@@ -133,3 +133,11 @@ def test_cli_download_errors_are_one_line(url_zoo, tmp_path, capsys, name, match
     assert re.search(match, err), err
     assert _leftovers(url_zoo) == [] and not (tmp_path / "escaped.safetensors").exists()
     assert not (tmp_path / "abs.safetensors").exists()
+
+
+def test_zoo_pull_by_name_downloads_ahead_of_time(url_zoo, capsys):
+    assert main(["zoo", "pull", "good"]) == 0
+    assert f"good: {url_zoo / 'good.safetensors'} (sha256 verified)" in capsys.readouterr().out
+    assert main(["zoo", "pull", "offline"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot download" in err and "no network?" in err and len(err.strip().splitlines()) == 1
