@@ -40,10 +40,14 @@ def _leftovers(folder):
     return sorted(p.name for p in folder.iterdir()) if folder.exists() else []
 
 
-def test_a_good_download_is_verified_and_kept(server, tmp_path):
+def test_a_good_download_is_verified_and_kept(server, tmp_path, capsys):
     target = tmp_path / "cache" / "good.bin"
     assert download(f"{server}/good.bin", target, sha256=SHA, size=len(PAYLOAD), progress=False) == target
     assert target.read_bytes() == PAYLOAD and _leftovers(target.parent) == ["good.bin"]
+    assert capsys.readouterr().err == ""
+    download(f"{server}/good.bin", tmp_path / "again.bin", sha256=SHA, progress=True)  # a large file's bar
+    bar = capsys.readouterr().err
+    assert "good.bin:" in bar and "1.00M" in bar
 
 
 @pytest.mark.parametrize("path,size,match", [
