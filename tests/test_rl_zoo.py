@@ -12,7 +12,7 @@ import yaml
 
 from vmbrl3_sb3.cli import main
 from vmbrl3_sb3.rl_zoo import rl_zoo_hyperparams, write_rl_zoo_hyperparams
-from vmbrl3_sb3.zoo import hyperparams
+from vmbrl3_sb3.zoo import hyperparams, zoo_arguments
 
 pytest.importorskip("rl_zoo3")
 TESTS = Path(__file__).resolve().parent
@@ -39,7 +39,8 @@ def test_rl_zoo_reads_the_generated_file(tmp_path):
     assert "dmc" not in table and "metaworld" not in table  # rl-zoo has no groups
     for env_id in ("DMC-cheetah-run", "MW-drawer-open"):
         entry, steps = _rl_zoo_reads(out, env_id, tmp_path)
-        assert entry == {"n_timesteps": 100000, "policy": "VMBRL3Policy", **hyperparams(env_id)} and steps == 100000
+        assert entry == {"n_timesteps": 100000, "policy": "VMBRL3Policy", **zoo_arguments(env_id, {})}
+        assert steps == 100000
     assert _rl_zoo_reads(out, "DMC-cheetah-run", tmp_path)[0]["pretrained"] == "metaworld-small"
     assert _rl_zoo_reads(out, "DMC-cheetah-run", tmp_path)[0]["concat_embed"] is True
     assert _rl_zoo_reads(out, "MW-drawer-open", tmp_path)[0]["concat_embed"] is False
@@ -56,9 +57,15 @@ def test_the_generator_follows_the_zoo_and_refuses_groups(tmp_path, monkeypatch,
     monkeypatch.setenv("VMBRL3_ZOO", str(folder))
     table = rl_zoo_hyperparams(["DMC-walker-walk", "My-env-v0"], n_timesteps=50)
     assert table["DMC-walker-walk"] == {"n_timesteps": 50, "policy": "VMBRL3Policy", "size": "tiny", "batch_size": 4,
-                                        "concat_embed": True}  # fmt: skip
+                                        "concat_embed": True, "pretrained": None, "variant": "scratch"}  # fmt: skip
     assert table["My-env-v0"]["pretrained"] is None  # scratch: no checkpoint, as VMBRL3.from_zoo reads it
     assert "My-env-v0" in rl_zoo_hyperparams(n_timesteps=1)  # the zoo's own ids are listed too
+    monkeypatch.delenv("VMBRL3_ZOO")
+    presets = {size: rl_zoo_hyperparams(["DMC-cheetah-run"], size=size)["DMC-cheetah-run"]
+               for size in ("tiny", "small")}  # fmt: skip
+    assert presets["small"]["pretrained"] == zoo_arguments("DMC-cheetah-run", {"size": "small"})["pretrained"]
+    assert presets["tiny"]["pretrained"] == zoo_arguments("DMC-cheetah-run", {"size": "tiny"})["pretrained"]
+    assert presets["tiny"]["size"] == "tiny" and presets["tiny"]["pretrained"] != presets["small"]["pretrained"]
     assert main(["zoo", "rl-zoo", "--out", str(tmp_path / "x.yml"), "--env", "dmc"]) == 2
     assert "'dmc' is a group of vmbrl3.yml, not an env id" in capsys.readouterr().err
     assert main(["zoo", "rl-zoo", "--out", str(tmp_path / "x.yml"), "--n-timesteps", "0"]) == 2

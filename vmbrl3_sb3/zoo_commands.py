@@ -18,6 +18,8 @@ def add_zoo_commands(sub: argparse._SubParsersAction) -> None:
     rl_zoo = sub.add_parser("rl-zoo", help="write an rl-baselines3-zoo hyperparameter file from zoo_configs/vmbrl3.yml")
     rl_zoo.add_argument("--out", required=True, metavar="OUT.yml", help="e.g. hyperparams/vmbrl3.yml")
     rl_zoo.add_argument("--n-timesteps", type=int, default=None, help="n_timesteps of every entry (default 250000)")
+    rl_zoo.add_argument("--size", choices=("tiny", "small", "paper"), default=None,
+                        help="size preset of every entry, with its checkpoints (default: the zoo's)")
     rl_zoo.add_argument("--env", action="append", default=None, metavar="ID",
                         help="only these env ids (repeat it; default: every DMC-* and MW-* id and the zoo's own)")
     push = sub.add_parser("push", help="upload an agent .zip or a pre-trained .safetensors to the Hugging Face Hub")
@@ -40,7 +42,7 @@ def _run_rl_zoo(args: argparse.Namespace) -> None:
     from vmbrl3_sb3.rl_zoo import DEFAULT_N_TIMESTEPS, write_rl_zoo_hyperparams
 
     steps = DEFAULT_N_TIMESTEPS if args.n_timesteps is None else args.n_timesteps
-    path = write_rl_zoo_hyperparams(args.out, env_ids=args.env, n_timesteps=steps)
+    path = write_rl_zoo_hyperparams(args.out, env_ids=args.env, n_timesteps=steps, size=args.size)
     print(f"rl-zoo hyperparameters for VMBRL3: {path}\n"
           "train with: python -c 'from rl_zoo3.utils import ALGOS; from vmbrl3_sb3 import VMBRL3; "
           "ALGOS[\"vmbrl3\"] = VMBRL3; from rl_zoo3.train import train; train()' --algo vmbrl3 "
