@@ -3,6 +3,7 @@ round-trip with their sha256, a tampered or missing file is refused, and a pushe
 downloads through the zoo resolver."""
 
 import shutil
+import sys
 
 import pytest
 import yaml
@@ -115,3 +116,9 @@ def test_push_without_network_is_one_line(tiny_checkpoint, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert err.startswith(f"vmbrl3: error: cannot push {tiny_checkpoint} to {REPO}: ") and "network" in err
     assert len(err.strip().splitlines()) == 1, err
+
+
+def test_without_huggingface_hub_the_error_names_the_extra(tiny_checkpoint, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "huggingface_hub", None)  # as if not installed
+    assert main(["zoo", "pull", REPO, "tiny.safetensors"]) == 2
+    assert 'need huggingface_hub; install it with: pip install "vmbrl3-sb3[hub]"' in capsys.readouterr().err
