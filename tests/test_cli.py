@@ -16,6 +16,7 @@ import yaml
 from envs import DotEnv
 
 from vmbrl3_sb3.cli import main
+from vmbrl3_sb3.images import HEADER_HEIGHT, LABEL_WIDTH, MARK
 from vmbrl3_sb3.zoo import ZOO_DIR, sha256_of
 
 DOT = "tests.envs:DotEnv"
@@ -99,7 +100,8 @@ def test_train_writes_the_run_folder(run, zoo):
     rows = list(csv.DictReader((run / "progress.csv").open()))
     assert rows and {"eval/mean_reward", "time/total_timesteps"} <= set(rows[0])
     assert list(run.glob("events.out.tfevents.*"))
-    assert matplotlib.image.imread(run / "imagination.png").shape == (128, 20 * 64, 3)
+    strip = matplotlib.image.imread(run / "imagination.png")  # truth / model / error rows of 5 + 15 frames
+    assert strip.shape == (HEADER_HEIGHT + 3 * 66 + 2, LABEL_WIDTH + 20 * 66 + 2, 3)
 
     latest = json.loads((run / "checkpoints" / "latest.json").read_text())
     assert latest["num_timesteps"] == 150
@@ -218,8 +220,6 @@ def test_bootstrap_band_and_iqm():
 
 
 def test_imagine_writes_a_labelled_strip(run, tmp_path):
-    from vmbrl3_sb3.images import HEADER_HEIGHT, LABEL_WIDTH, MARK
-
     out = tmp_path / "strip.png"
     argv = ["imagine", "--model", str(run / "final_model.zip"), "--out", str(out), "--context", "3"]
     assert main([*argv, "--horizon", "4"]) == 0
