@@ -15,6 +15,7 @@ import yaml
 from envs import DotEnv
 
 from vmbrl3_sb3.cli import main
+from vmbrl3_sb3.images import HEADER_HEIGHT, LABEL_WIDTH, MARK
 from vmbrl3_sb3.zoo import ZOO_DIR, sha256_of
 
 DOT = "tests.envs:DotEnv"
@@ -98,7 +99,8 @@ def test_train_writes_the_run_folder(run, zoo):
     rows = list(csv.DictReader((run / "progress.csv").open()))
     assert rows and {"eval/mean_reward", "time/total_timesteps"} <= set(rows[0])
     assert list(run.glob("events.out.tfevents.*"))
-    assert matplotlib.image.imread(run / "imagination.png").shape == (128, 20 * 64, 3)
+    strip = matplotlib.image.imread(run / "imagination.png")  # truth / model / error rows of 5 + 15 frames
+    assert strip.shape == (HEADER_HEIGHT + 3 * 66 + 2, LABEL_WIDTH + 20 * 66 + 2, 3)
 
     latest = json.loads((run / "checkpoints" / "latest.json").read_text())
     assert latest["num_timesteps"] == 150
@@ -265,13 +267,13 @@ def test_bootstrap_band_and_iqm():
     np.testing.assert_array_equal(same[0], same[1])
 
 
-def test_imagine_writes_a_two_row_strip(run, tmp_path):
+def test_imagine_writes_a_labelled_strip(run, tmp_path):
     out = tmp_path / "strip.png"
     argv = ["imagine", "--model", str(run / "final_model.zip"), "--out", str(out), "--context", "3"]
     assert main([*argv, "--horizon", "4"]) == 0
-    image = matplotlib.image.imread(out)
-    assert image.shape == (2 * 64, 7 * 64, 3)
-    assert (image[64:, 3 * 64] == (1.0, 0.0, 0.0)).all()  # where imagination starts
+    image = (matplotlib.image.imread(out) * 255).round().astype(np.uint8)
+    assert image.shape == (HEADER_HEIGHT + 3 * 66 + 2, LABEL_WIDTH + 7 * 66 + 2, 3)  # truth / model / error rows
+    assert (image[HEADER_HEIGHT:, LABEL_WIDTH + 3 * 66] == MARK).all()  # where imagination starts
 
 
 # ---------------------------------------------------------------------------------------------- zoo, help, errors

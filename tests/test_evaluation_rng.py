@@ -16,4 +16,4 @@ def test_the_imagination_strip_leaves_the_training_rng_as_it_was():
     strip = imagination_strip(model, DotEnv(), context=2, horizon=3, seed=7)
     assert torch.equal(torch.rand(5), expected)
     again = imagination_strip(model, DotEnv(), context=2, horizon=3, seed=7)
-    assert strip.shape == (128, 5 * 64, 3) and np.array_equal(strip, again)  # still seeded by its own seed
+    assert strip.ndim == 3 and np.array_equal(strip, again)  # still seeded by its own seed

@@ -125,15 +125,21 @@ def _run_eval(args: argparse.Namespace) -> None:
 
 
 def _add_plot(p: argparse.ArgumentParser) -> None:
-    p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run folders of vmbrl3 train")
-    p.add_argument("--out", required=True, metavar="OUT.png", help="the PNG to write")
-    p.add_argument("--table", action="store_true", help="also a markdown table of final scores (OUT.md)")
+    p.add_argument("runs", nargs="+", metavar="RUN_DIR|LOG_DIR",
+                   help="run folders of vmbrl3 train, or folders holding them (the --log-dir of vmbrl3 train)")
+    p.add_argument("--out", required=True, metavar="OUT.png|OUT.pdf|OUT.svg",
+                   help="the figure; its suffix sets the format")
+    p.add_argument("--table", action="store_true",
+                   help="also a markdown table of final scores, and their IQM with its 95%% stratified bootstrap CI "
+                   "(OUT.md)")
+    p.add_argument("--profile", action="store_true",
+                   help="also the performance profile of the final scores (OUT_profile.SUFFIX, rliable)")
 
 
 def _run_plot(args: argparse.Namespace) -> None:
     from vmbrl3_sb3.plotting import plot_runs
 
-    plot_runs(args.runs, args.out, table=args.table)
+    plot_runs(args.runs, args.out, table=args.table, profile=args.profile)
 
 
 def _add_imagine(p: argparse.ArgumentParser) -> None:
@@ -156,13 +162,16 @@ def _run_imagine(args: argparse.Namespace) -> None:
 
 
 def _add_zoo(p: argparse.ArgumentParser) -> None:
-    sub = p.add_subparsers(dest="zoo_command", required=True, metavar="{list,show,hyperparams}")
+    sub = p.add_subparsers(dest="zoo_command", required=True, metavar="{list,show,hyperparams,rl-zoo,push,pull}")
     sub.add_parser("list", help="the pre-trained checkpoints of zoo_configs/pretrained.yml, present or not")
     show = sub.add_parser("show", help="one checkpoint's entry, where it is, or how to build it")
     show.add_argument("name")
     hyper = sub.add_parser("hyperparams", help="the merged hyperparameters of an env id (zoo_configs/vmbrl3.yml)")
     hyper.add_argument("env_id")
     hyper.add_argument("--size", choices=("tiny", "small", "paper"), default=None, help="for this size preset")
+    from vmbrl3_sb3.zoo_commands import add_zoo_commands
+
+    add_zoo_commands(sub)
 
 
 def _entry(name: str) -> dict[str, Any]:
@@ -180,7 +189,11 @@ def _run_zoo(args: argparse.Namespace) -> None:
     import yaml
 
     from vmbrl3_sb3 import zoo
+    from vmbrl3_sb3.zoo_commands import ZOO_COMMANDS
 
+    if args.zoo_command in ZOO_COMMANDS:
+        ZOO_COMMANDS[args.zoo_command](args)
+        return
     if args.zoo_command == "hyperparams":
         if ":" not in args.env_id:
             import gymnasium as gym
@@ -274,9 +287,9 @@ COMMANDS: tuple[Command, ...] = (
         "vmbrl3 eval --model runs/DMC-cheetah-run_vmbrl3_s0 --episodes 10 --stochastic",
         "vmbrl3 eval --model agent.zip --env MW-drawer-open --video drawer.mp4 --json drawer.json")),
     ("plot", _add_plot, _run_plot, (
-        "learning curves over seeds (95% bootstrap bands) and a table of final scores",
+        "learning curves over seeds (mean, 95% bootstrap CI of the mean over seeds), final scores and their IQM",
         "vmbrl3 plot runs/DMC-cheetah-run_* --out cheetah.png",
-        "vmbrl3 plot runs/*_s* --out all.png --table")),
+        "vmbrl3 plot runs --out curves.pdf --table --profile")),
     ("imagine", _add_imagine, _run_imagine, (
         "observed frames beside what the world model imagines from the same actions",
         "vmbrl3 imagine --model runs/DMC-cheetah-run_vmbrl3_s0 --out strip.png",
@@ -285,7 +298,11 @@ COMMANDS: tuple[Command, ...] = (
         "what the zoo holds: pre-trained checkpoints and hyperparameters",
         "vmbrl3 zoo list",
         "vmbrl3 zoo show metaworld-small",
-        "vmbrl3 zoo hyperparams DMC-cheetah-run")),
+        "vmbrl3 zoo hyperparams DMC-cheetah-run",
+        "vmbrl3 zoo rl-zoo --out hyperparams/vmbrl3.yml",
+        "vmbrl3 zoo push runs/DMC-cheetah-run_vmbrl3_s0/final_model.zip --repo-id me/vmbrl3-cheetah",
+        "vmbrl3 zoo pull me/vmbrl3-cheetah final_model.zip --out cheetah.zip",
+        "vmbrl3 zoo pull metaworld-small")),
 )  # fmt: skip
 
 
