@@ -10,7 +10,10 @@ import base64
 import io
 import json
 import pickle
+import resource
+import struct
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -163,6 +166,16 @@ def test_an_env_named_in_the_file_is_ignored(agent, tmp_path):
     assert safe_zip.custom_objects_for(path)["env"] is None
 
 
+def test_a_zip_of_another_algorithm_says_so(tmp_path):
+    from stable_baselines3 import PPO
+
+    PPO("MlpPolicy", "Pendulum-v1", n_steps=64, device="cpu").save(tmp_path / "ppo.zip")
+    for load in (safe_zip.prepare_load, VMBRL3.load):
+        with pytest.raises(ValueError, match=r"ppo\.zip is not a VMBRL3 agent: its policy is "
+                                             r"stable_baselines3\.common\.policies\.ActorCriticPolicy .*PPO\.load"):
+            load(tmp_path / "ppo.zip")
+
+
 def test_zip_without_safe_entry_is_refused(agent, tmp_path):
     path = tmp_path / "plain.zip"
     path.write_bytes(_sb3_zip(agent))
@@ -173,6 +186,7 @@ def test_zip_without_safe_entry_is_refused(agent, tmp_path):
 @pytest.mark.parametrize("spec", [
     {"shape": [3], "dtype": "object", "low": 0, "high": 1},
     {"shape": [1 << 32, 1 << 32], "dtype": "uint8", "low": 0, "high": 255},
+    {"shape": [1 << 23], "dtype": "float64", "low": 0, "high": 1},  # 134 MB of bounds from a tiny JSON
     {"shape": [2], "dtype": "uint8", "low": 0, "high": 300},
     {"shape": [2], "dtype": "float32", "low": [0.0], "high": 1.0},
     "not an object",
@@ -235,6 +249,78 @@ def test_file_objects_and_suffix_rule(agent, tmp_path):
     assert written == tmp_path / "noext.zip"
     assert zipfile.ZipFile(written).namelist().count(safe_zip.SAFE_ENTRY) == 1
     assert "policy_class" in safe_zip.custom_objects_for(tmp_path / "noext")
+
+
+# -- size limits: zip bombs ---------------------------------------------------------------------------
+def _deflated(prefix: bytes, zeros_mib: int) -> tuple[bytes, int, int]:
+    """A raw deflate stream of ``prefix`` then ``zeros_mib`` MiB of zeros, built in O(1) time per MiB (each
+    fully flushed MiB compresses to the same 1 kB), with its CRC and inflated size."""
+    chunk = bytes(1 << 20)
+    comp = zlib.compressobj(9, zlib.DEFLATED, -15)
+    head = comp.compress(prefix) + comp.flush(zlib.Z_FULL_FLUSH)
+    block = comp.compress(chunk) + comp.flush(zlib.Z_FULL_FLUSH)
+    assert block == comp.compress(chunk) + comp.flush(zlib.Z_FULL_FLUSH)
+    crc = zlib.crc32(prefix)
+    for _ in range(zeros_mib):
+        crc = zlib.crc32(chunk, crc)
+    return head + block * zeros_mib + comp.flush(zlib.Z_FINISH), crc, len(prefix) + zeros_mib * chunk.__len__()
+
+
+def _zip_with_bomb(raw: bytes, entry: str, prefix: bytes, zeros_mib: int) -> bytes:
+    """A copy of the zip ``raw`` with ``entry`` replaced by a deflated member of ``prefix`` + ``zeros_mib`` MiB of
+    zeros, written by hand (zipfile would take minutes to deflate it)."""
+    with zipfile.ZipFile(io.BytesIO(raw)) as src:
+        members = [(n, 0, src.read(n), zlib.crc32(src.read(n)), len(src.read(n))) for n in src.namelist() if n != entry]
+    members.append((entry, 8, *_deflated(prefix, zeros_mib)))
+    out, central = io.BytesIO(), io.BytesIO()
+    for name, method, payload, crc, size in members:
+        offset, encoded = out.tell(), name.encode()
+        out.write(struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, 0, method, 0, 0x21, crc, len(payload), size,
+                              len(encoded), 0) + encoded + payload)  # fmt: skip
+        central.write(struct.pack("<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, method, 0, 0x21, crc, len(payload),
+                                  size, len(encoded), 0, 0, 0, 0, 0, offset) + encoded)  # fmt: skip
+    start = out.tell()
+    out.write(central.getvalue())
+    out.write(struct.pack("<IHHHHIIH", 0x06054B50, 0, 0, len(members), len(members), len(central.getvalue()), start, 0))
+    return out.getvalue()
+
+
+def _peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+@pytest.mark.parametrize(("entry", "zeros_mib", "limit"), [("policy.pth", 1536, safe_zip.MAX_MEMBER_BYTES),
+                                                           ("data", 64, safe_zip.MAX_TEXT_BYTES)])  # fmt: skip
+def test_zip_bomb_is_refused_before_it_is_inflated(agent, tmp_path, entry, zeros_mib, limit):
+    """A 1.5 GiB ``policy.pth`` of deflated zeros is a 1.6 MB file: refused from the zip's directory, unread."""
+    path = tmp_path / "bomb.zip"
+    path.write_bytes(_zip_with_bomb(_safe_zip(agent, tmp_path).read_bytes(), entry, b"", zeros_mib))
+    with zipfile.ZipFile(path) as archive:
+        assert archive.getinfo(entry).compress_size < 2 << 20
+    before = _peak_rss_mib()
+    for load in (safe_zip.prepare_load, VMBRL3.load):
+        with pytest.raises(ValueError, match=rf"bomb\.zip: entry '{entry}' is {zeros_mib << 20} bytes, over the "
+                                             rf"limit of {limit}; refusing to read it"):  # fmt: skip
+            load(path)
+    assert _peak_rss_mib() - before < 100
+
+
+def test_limits_fit_a_paper_agent():
+    """A ``paper`` agent's largest member (the world model's Adam state, 233 MB) and whole zip (435 MB) fit."""
+    assert safe_zip.MAX_MEMBER_BYTES > 2 * 233_264_951 and safe_zip.MAX_TOTAL_BYTES > 2 * 434_751_101
+    assert safe_zip.MAX_TEXT_BYTES > 100 * 78_103  # its data
+
+
+def test_replay_buffer_bomb_is_refused_before_it_is_inflated(agent, tmp_path):
+    """A replay buffer's ``meta`` member declaring 1.5 GiB (its .npy header says so too) is refused unread."""
+    path = agent.replay_buffer.save(tmp_path / "replay.npz")
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "|u1", "fortran_order": False, "shape": (1536 << 20,)})
+    path.write_bytes(_zip_with_bomb(path.read_bytes(), "meta.npy", header.getvalue(), 1536))
+    before = _peak_rss_mib()
+    with pytest.raises(ValueError, match=r"replay\.npz: .*'meta\.npy' is \d+ bytes, over the limit"):
+        SequenceReplayBuffer.load(path)
+    assert _peak_rss_mib() - before < 100
 
 
 # -- other loaders ------------------------------------------------------------------------------------

@@ -25,6 +25,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import BaseBuffer
 from stable_baselines3.common.vec_env import VecNormalize
 
+from vmbrl3_sb3.bounded_zip import SmallArrays, read_array_into
 from vmbrl3_sb3.io import atomic_save_npz
 
 try:
@@ -69,45 +70,6 @@ def _check_observation_space(space: spaces.Space) -> None:
 def _check_action_space(space: spaces.Space) -> None:
     if not isinstance(space, spaces.Box | spaces.Discrete):
         raise ValueError(f"SequenceReplayBuffer supports Box or Discrete action spaces; got {space}")
-
-
-class _SmallArrays:
-    """``npz[name]`` for the small members of an open npz, read without pickle."""
-
-    def __init__(self, zf: zipfile.ZipFile) -> None:
-        self.zf = zf
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        with self.zf.open(f"{name}.npy") as f:
-            return np.lib.format.read_array(f, allow_pickle=False)
-
-
-def _read_into(zf: zipfile.ZipFile, name: str, target: np.ndarray) -> None:
-    """Read member ``name`` of an open npz straight into C-contiguous ``target`` (one copy, no temp array).
-
-    Checks shape and dtype against ``target``; the zip CRC is checked when the last byte is read.
-    """
-    with zf.open(f"{name}.npy") as f:
-        version = np.lib.format.read_magic(f)
-        if version == (1, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-        elif version == (2, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-        else:
-            raise ValueError(f"{name}: unsupported .npy version {version}")
-        if shape != target.shape or dtype != target.dtype or (fortran and target.ndim > 1):
-            raise ValueError(f"{name} has shape {shape} {dtype}, expected {target.shape} {target.dtype}")
-        if not target.flags.c_contiguous:
-            raise TypeError(f"{name}: the target array must be C-contiguous")
-        view = memoryview(target.reshape(-1).view(np.uint8))
-        done = 0
-        while done < len(view):
-            got = f.readinto(view[done : done + (1 << 24)])
-            if not got:
-                raise EOFError(f"{name} ends after {done} of {len(view)} bytes")
-            done += got
-        if f.read(1):
-            raise ValueError(f"{name} has trailing bytes")
 
 
 class SequenceReplayBuffer(BaseBuffer):
@@ -159,13 +121,29 @@ class SequenceReplayBuffer(BaseBuffer):
         if seed is None:
             seed = int(np.random.randint(0, 2**63 - 1, dtype=np.int64))
         self.rng = np.random.default_rng(seed)
-        self._allocate()
+        per_frame = int(np.prod(self.obs_shape)) + 4 * self.action_dim + 4 + 1 + 1 + 8
+        memory = psutil.virtual_memory().total + psutil.swap_memory().total if psutil is not None else None
+        if memory is not None and self.n_envs * self.buffer_size * per_frame > memory:
+            raise self._too_big(per_frame, memory)
+        try:
+            self._allocate()
+        except MemoryError as err:
+            raise self._too_big(per_frame, psutil.virtual_memory().available if psutil is not None else None) from err
         if psutil is not None and self.nbytes > psutil.virtual_memory().available:
             warnings.warn(
                 f"the replay buffer can grow to {self.nbytes / 1e9:.2f} GB, more than the "
                 f"{psutil.virtual_memory().available / 1e9:.2f} GB available now",
                 stacklevel=2,
             )
+
+    def _too_big(self, per_frame: int, memory: int | None) -> ValueError:
+        """The error for a buffer that cannot fit in ``memory`` bytes, with the largest ``buffer_size`` that would."""
+        need = self.n_envs * self.buffer_size * per_frame
+        there = f", more than this machine's {memory / 2**30:.1f} GiB" if memory else ""
+        fit = f" (at most {int(memory // 2 // per_frame):_} frames use half of it)" if memory else ""
+        shape = "x".join(str(n) for n in self.obs_shape)
+        return ValueError(f"buffer_size={self.total_buffer_size} frames of {shape} need {need / 2**30:.1f} GiB{there}; "
+                          f"lower buffer_size (-p buffer_size=...){fit}")  # fmt: skip
 
     def _allocate(self) -> None:
         """Fresh zeroed arrays (``np.zeros`` pages are committed only when written) and counters."""
@@ -444,7 +422,7 @@ class SequenceReplayBuffer(BaseBuffer):
 
     @classmethod
     def _from_npz(cls, zf: zipfile.ZipFile, device: th.device | str) -> SequenceReplayBuffer:
-        data = _SmallArrays(zf)
+        data = SmallArrays(zf)
         meta = json.loads(bytes(data["meta"]).decode())
         if meta.get("format") != _FORMAT or meta.get("version") != _VERSION:
             raise ValueError(f"unknown format {meta.get('format')!r} version {meta.get('version')!r}")
@@ -477,6 +455,6 @@ class SequenceReplayBuffer(BaseBuffer):
         buf._in_episode[:] = in_episode
         for env, count in enumerate(buf._counts):
             for name in ("observations", "actions", "rewards", "is_first", "is_terminal", "episode_ids"):
-                _read_into(zf, f"{name}_{env}", getattr(buf, name)[env, :count])
+                read_array_into(zf, f"{name}_{env}", getattr(buf, name)[env, :count])
         buf._sync_sb3_fields()
         return buf

@@ -7,6 +7,12 @@ entry holding each such value as plain JSON, and :func:`prepare_load` / :func:`c
 them as SB3 ``custom_objects``: SB3's ``json_to_data`` then uses those instead of unpickling. A pickled
 value that cannot be rebuilt is refused, never unpickled; ``.pth`` entries are checked with
 ``torch.load(weights_only=True)``; truncated or corrupted files give one clear error naming the file.
+
+Every member has a size limit, checked against its declared size before it is read and again while it is
+inflated (a member that inflates past its declared size is refused), so a zip bomb cannot exhaust memory:
+:data:`MAX_MEMBER_BYTES` per tensor file, :data:`MAX_TOTAL_BYTES` in all, :data:`MAX_TEXT_BYTES` per JSON or text
+member. A ``paper`` agent (37 M parameters with its Adam states) holds 148 MB in ``policy.pth``, 233 MB in the
+world model's optimizer and 435 MB in all.
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ import io
 import json
 import math
 import os
+import re
 import warnings
 import zipfile
 import zlib
@@ -29,6 +36,7 @@ from gymnasium import spaces
 from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.utils import ConstantSchedule, FloatSchedule, LinearSchedule
 
+from vmbrl3_sb3 import bounded_zip
 from vmbrl3_sb3.buffers import SequenceReplayBuffer
 from vmbrl3_sb3.io import atomic_write_bytes
 from vmbrl3_sb3.policies import VMBRL3Policy
@@ -36,8 +44,19 @@ from vmbrl3_sb3.policies import VMBRL3Policy
 FORMAT = "vmbrl3-safe-zip-1"
 #: Zip entry holding the JSON rebuild of every pickled value of ``data``.
 SAFE_ENTRY = "vmbrl3_safe.json"
-#: Values with more elements than this are refused (a crafted shape must not exhaust memory).
-MAX_ELEMENTS = 1 << 26
+#: Spaces with more elements than this are refused (a crafted shape must not exhaust memory): 4.2 M, frames of
+#: 1182x1182x3; each float64 bound then takes 34 MB.
+MAX_ELEMENTS = 1 << 22
+#: Largest ``.pth`` member (4x a ``paper`` agent's largest, its world model's optimizer: 233 MB).
+MAX_MEMBER_BYTES = 1 << 30
+#: Largest sum of the members' sizes (4.9x a ``paper`` agent's 435 MB) and of the zip file itself.
+MAX_TOTAL_BYTES = 2 << 30
+#: Largest JSON or text member (``data`` of a ``paper`` agent: 78 kB).
+MAX_TEXT_BYTES = 16 << 20
+#: Most members (an agent zip has 10).
+MAX_MEMBERS = 256
+#: Most episode statistics kept (SB3's window is 100).
+MAX_DEQUE_ITEMS = 100_000
 #: Attributes SB3 pickles that are reset rather than stored: the next ``learn`` resets the env.
 RESET_KEYS = ("_last_obs", "_last_original_obs", "_last_episode_starts")
 _ZIP_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, NotImplementedError, KeyError)
@@ -86,8 +105,8 @@ def space_from_json(spec: dict[str, Any]) -> spaces.Box:
     shape = spec["shape"]
     if not isinstance(shape, list) or not all(isinstance(n, int) and n >= 0 for n in shape):
         raise ValueError(f"bad shape {shape!r}")
-    if math.prod(shape) > MAX_ELEMENTS:
-        raise ValueError(f"shape {shape} is too large")
+    if len(shape) > 8 or math.prod(shape) > MAX_ELEMENTS:
+        raise ValueError(f"shape {shape} is too large (over {MAX_ELEMENTS} elements)")
     dtype = _checked_dtype(spec["dtype"])
 
     def bound(value: Any) -> np.ndarray:
@@ -190,6 +209,8 @@ def _deque_from_json(spec: dict[str, Any]) -> deque:
     maxlen, items = spec["maxlen"], spec["items"]
     if maxlen is not None and not isinstance(maxlen, int):
         raise ValueError(f"bad maxlen {maxlen!r}")
+    if not isinstance(items, list) or len(items) > MAX_DEQUE_ITEMS or (maxlen or 0) > MAX_DEQUE_ITEMS:
+        raise ValueError(f"episode statistics over the limit of {MAX_DEQUE_ITEMS} entries")
     for item in items:
         values = item.values() if isinstance(item, dict) else [item]
         if not all(isinstance(v, (bool, int, float)) for v in values):
@@ -279,32 +300,50 @@ def write_safe_zip(target: PathOrFile, zip_bytes: bytes, model: Any) -> Path | N
 
 
 def _read(source: PathOrFile) -> tuple[bytes, str]:
-    """The bytes of an agent zip and a name for errors (SB3's rule: ``path`` else ``path.zip``)."""
+    """The bytes of an agent zip and a name for errors (SB3's rule: ``path`` else ``path.zip``), at most
+    :data:`MAX_TOTAL_BYTES` of them (the size of a file is checked before it is read)."""
     if hasattr(source, "read"):
+        name = str(getattr(source, "name", "<agent zip stream>"))
         start = source.tell()  # type: ignore[union-attr]
-        raw = source.read()  # type: ignore[union-attr]
+        raw = source.read(MAX_TOTAL_BYTES + 1)  # type: ignore[union-attr]
         source.seek(start)  # type: ignore[union-attr]
-        return raw, str(getattr(source, "name", "<agent zip stream>"))
-    path = Path(source)
-    if not path.exists() and _zip_path(path).exists():
-        path = _zip_path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no agent zip at {path}")
-    return path.read_bytes(), str(path)
+    else:
+        path = Path(source)
+        if not path.exists() and _zip_path(path).exists():
+            path = _zip_path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no agent zip at {path}")
+        name, size = str(path), path.stat().st_size
+        if size > MAX_TOTAL_BYTES:
+            raise bounded_zip.too_large(name, "the file", size, MAX_TOTAL_BYTES)
+        raw = path.read_bytes()
+    if len(raw) > MAX_TOTAL_BYTES:  # a stream
+        raise bounded_zip.too_large(name, "the file", len(raw), MAX_TOTAL_BYTES)
+    return raw, name
+
+
+def _limit(entry: str) -> int:
+    return MAX_MEMBER_BYTES if entry.endswith(".pth") else MAX_TEXT_BYTES
+
+
+def read_member(archive: zipfile.ZipFile, entry: str, name: str, keep: bool = True) -> bytes:
+    """One entry of an agent zip, inflated within its limit (:func:`~vmbrl3_sb3.bounded_zip.read_member`)."""
+    return bounded_zip.read_member(archive, entry, name, _limit(entry), keep)
 
 
 def _open_checked(raw: bytes, name: str) -> zipfile.ZipFile:
-    """Open the zip and check every entry's CRC: one clear error for a truncated or corrupted file."""
+    """Open the zip, check every entry's size limit, then its CRC: one clear error for a truncated, corrupted or
+    oversized file."""
     try:
         archive = zipfile.ZipFile(io.BytesIO(raw))
-        bad = archive.testzip()
     except _ZIP_ERRORS as err:
         raise ValueError(
             f"{name} is not a readable agent zip ({type(err).__name__}: {err}); "
             "it may be truncated or corrupted: save it again or copy it again"
         ) from err
-    if bad is not None:
-        raise ValueError(f"{name} is corrupted: entry {bad!r} fails its checksum; save it again or copy it again")
+    bounded_zip.check_member_sizes(archive, name, _limit, MAX_TOTAL_BYTES, MAX_MEMBERS)
+    for entry in archive.namelist():
+        read_member(archive, entry, name, keep=False)
     if "data" not in archive.namelist():
         raise ValueError(f"{name} has no 'data' entry: it is not an agent saved by SB3/VMBRL3")
     return archive
@@ -318,7 +357,7 @@ def check_readable_zip(path: PathOrFile) -> None:
 
 def _parse_json(archive: zipfile.ZipFile, entry: str, name: str) -> dict[str, Any]:
     try:
-        value = json.loads(archive.read(entry))
+        value = json.loads(read_member(archive, entry, name))
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ValueError(f"{name}: entry {entry!r} is not valid JSON ({err})") from err
     if not isinstance(value, dict):
@@ -328,8 +367,17 @@ def _parse_json(archive: zipfile.ZipFile, entry: str, name: str) -> dict[str, An
 
 def _load_pth(archive: zipfile.ZipFile, entry: str, name: str, device: torch.device | str) -> Any:
     """``torch.load(weights_only=True)`` of one entry; a refused or broken pickle names the file and entry."""
+    raw = read_member(archive, entry, name)
+    if raw[:4] == b"PK\x03\x04":  # torch's zip format: its own members are limited too
+        try:
+            with zipfile.ZipFile(io.BytesIO(raw)) as inner:
+                total = sum(info.file_size for info in inner.infolist())
+        except _ZIP_ERRORS:
+            total = 0  # torch.load names what is wrong
+        if total > MAX_MEMBER_BYTES:
+            raise bounded_zip.too_large(name, f"entry {entry!r} unpacked", total, MAX_MEMBER_BYTES)
     try:
-        return torch.load(io.BytesIO(archive.read(entry)), map_location=device, weights_only=True)
+        return torch.load(io.BytesIO(raw), map_location=device, weights_only=True)
     except Exception as err:  # any failure means the entry is not a plain tensor file
         lines = [line for line in str(err).splitlines() if line.strip()]
         detail = next((line for line in lines if "GLOBAL" in line or "Unsupported" in line), lines[0] if lines else "")
@@ -340,8 +388,23 @@ def _load_pth(archive: zipfile.ZipFile, entry: str, name: str, device: torch.dev
         ) from err
 
 
+def _foreign_policy(data: dict[str, Any]) -> str | None:
+    """The policy class a zip of another algorithm names (SB3 stores a class's module and methods as plain text
+    beside its pickle), or None for a VMBRL3 agent or when it cannot tell."""
+    spec = data.get("policy_class")
+    module = spec.get("__module__") if isinstance(spec, dict) else None
+    if not isinstance(module, str) or module == VMBRL3Policy.__module__:
+        return None
+    found = re.search(r"<function (\w+)\.__init__", str(spec.get("__init__", "")))
+    return f"{module}.{found.group(1)}" if found else module
+
+
 def _objects(archive: zipfile.ZipFile, name: str, custom_objects: dict[str, Any] | None) -> dict[str, Any]:
     data = _parse_json(archive, "data", name)
+    foreign = _foreign_policy(data)
+    if foreign is not None and "policy_class" not in (custom_objects or {}):
+        raise ValueError(f"{name} is not a VMBRL3 agent: its policy is {foreign} (e.g. a zip saved by SB3's PPO or "
+                         "SAC); load it with the algorithm that saved it, e.g. stable_baselines3.PPO.load")  # fmt: skip
     pending = [k for k in serialized_keys(data) if k not in (custom_objects or {}) and k not in NEUTRALIZED]
     values: dict[str, Any] = {}
     if pending and SAFE_ENTRY in archive.namelist():
