@@ -20,6 +20,8 @@ from torch import nn
 from vmbrl3_sb3.io import atomic_write
 
 FORMAT = "vmbrl3-pretrained-1"
+#: Largest safetensors header (JSON of tensor names, shapes, offsets and the config) a checkpoint may have.
+MAX_HEADER_BYTES = 16 << 20
 #: Config keys whose values must match between a checkpoint and the agent that loads it.
 MATCH_KEYS = ("size", "encoder", "image_size", "num_tokens", "token_dim", "deter", "stoch", "classes")
 
@@ -69,27 +71,53 @@ def save_pretrained(
     return path
 
 
-def load_pretrained(path: str | Path) -> PretrainedCheckpoint:
-    """Read a checkpoint written by :func:`save_pretrained`; a clear error names a bad or foreign file."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"pre-trained checkpoint {path} does not exist")
-    raw = path.read_bytes()
+def _metadata(header: bytes, path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(config, info)`` of a checkpoint's safetensors header (its JSON), or a ValueError naming the file."""
     try:
-        tensors = st_load(raw)
-        header_len = int.from_bytes(raw[:8], "little")
-        metadata = json.loads(raw[8 : 8 + header_len]).get("__metadata__", {})
-    except (SafetensorError, ValueError, json.JSONDecodeError) as err:
+        metadata = json.loads(header).get("__metadata__") or {}
+    except (ValueError, AttributeError) as err:
         raise ValueError(f"{path} is not a readable safetensors checkpoint ({err}); rebuild or re-download it") from err
     if metadata.get("format") != FORMAT:
         raise ValueError(f"{path} is not a vmbrl3 pre-trained checkpoint (format {metadata.get('format')!r})")
+    try:
+        config, info = json.loads(metadata["config"]), json.loads(metadata.get("info") or "{}")
+        if not isinstance(config, dict) or not isinstance(info, dict):
+            raise ValueError("not a JSON object")
+    except (KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"{path} has no readable 'config' in its metadata ({type(err).__name__}: {err}), so it "
+                         "cannot be checked against the agent; rebuild it with vmbrl3 pretrain") from err  # fmt: skip
+    return config, info
+
+
+def read_pretrained_config(path: str | Path) -> dict[str, Any]:
+    """The config of a checkpoint, read from its header alone (to check it fits an agent before building one)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"pre-trained checkpoint {path} does not exist")
+    with open(path, "rb") as f:
+        head = f.read(8)
+        length = int.from_bytes(head, "little") if len(head) == 8 else -1
+        if not 0 < length <= min(MAX_HEADER_BYTES, path.stat().st_size - 8):
+            raise ValueError(f"{path} is not a readable safetensors checkpoint (header of {length} bytes); "
+                             "rebuild or re-download it")  # fmt: skip
+        return _metadata(f.read(length), path)[0]
+
+
+def load_pretrained(path: str | Path) -> PretrainedCheckpoint:
+    """Read a checkpoint written by :func:`save_pretrained`; a clear error names a bad or foreign file."""
+    path = Path(path)
+    read_pretrained_config(path)  # the header first: a foreign or broken file is refused before it is read whole
+    raw = path.read_bytes()
+    try:
+        tensors = st_load(raw)
+    except (SafetensorError, ValueError) as err:
+        raise ValueError(f"{path} is not a readable safetensors checkpoint ({err}); rebuild or re-download it") from err
+    config, info = _metadata(raw[8 : 8 + int.from_bytes(raw[:8], "little")], path)
     parts: dict[str, dict[str, torch.Tensor]] = {"encoder": {}, "task_agnostic": {}}
     for key, value in tensors.items():
         prefix, _, name = key.partition(".")
         parts.setdefault(prefix, {})[name] = value
-    return PretrainedCheckpoint(
-        json.loads(metadata["config"]), parts["encoder"], parts["task_agnostic"], json.loads(metadata["info"])
-    )
+    return PretrainedCheckpoint(config, parts["encoder"], parts["task_agnostic"], info)
 
 
 def check_config(checkpoint: dict[str, Any], expected: dict[str, Any], source: str) -> None:

@@ -37,36 +37,12 @@ from vmbrl3_sb3.health import NumericalGuard
 from vmbrl3_sb3.nets.common import autocast
 from vmbrl3_sb3.policies import VMBRL3Policy
 from vmbrl3_sb3.presets import get_preset
+from vmbrl3_sb3.validation import check_env_spaces, check_pretrained_fits, check_settings, resolve_device
 from vmbrl3_sb3.world_model import VARIANTS, Observation, TaskAgnosticModel
 from vmbrl3_sb3.zoo import hyperparams, resolve_pretrained
 
 SelfVMBRL3 = TypeVar("SelfVMBRL3", bound="VMBRL3")
 AUTOCAST = ("auto", "bf16", "off")
-
-
-def check_env_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
-    """VMBRL3 needs uint8 RGB image observations and continuous actions: say so clearly otherwise."""
-    if not isinstance(action_space, spaces.Box):
-        raise ValueError(
-            f"VMBRL3 needs a continuous (Box) action space, got {action_space}. "
-            "Use a continuous-control task (DMC-*, MW-*) or an algorithm for discrete actions (e.g. SB3's DQN)."
-        )
-    shape = getattr(observation_space, "shape", None)
-    ok = (
-        isinstance(observation_space, spaces.Box)
-        and observation_space.dtype == np.uint8
-        and shape is not None
-        and len(shape) == 3
-        and 3 in (shape[0], shape[-1])
-    )
-    if not ok:
-        raise ValueError(
-            f"VMBRL3 learns from pixels: it needs uint8 RGB image observations (H, W, 3), got {observation_space}. "
-            "Use a pixel env (DMC-*, MW-*) or wrap yours, e.g. gymnasium.wrappers.AddRenderObservation."
-        )
-    height, width = shape[:2] if shape[-1] == 3 else shape[1:]
-    if height != width or height % 8:
-        raise ValueError(f"VMBRL3 needs square frames with a side divisible by 8, got {shape}; resize them.")
 
 
 class VMBRL3(OffPolicyAlgorithm):
@@ -178,6 +154,13 @@ class VMBRL3(OffPolicyAlgorithm):
         if variant == "naive_finetune" and pretrained is None and _init_setup_model:
             warnings.warn("variant='naive_finetune' without pretrained weights starts from random ones.",
                           stacklevel=2)
+        check_settings(batch_size=batch_size, batch_length=batch_length, train_freq=train_freq,
+                       gradient_steps=gradient_steps, pretrain_gradient_steps=pretrain_gradient_steps,
+                       learning_starts=learning_starts, imagination_horizon=imagination_horizon,
+                       mae_batch_size=mae_batch_size, target_update_interval=target_update_interval, gamma=gamma,
+                       lambda_=lambda_, kl_balance=kl_balance, free_nats=free_nats, mask_ratio=mask_ratio,
+                       grad_clip=grad_clip, encoder_lr=encoder_lr, actor_lr=actor_lr, critic_lr=critic_lr)  # fmt: skip
+        resolve_device(device)  # SB3 would train on the CPU silently when the GPU asked for is not there
         if isinstance(env, str):
             env = wrappers.make(env)
         if env is not None:
@@ -241,6 +224,8 @@ class VMBRL3(OffPolicyAlgorithm):
         self._rollout_starts: np.ndarray | None = None
         self.guard = NumericalGuard()
         if _init_setup_model:
+            if self.pretrained is not None:  # before the replay buffer is allocated
+                check_pretrained_fits(self.pretrained, size, encoder, self.observation_space.shape[-1])
             self._setup_model()
             if self.pretrained is not None:
                 self.load_pretrained(self.pretrained)
