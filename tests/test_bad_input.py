@@ -240,7 +240,7 @@ def test_disk_full_while_saving_keeps_the_previous_checkpoint(capsys, tmp_path, 
     with zipfile.ZipFile(run / "checkpoints" / "step_000000050" / "model.zip") as zf:
         assert zf.testzip() is None
     monkeypatch.setattr(vmbrl3_sb3.io.os, "replace", real_replace)
-    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    assert main(["train", "--resume", str(run), "--env", DOT, "--no-progress"]) == 0
     assert json.loads((run / "checkpoints" / "latest.json").read_text())["num_timesteps"] == 150
 
 

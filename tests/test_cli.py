@@ -104,7 +104,8 @@ def test_train_writes_the_run_folder(run, zoo):
     assert latest["num_timesteps"] == 150
     folder = run / "checkpoints" / latest["dir"]
     assert sorted(p.name for p in folder.iterdir()) == ["model.zip", "replay.npz", "state.json"]
-    assert [p.name for p in (run / "checkpoints").glob("step_*")] == [latest["dir"]]  # older ones pruned
+    assert sorted(p.name for p in (run / "checkpoints").glob("step_*")) == ["step_000000100", latest["dir"]]  # the
+    # one before the newest is kept (a fallback), older ones are pruned
     state = json.loads((folder / "state.json").read_text())
     assert state["num_timesteps"] == 150 and {"torch", "numpy", "python", "action_space"} <= set(state["rng"])
     assert state["evaluation"]["timesteps"] == [50, 100, 150] and state["logger"]["csv_rows"] == len(rows)
@@ -133,11 +134,11 @@ def test_resume_continues_the_step_counter(run, tmp_path):
     assert config["resumed"][0]["from"] == 150 and config["settings"]["steps"] == 200
     steps = [int(r["time/total_timesteps"]) for r in csv.DictReader((resumed / "progress.csv").open())]
     assert steps == sorted(steps) and steps[-1] == 200
-    assert [p.name for p in (resumed / "checkpoints").glob("step_*")] == ["step_000000200"]
+    assert sorted(p.name for p in (resumed / "checkpoints").glob("step_*")) == ["step_000000150", "step_000000200"]
 
     twin = tmp_path / "twin"  # resuming the same checkpoint again (by its folder) gives the same agent
     shutil.copytree(run, twin)
-    assert main(["train", "--resume", str(twin), "--steps", "200", "--no-progress"]) == 0
+    assert main(["train", "--resume", str(twin), "--env", DOT, "--steps", "200", "--no-progress"]) == 0
     state, twin_state = model.policy.state_dict(), VMBRL3.load(twin / "final_model.zip").policy.state_dict()
     assert all(torch.equal(value, twin_state[key]) for key, value in state.items() if torch.is_tensor(value))
 
@@ -169,7 +170,7 @@ def test_several_envs_run_in_subprocesses(tmp_path, capsys, monkeypatch):
 
 def test_eval_writes_video_and_json(run, tmp_path):
     video, result = tmp_path / "agent.mp4", tmp_path / "agent.json"
-    argv = ["eval", "--model", str(run), "--episodes", "2", "--deterministic", "--video", str(video)]
+    argv = ["eval", "--model", str(run), "--env", DOT, "--episodes", "2", "--deterministic", "--video", str(video)]
     assert main([*argv, "--json", str(result)]) == 0
     data = json.loads(result.read_text())
     assert data["env"] == DOT and data["lengths"] == [50, 50] and data["success_rate"] is None
@@ -215,7 +216,7 @@ def test_bootstrap_band_and_iqm():
 
 def test_imagine_writes_a_two_row_strip(run, tmp_path):
     out = tmp_path / "strip.png"
-    argv = ["imagine", "--model", str(run / "final_model.zip"), "--out", str(out), "--context", "3"]
+    argv = ["imagine", "--model", str(run / "final_model.zip"), "--env", DOT, "--out", str(out), "--context", "3"]
     assert main([*argv, "--horizon", "4"]) == 0
     image = matplotlib.image.imread(out)
     assert image.shape == (2 * 64, 7 * 64, 3)

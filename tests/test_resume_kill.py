@@ -19,9 +19,11 @@ import yaml
 
 from vmbrl3_sb3.buffers import SequenceReplayBuffer
 from vmbrl3_sb3.cli import main
+from vmbrl3_sb3.run_folder import LOCK
 
 ROOT = Path(__file__).resolve().parent.parent
 RUN = "tests.envs-DotEnv_vmbrl3_s0"
+DOT = "tests.envs:DotEnv"  # an import path: a resume names it with --env (a run folder's is never imported alone)
 TINY = ["--size", "tiny", "--no-progress", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
         "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32", "-p", "buffer_size=5000",
         "--env", "tests.envs:DotEnv", "--pretrained", "none", "--eval-freq", "0"]  # fmt: skip
@@ -52,7 +54,7 @@ def test_resume_equals_uninterrupted(tmp_path):
     assert main(["train", *TINY, "--steps", str(K), "--checkpoint-freq", str(K), "--log-dir", str(b_dir)]) == 0
     a_run, b_run = a_dir / RUN, b_dir / RUN
     assert _final_state(b_run)["at_episode_boundary"] and _final_state(b_run)["num_timesteps"] == K
-    assert main(["train", "--resume", str(b_run), "--steps", str(2 * K), "--no-progress"]) == 0
+    assert main(["train", "--resume", str(b_run), "--env", DOT, "--steps", str(2 * K), "--no-progress"]) == 0
 
     a_rows, b_rows = _rows(a_run), _rows(b_run)
     assert len(a_rows) == len(b_rows) and any(int(r["time/total_timesteps"]) > K for r in a_rows)
@@ -93,6 +95,8 @@ def _check_opens(path: Path) -> None:
         assert all(len(row) == len(rows[0]) for row in rows), path  # empty before the first dump
     elif name.startswith("events.out.tfevents."):
         assert path.stat().st_size > 0, path
+    elif name == LOCK:
+        assert path.read_text() == "" or path.read_text().strip().isdigit(), path  # empty, or the holder's pid
     else:
         raise AssertionError(f"unexpected file in the run folder: {path}")
 
@@ -179,7 +183,7 @@ def test_first_sigterm_trains_to_the_episode_end_then_resume_finishes(tmp_path, 
     state = _final_state(run_dir)
     assert state["num_timesteps"] == 150 and state["at_episode_boundary"]  # not 100 (the periodic one) nor 400
     assert not (run_dir / "final_model.zip").exists()
-    assert main(["train", "--resume", str(run_dir), "--no-progress"]) == 0
+    assert main(["train", "--resume", str(run_dir), "--env", DOT, "--no-progress"]) == 0
     config = yaml.safe_load((run_dir / "config.yml").read_text())
     assert [r["from"] for r in config["resumed"]] == [150] and _final_state(run_dir)["num_timesteps"] == 400
 
@@ -209,7 +213,7 @@ def test_sigkill_then_resume(tmp_path):
         if path.is_file() and not path.name.endswith(".tmp"):
             _check_opens(path)
 
-    assert main(["train", "--resume", str(run_dir), "--no-progress"]) == 0
+    assert main(["train", "--resume", str(run_dir), "--env", DOT, "--no-progress"]) == 0
     from vmbrl3_sb3 import VMBRL3
 
     model = VMBRL3.load(run_dir / "final_model.zip")

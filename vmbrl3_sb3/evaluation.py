@@ -23,7 +23,7 @@ import torch
 from vmbrl3_sb3.envs import make_env
 from vmbrl3_sb3.io import atomic_write_bytes
 from vmbrl3_sb3.resume import latest_checkpoint
-from vmbrl3_sb3.training import FINAL_MODEL, find_config
+from vmbrl3_sb3.training import FINAL_MODEL, find_run, run_env
 
 VIDEO_SIZE = 256
 
@@ -62,15 +62,16 @@ def check_fits(model: Any, env: gym.Env, model_path: Path, env_id: str) -> None:
 
 def load_for_env(model_path: str | Path, env_id: str | None = None, device: str = "auto",
                  render_mode: str | None = None) -> tuple[Any, gym.Env, str]:  # fmt: skip
-    """The model, a fitting env (``env_id``, by default the one in the run's config.yml) and the env id."""
+    """The model, a fitting env (``env_id``, by default the one in the run's config.yml, which must be a registered
+    id: :func:`~vmbrl3_sb3.training.run_env`) and the env id."""
     from vmbrl3_sb3.vmbrl3 import VMBRL3
 
     path = resolve_model(model_path)
     if env_id is None:
-        config = find_config(path)
-        if config is None:
+        run = find_run(path)
+        if run is None:
             raise ValueError(f"pass --env: {path} has no run config.yml beside it to take the env id from")
-        env_id = str(config["env"])
+        env_id = run_env(run[0].get("env"), run[1], None)
     env = make_env(env_id, render_mode=render_mode)
     try:
         model = VMBRL3.load(path, device=device)

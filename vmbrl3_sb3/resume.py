@@ -3,7 +3,10 @@
 A checkpoint is a folder ``checkpoints/step_<N>/`` (``model.zip``: networks, optimizers, counters;
 ``replay.npz``; ``state.json``: RNG states, logger and evaluation positions) and ``checkpoints/latest.json``,
 the pointer to the newest complete one, written last. Every file is written atomically, so a run killed at
-any moment resumes from its newest complete checkpoint.
+any moment resumes from its newest complete checkpoint. The one before it is pruned only once the next is
+complete, so two are kept: a resume that cannot read the newest one (or finds ``latest.json`` lost or truncated)
+goes on from the newest one it can read, keeps the unreadable one as ``unreadable_step_<N>/``, and never deletes
+a checkpoint it could not read.
 
 Exact resume: a checkpoint is taken between rollouts (after the updates of the last one) at an episode
 boundary: the first rollout start at or after each multiple of ``--checkpoint-freq`` at which every env has
@@ -29,15 +32,19 @@ from __future__ import annotations
 
 import errno
 import json
+import os
 import random
+import re
 import shutil
+import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.logger import CSVOutputFormat, Logger
+from stable_baselines3.common.logger import CSVOutputFormat, Logger, configure
 from stable_baselines3.common.vec_env import VecEnv
 
 from vmbrl3_sb3.hyperparams import yaml_safe
@@ -47,6 +54,7 @@ from vmbrl3_sb3.stopping import StopRequest
 CHECKPOINT_FORMAT = "vmbrl3-train-checkpoint-1"
 CHECKPOINTS = "checkpoints"
 LATEST = "latest.json"
+STEP_DIR = re.compile(r"step_\d{9}")
 FILES = ("model.zip", "replay.npz", "state.json")
 
 
@@ -122,28 +130,82 @@ def at_episode_boundary(model: Any) -> bool:
     return starts is None or bool(np.all(starts))
 
 
-def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    """The newest complete checkpoint folder of a run (the one ``latest.json`` names), or None."""
-    pointer = Path(run_dir) / CHECKPOINTS / LATEST
-    if not pointer.is_file():
-        return None
-    folder = pointer.parent / json.loads(pointer.read_text())["dir"]
-    missing = [name for name in FILES if not (folder / name).is_file()]
+def _pointer(run_dir: Path) -> tuple[Path | None, str | None]:
+    """The folder ``latest.json`` names, or None and what is wrong with it (None when it is simply absent)."""
+    path = run_dir / CHECKPOINTS / LATEST
+    if not path.is_file():
+        return None, None
+    try:
+        name = json.loads(path.read_text())["dir"]
+        if not isinstance(name, str) or not STEP_DIR.fullmatch(name):
+            raise ValueError(f"'dir' is {name!r}, not a step_<N> folder")
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        return None, f"{path} is unreadable ({type(err).__name__}: {err})"
+    folder = path.parent / name
+    missing = [f for f in FILES if not (folder / f).is_file()]
     if missing:
-        raise FileNotFoundError(f"checkpoint {folder} named by {pointer} lacks {', '.join(missing)}")
-    return folder
+        return None, f"{path} names {name}, which lacks {', '.join(missing)}"
+    return folder, None
+
+
+def checkpoint_candidates(run_dir: str | Path) -> tuple[list[Path], str | None]:
+    """The checkpoints a resume may go on from, newest first, and what is wrong with ``latest.json`` (or None).
+
+    With a readable pointer: the folder it names, then the older complete ones (those whose ``state.json``, written
+    last, exists). Without one (missing, empty, truncated, naming a broken folder): every complete folder, so that
+    a lost pointer never costs a checkpoint. A resume tries them in turn (see ``vmbrl3_sb3.training``).
+    """
+    run_dir = Path(run_dir)
+    folders = sorted((f for f in (run_dir / CHECKPOINTS).glob("step_*")
+                      if f.is_dir() and STEP_DIR.fullmatch(f.name) and (f / "state.json").is_file()),
+                     key=lambda f: f.name, reverse=True)  # fmt: skip
+    pointed, problem = _pointer(run_dir)
+    if pointed is not None:
+        return [pointed, *(f for f in folders if f.name < pointed.name)], None
+    if problem is None and folders:
+        problem = f"{run_dir / CHECKPOINTS / LATEST} is missing"
+    return folders, problem
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    """The newest complete checkpoint folder of a run (the one ``latest.json`` names, else the newest complete
+    folder), or None."""
+    candidates, _ = checkpoint_candidates(run_dir)
+    return candidates[0] if candidates else None
+
+
+def step_of(folder: Path) -> int:
+    """The step a checkpoint folder ``step_<N>`` was taken at."""
+    return int(folder.name.removeprefix("step_"))
 
 
 def latest_step(run_dir: str | Path) -> int | None:
-    """The step of the newest complete checkpoint, or None."""
-    pointer = Path(run_dir) / CHECKPOINTS / LATEST
-    return int(json.loads(pointer.read_text())["num_timesteps"]) if pointer.is_file() else None
+    """The step of the newest complete checkpoint (the one ``latest.json`` names; without a readable pointer, the
+    newest complete folder), or None."""
+    try:
+        return int(json.loads((Path(run_dir) / CHECKPOINTS / LATEST).read_text())["num_timesteps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        folder = latest_checkpoint(run_dir)
+        return step_of(folder) if folder is not None else None
 
 
-def prune_checkpoints(run_dir: Path, keep: Path | None) -> None:
-    """Delete every checkpoint folder but ``keep`` (older ones, and half-written ones of a killed run)."""
+def set_aside(folder: Path) -> Path:
+    """Rename an unreadable checkpoint to ``unreadable_step_<N>`` (never pruned nor overwritten); returns the name."""
+    target = folder.with_name(f"unreadable_{folder.name}")
+    n = 1
+    while target.exists():
+        n += 1
+        target = folder.with_name(f"unreadable_{folder.name}.{n}")
+    folder.rename(target)
+    return target
+
+
+def prune_checkpoints(run_dir: Path, keep: Path | None, previous: Path | None = None) -> None:
+    """Delete every ``step_*`` folder but ``keep`` and ``previous`` (older ones, and half-written ones of a killed
+    run); set-aside ``unreadable_*`` folders are never touched."""
+    kept = {folder.name for folder in (keep, previous) if folder is not None}
     for folder in (run_dir / CHECKPOINTS).glob("step_*"):
-        if folder.is_dir() and (keep is None or folder.name != keep.name):
+        if folder.is_dir() and folder.name not in kept:
             shutil.rmtree(folder, ignore_errors=True)
 
 
@@ -157,6 +219,29 @@ def _csv_rows(logger: Logger) -> int:
         return 0
     csv.file.flush()
     return max(0, len(Path(csv.file.name).read_text().splitlines()) - 1)
+
+
+class _ContinuedCSV(CSVOutputFormat):
+    """SB3's CSV output continuing a ``progress.csv`` from its first ``rows`` rows (those before the checkpoint)."""
+
+    def __init__(self, filename: str, kept: list[str]) -> None:
+        atomic_write_bytes(filename, "".join(kept).encode())  # a kill now leaves the old rows or the kept ones
+        self.file = open(filename, "r+")  # noqa: SIM115 (closed by close(), as SB3's)
+        self.file.seek(0, os.SEEK_END)
+        self.keys = kept[0].rstrip("\n").split(",") if kept else []
+        self.separator, self.quotechar = ",", '"'
+
+
+def make_logger(run_dir: Path, csv_rows: int | None = None) -> Logger:
+    """stdout, ``progress.csv`` and tensorboard in ``run_dir``; with ``csv_rows`` the CSV keeps that many old rows."""
+    if csv_rows is None:
+        return configure(str(run_dir), ["stdout", "csv", "tensorboard"])
+    path = run_dir / "progress.csv"
+    lines = path.read_text().splitlines(keepends=True) if path.is_file() else []
+    kept = lines[: 1 + csv_rows] if lines and csv_rows > 0 else []
+    logger = configure(str(run_dir), ["stdout", "tensorboard"])
+    logger.output_formats.insert(1, _ContinuedCSV(str(path), kept))
+    return logger
 
 
 def save_checkpoint(model: Any, run_dir: Path, evaluation: Evaluation | None) -> Path:
@@ -205,9 +290,10 @@ def _write_checkpoint(model: Any, run_dir: Path, folder: Path, step: int, evalua
         "logger": {"csv_rows": _csv_rows(model.logger), "pending": _pending_logs(model.logger)},
     }
     atomic_write_bytes(folder / "state.json", json.dumps(state).encode())
+    older = [f for f in checkpoint_candidates(run_dir)[0] if f.name < folder.name]
     pointer = {"dir": folder.name, "num_timesteps": step, "files": list(FILES)}
     atomic_write_bytes(run_dir / CHECKPOINTS / LATEST, json.dumps(pointer, indent=1).encode())
-    prune_checkpoints(run_dir, folder)
+    prune_checkpoints(run_dir, folder, older[0] if older else None)  # the one before stays until the next is complete
     return folder
 
 
@@ -286,7 +372,42 @@ def restore_checkpoint(model: Any, checkpoint: Path, seed: int) -> dict[str, Any
     return state
 
 
+def restore_newest(candidates: list[Path], problem: str | None, load: Callable[[Path], Any],
+                   seed: int) -> tuple[Any, dict[str, Any]]:  # fmt: skip
+    """The model of the newest checkpoint of ``candidates`` (:func:`checkpoint_candidates`) that can be read
+    (``load(folder)`` then :func:`restore_checkpoint`), and its state.json; ``problem``: what is wrong with
+    latest.json. A checkpoint that cannot be read is never deleted: when an older one is read instead, the newer
+    ones are renamed ``unreadable_step_<N>`` (never pruned nor overwritten); when none can be read, nothing is
+    touched and a ValueError names them all."""
+    failed: list[tuple[Path, BaseException]] = []
+    for checkpoint in candidates:
+        try:
+            model = load(checkpoint)
+            state = restore_checkpoint(model, checkpoint, seed)
+            break
+        except (ValueError, KeyError, TypeError, FileNotFoundError) as err:
+            failed.append((checkpoint, err))
+    else:
+        tried = "; ".join(f"{c.name}: {_first_line(e)}" for c, e in failed)
+        run_dir = candidates[0].parent.parent if candidates else "the run"
+        raise ValueError(f"--resume {run_dir}: no checkpoint can be read ({tried}){'; ' + problem if problem else ''}. "
+                         "They are left as they are: restore them from a copy, or start another run")  # fmt: skip
+    if problem is not None:
+        print(f"{problem}: resuming from the newest complete checkpoint, {checkpoint.name}", file=sys.stderr)
+    for folder, err in failed:
+        aside = set_aside(folder)
+        print(f"checkpoint {folder} cannot be read ({_first_line(err)}): kept as {aside}; resuming from the one "
+              f"before it, {checkpoint.name}", file=sys.stderr)  # fmt: skip
+    return model, state
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
 __all__ = [
-    "CHECKPOINTS", "CheckpointEveryCallback", "Evaluation", "at_episode_boundary", "latest_checkpoint", "latest_step",
-    "prune_checkpoints", "restore_checkpoint", "save_checkpoint", "set_pending_logs",
+    "CHECKPOINTS", "CheckpointEveryCallback", "Evaluation", "at_episode_boundary", "checkpoint_candidates",
+    "latest_checkpoint", "latest_step", "make_logger", "prune_checkpoints", "restore_checkpoint", "restore_newest",
+    "save_checkpoint", "set_aside", "set_pending_logs", "step_of",
 ]  # fmt: skip

@@ -9,8 +9,10 @@ A run lives in ``LOG_DIR/<env>_<variant>_s<seed>/``::
     checkpoints/
       step_000010000/     model.zip (networks, optimizers, counters), replay.npz, state.json (RNG states,
                           logger and evaluation positions)
-      latest.json         pointer to the newest complete checkpoint, written last
+      latest.json         pointer to the newest complete checkpoint, written last (the one before it is kept
+                          until the next is complete)
     final_model.zip
+    .vmbrl3.lock          the run's lock, held by the ``vmbrl3 train`` writing it (its pid inside)
 
 Checkpoints (:mod:`vmbrl3_sb3.resume`) are written atomically, ``latest.json`` last, so a run killed
 at any moment resumes (``--resume``) from its newest complete one, exactly when it was taken at an episode
@@ -24,7 +26,6 @@ import contextlib
 import datetime
 import functools
 import inspect
-import os
 import platform
 import re
 import shutil
@@ -37,7 +38,7 @@ import numpy as np
 import torch
 import yaml
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
-from stable_baselines3.common.logger import CSVOutputFormat, Logger, TensorBoardOutputFormat, configure
+from stable_baselines3.common.logger import TensorBoardOutputFormat
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecTransposeImage
 
 from vmbrl3_sb3.envs import action_repeat_of, make_env, make_vec_env, monitored_env
@@ -52,14 +53,18 @@ from vmbrl3_sb3.hyperparams import (
 from vmbrl3_sb3.io import atomic_save_npz, atomic_write, atomic_write_bytes
 from vmbrl3_sb3.resume import (
     CheckpointEveryCallback,
+    checkpoint_candidates,
     latest_checkpoint,
     latest_step,
+    make_logger,
     prune_checkpoints,
-    restore_checkpoint,
+    restore_newest,
     save_checkpoint,
     set_pending_logs,
 )
+from vmbrl3_sb3.run_folder import holding, run_env
 from vmbrl3_sb3.stopping import StopRequest
+from vmbrl3_sb3.validation import resolve_device
 
 RUN_FORMAT = "vmbrl3-run-1"
 CONFIG = "config.yml"
@@ -100,19 +105,33 @@ def read_config(run_dir: str | Path) -> dict[str, Any]:
     path = Path(run_dir) / CONFIG
     if not path.is_file():
         raise FileNotFoundError(f"{run_dir} is not a vmbrl3 train run folder (no {CONFIG} in it)")
-    with open(path) as f:
-        config = yaml.safe_load(f)
+    try:
+        with open(path) as f:
+            config = yaml.safe_load(f)
+    except (yaml.YAMLError, UnicodeDecodeError) as err:
+        detail = " ".join(str(err).split())
+        raise ValueError(f"{path} is not valid YAML ({detail}); restore it (every run writes it atomically, so "
+                         "someone edited it) or start another run") from err  # fmt: skip
     if not isinstance(config, dict) or config.get("format") != RUN_FORMAT:
         raise ValueError(f"{path} is not a vmbrl3 run config (format {RUN_FORMAT})")
+    resumed = config.setdefault("resumed", [])
+    if "env" not in config or not isinstance(config.get("settings"), dict) or not isinstance(resumed, list):
+        raise ValueError(f"{path} lacks its env, settings or resume list: restore it or start another run")
     return config
+
+
+def find_run(model_path: str | Path) -> tuple[dict[str, Any], Path] | None:
+    """The config.yml and folder of the run a model file belongs to (its folder or up to two above), if any."""
+    for folder in list(Path(model_path).resolve().parents)[:3]:
+        if (folder / CONFIG).is_file():
+            return read_config(folder), folder
+    return None
 
 
 def find_config(model_path: str | Path) -> dict[str, Any] | None:
     """The config.yml of the run a model file belongs to (its folder or up to two folders above), if any."""
-    for folder in list(Path(model_path).resolve().parents)[:3]:
-        if (folder / CONFIG).is_file():
-            return read_config(folder)
-    return None
+    found = find_run(model_path)
+    return found[0] if found is not None else None
 
 
 def _write_config(run_dir: Path, config: dict[str, Any]) -> None:
@@ -251,30 +270,7 @@ class ImaginationCallback(BaseCallback):
             self.env.close()
 
 
-# ------------------------------------------------------------------------------------------ logging
-
-
-class _ContinuedCSV(CSVOutputFormat):
-    """SB3's CSV output continuing a ``progress.csv`` from its first ``rows`` rows (those before the checkpoint)."""
-
-    def __init__(self, filename: str, kept: list[str]) -> None:
-        atomic_write_bytes(filename, "".join(kept).encode())  # a kill now leaves the old rows or the kept ones
-        self.file = open(filename, "r+")  # noqa: SIM115 (closed by close(), as SB3's)
-        self.file.seek(0, os.SEEK_END)
-        self.keys = kept[0].rstrip("\n").split(",") if kept else []
-        self.separator, self.quotechar = ",", '"'
-
-
-def make_logger(run_dir: Path, csv_rows: int | None = None) -> Logger:
-    """stdout, ``progress.csv`` and tensorboard in ``run_dir``; with ``csv_rows`` the CSV keeps that many old rows."""
-    if csv_rows is None:
-        return configure(str(run_dir), ["stdout", "csv", "tensorboard"])
-    path = run_dir / "progress.csv"
-    lines = path.read_text().splitlines(keepends=True) if path.is_file() else []
-    kept = lines[: 1 + csv_rows] if lines and csv_rows > 0 else []
-    logger = configure(str(run_dir), ["stdout", "tensorboard"])
-    logger.output_formats.insert(1, _ContinuedCSV(str(path), kept))
-    return logger
+# ------------------------------------------------------------------------------------------ leftovers
 
 
 def _remove_temp_files(run_dir: Path) -> None:
@@ -342,21 +338,34 @@ def train(
 ) -> Path:
     """Run ``vmbrl3 train``: ``options`` are the flags given (keys of :data:`DEFAULTS`); returns the run folder.
 
+    The run folder is locked (:class:`~vmbrl3_sb3.run_folder.RunLock`) while the run goes on: a second writer
+    stops at once, naming the holder's pid.
+
     :param resume: a run folder, or True to continue the run these options name (a new run if there is none).
     :param progress: show a progress bar (default: when stdout is a terminal).
     :param command: the command line, recorded in config.yml.
     """
-    run_dir, config = locate_run(options, resume)
-    checkpoint = latest_checkpoint(run_dir) if config is not None else None
+    run_dir, _ = locate_run(options, resume)
+    if "device" in options:
+        resolve_device(options["device"], "--device")
+    with holding(run_dir, CONFIG):
+        return _train(options, resume, progress, command)
+
+
+def _train(options: dict[str, Any], resume: str | bool | None, progress: bool | None, command: str | None) -> Path:
+    """:func:`train`, once the run folder is locked."""
+    run_dir, config = locate_run(options, resume)  # again, under the lock
+    candidates, problem = checkpoint_candidates(run_dir) if config is not None else ([], None)
     if config is not None:
         _remove_temp_files(run_dir)
         settings = _check_same(options, config, run_dir)
+        settings["env"] = run_env(settings.get("env"), run_dir, options.get("env"))
         settings["log_dir"] = str(run_dir.parent)
         config["settings"] = settings
-        if checkpoint is None and (run_dir / FINAL_MODEL).is_file():
+        if not candidates and (run_dir / FINAL_MODEL).is_file():
             raise ValueError(f"--resume {run_dir}: the run has finished and kept no checkpoint (--checkpoint-freq 0), "
                              "so it cannot go on; start another run")  # fmt: skip
-        if checkpoint is None:
+        if not candidates:
             print(f"{run_dir} has no complete checkpoint yet: starting it over", file=sys.stderr)
             _clear_outputs(run_dir)
     else:
@@ -365,28 +374,21 @@ def train(
     probe = make_env(settings["env"])
     try:
         _check_spaces(settings["env"], probe)
-        if checkpoint is None:
+        if not candidates:
             created = config["created"] if config is not None else None
             config = _new_config(settings, agent, probe, command)
             config["created"] = created or config["created"]
     finally:
         probe.close()
-    created = not run_dir.exists()
     env = make_vec_env(settings["env"], int(settings["n_envs"]), seed=int(settings["seed"]))
     eval_env = VecTransposeImage(DummyVecEnv([functools.partial(monitored_env, settings["env"])]))
     callbacks: list[BaseCallback] = []
     try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        try:
-            model, state = _model(run_dir, env, settings, agent, config, checkpoint)
-        except BaseException:
-            if created:  # nothing of the run was written yet: leave no empty run folder behind
-                shutil.rmtree(run_dir, ignore_errors=True)
-            raise
+        model, state = _model(run_dir, env, settings, agent, config, candidates, problem)
         _write_config(run_dir, config)
         with _stop_request(run_dir, settings) as stop:
             callbacks = _callbacks(run_dir, eval_env, settings, state, stop)
-            _learn(model, run_dir, int(settings["steps"]), CallbackList(callbacks), resumed=checkpoint is not None,
+            _learn(model, run_dir, int(settings["steps"]), CallbackList(callbacks), resumed=state is not None,
                    progress=sys.stdout.isatty() if progress is None else progress)  # fmt: skip
         evaluation = next((c for c in callbacks if isinstance(c, RunEvalCallback)), None)
         atomic_write(run_dir / FINAL_MODEL, model.save)
@@ -405,7 +407,7 @@ def train(
 
 def _check_spaces(env_id: str, env: gym.Env) -> None:
     """The agent's space checks, before any vectorised env is built, naming the env."""
-    from vmbrl3_sb3.vmbrl3 import check_env_spaces
+    from vmbrl3_sb3.validation import check_env_spaces
 
     try:
         check_env_spaces(env.observation_space, env.action_space)
@@ -414,18 +416,22 @@ def _check_spaces(env_id: str, env: gym.Env) -> None:
 
 
 def _model(run_dir: Path, env: VecEnv, settings: dict[str, Any], agent: dict[str, Any], config: dict[str, Any],
-           checkpoint: Path | None) -> tuple[Any, dict[str, Any] | None]:  # fmt: skip
-    """A new agent, or the agent of ``checkpoint`` with its replay buffer, RNG states and logger position."""
+           candidates: list[Path], problem: str | None) -> tuple[Any, dict[str, Any] | None]:  # fmt: skip
+    """A new agent (no ``candidates``), or the agent of the newest readable checkpoint of ``candidates`` (newest
+    first) with its replay buffer, RNG states and logger position; ``problem`` says what is wrong with latest.json.
+
+    A checkpoint that cannot be read is never deleted (:func:`~vmbrl3_sb3.resume.restore_newest`).
+    """
     from vmbrl3_sb3.vmbrl3 import VMBRL3
 
     seed = int(settings["seed"])
-    if checkpoint is None:
+    if not candidates:
         kwargs = {**agent, "pretrained": config["pretrained"]["path"] if config["pretrained"] else None}
         model = VMBRL3.from_zoo(settings["env"], env=env, seed=seed, device=settings["device"], **kwargs)
         model.set_logger(make_logger(run_dir))
         return model, None
-    model = VMBRL3.load(checkpoint / "model.zip", env=env, device=settings["device"])
-    state = restore_checkpoint(model, checkpoint, seed)
+    model, state = restore_newest(candidates, problem, lambda c: VMBRL3.load(c / "model.zip", env=env,
+                                                                          device=settings["device"]), seed)  # fmt: skip
     model.set_logger(make_logger(run_dir, state["logger"]["csv_rows"]))
     if "pending" in state["logger"]:
         set_pending_logs(model.logger, state["logger"]["pending"])
@@ -487,6 +493,6 @@ def _learn(model: Any, run_dir: Path, steps: int, callback: BaseCallback, resume
 
 __all__ = [
     "DEFAULTS", "CheckpointEveryCallback", "ImaginationCallback", "RunEvalCallback", "agent_arguments",
-    "check_hyperparam", "find_config", "latest_checkpoint", "latest_step", "make_logger",
+    "check_hyperparam", "find_config", "find_run", "latest_checkpoint", "latest_step", "make_logger",
     "parse_hyperparams", "read_config", "run_name", "save_checkpoint", "train",
 ]  # fmt: skip

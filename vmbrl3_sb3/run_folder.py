@@ -1,0 +1,115 @@
+"""What makes a ``vmbrl3 train`` run folder safe to share and to resume: its env is never imported on its own,
+and one writer at a time holds it.
+
+- :func:`run_env`: a run folder may come from anyone, and an import path in its ``config.yml``
+  (``pkg.mod:Env``) would import, and so run, code the folder names; it resolves only to registered ids unless
+  the user passes ``--env`` (which also keeps ``--env pkg.mod:Env`` working for one's own runs).
+- :class:`RunLock`: an exclusive ``fcntl.flock`` on ``RUN/.vmbrl3.lock``, which holds the holder's pid, so that a
+  second ``vmbrl3 train`` on the same folder stops at once with one line naming it instead of overwriting its
+  checkpoints. The kernel releases the lock when the process ends, however it ends (SIGKILL included).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+CONFIG = "config.yml"
+LOCK = ".vmbrl3.lock"
+
+
+def run_env(stored: Any, run_dir: str | Path, given: str | None) -> str:
+    """The env id of a run: ``given`` (the user's ``--env``) if any, else ``stored`` (the run's), which must then be
+    a registered id (no ``module:attr`` import path)."""
+    if given:
+        return str(given)
+    config = Path(run_dir) / CONFIG
+    if not isinstance(stored, str) or not stored:
+        raise ValueError(f"{config} names no env; pass --env")
+    if ":" in stored:
+        raise ValueError(f"{config} names the env {stored!r}, an import path: importing it would run code the run "
+                         f"folder names, so vmbrl3 never does on its own; if you trust it, pass --env {stored}")
+    return stored
+
+
+class RunFolderBusy(ValueError):
+    """Another process holds the run folder's lock."""
+
+
+class RunLock:
+    """``with RunLock(run_dir):`` holds ``run_dir``'s exclusive lock (the folder must exist) or raises
+    :class:`RunFolderBusy` naming the holder's pid at once (it never waits)."""
+
+    def __init__(self, run_dir: str | Path) -> None:
+        self.run_dir = Path(run_dir)
+        self.path = self.run_dir / LOCK
+        self._fd: int | None = None
+
+    def acquire(self) -> None:
+        """Take the lock and write this process' pid into the lock file."""
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise RunFolderBusy(
+                f"run folder {self.run_dir} is in use by another vmbrl3 train (pid {holder}); wait for it to end or "
+                f"stop it (kill {holder}), or use another --log-dir/--seed: two writers would overwrite each other's "
+                "checkpoints"
+            ) from err
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._fd = fd
+
+    def release(self) -> None:
+        """Clear the pid and drop the lock (a no-op when not held)."""
+        if self._fd is None:
+            return
+        try:
+            os.ftruncate(self._fd, 0)
+        except OSError:
+            pass  # e.g. the folder was removed meanwhile: the lock goes with the descriptor anyway
+        finally:
+            os.close(self._fd)  # closing the last descriptor releases the flock
+            self._fd = None
+
+    def __enter__(self) -> RunLock:
+        self.acquire()
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, err: BaseException | None, tb: TracebackType | None) -> None:
+        self.release()
+
+
+@contextlib.contextmanager
+def holding(run_dir: Path, config_name: str = CONFIG) -> Iterator[RunLock]:
+    """Create ``run_dir`` if needed and hold its :class:`RunLock` for the ``with`` block; when the block fails
+    before the run wrote ``config_name`` into a folder it created, the folder is removed (no empty run folder is
+    left behind). A lock file that cannot be written (a read-only folder) gives an OSError naming it."""
+    created = not run_dir.exists()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = RunLock(run_dir)
+    try:
+        lock.acquire()
+    except RunFolderBusy:
+        raise
+    except OSError as err:
+        raise OSError(err.errno, f"cannot lock the run folder: {err.strerror}", str(lock.path)) from err
+    try:
+        yield lock
+    except BaseException:
+        if created and not (run_dir / config_name).is_file():
+            shutil.rmtree(run_dir, ignore_errors=True)
+        raise
+    finally:
+        lock.release()
+
+
+__all__ = ["LOCK", "RunFolderBusy", "RunLock", "holding", "run_env"]
