@@ -152,11 +152,35 @@ def test_ctrl_c_saves_state(squares: Path, tmp_path: Path) -> None:
             break
     proc.send_signal(signal.SIGINT)
     rest = proc.communicate(timeout=60)[0]
-    assert proc.returncode == 0 and "stopped at mae step" in rest, rest
+    assert proc.returncode == 130 and "stopped at mae step" in rest, rest  # not 0: `pretrain && train` stops here
     saved = torch.load(tmp_path / "sig.safetensors.state.pt", weights_only=True)
     assert saved["step"] >= 5 and not out.exists()
     assert pretrain(config(squares, out, stage="1", steps=saved["step"] + 2)) == out
     assert load_pretrained(out).info["stages"]["1"]["steps"] == saved["step"] + 2
+
+
+def test_sigterm_to_vmbrl3_pretrain_exits_143_with_a_resumable_state(squares, tmp_path, monkeypatch, capsys):
+    """In stage 2, so that stage 1's end is in the state too; the rerun finishes from it."""
+    from vmbrl3_sb3.cli import main as cli
+    from vmbrl3_sb3.pretrain import Pretrainer
+
+    update, sent = Pretrainer._update, []
+
+    def update_then_sigterm(self, module, opt, x, prefix):
+        if prefix == "wm_" and self.step == 1 and not sent:
+            sent.append(self.step)
+            os.kill(os.getpid(), signal.SIGTERM)
+        return update(self, module, opt, x, prefix)
+
+    monkeypatch.setattr(Pretrainer, "_update", update_then_sigterm)
+    out = tmp_path / "term.safetensors"
+    argv = ["pretrain", "--data", str(squares), "--out", str(out), "--steps", "3", "--eval-every", "0",
+            "--log-dir", str(tmp_path / "logs"), *FAST]  # fmt: skip
+    assert cli(argv) == 143
+    assert "stopped at wm step 2" in capsys.readouterr().out and not out.exists()
+    saved = torch.load(tmp_path / "term.safetensors.state.pt", weights_only=True)
+    assert (saved["phase"], saved["step"]) == (1, 2)
+    assert cli(argv) == 0 and load_pretrained(out).info["stages"]["2"]["steps"] == 3
 
 
 @pytest.mark.parametrize(("encoder", "interleave"), [("cnn", False), ("mae", True)])

@@ -17,8 +17,9 @@ checkpoint whose ``info`` records validation losses, steps, the data and the com
 Both stages clip gradients at norm 100. Constant learning rates (after warmup) keep a longer ``--steps`` on
 rerun a plain continuation. A training state (weights, optimizers, step, RNG states of every rank) is written
 atomically to ``<out>.state.pt`` every ``--checkpoint-every`` steps, when a stage ends, at ``--stop-after`` /
-``--time-limit``, and on the first Ctrl-C or SIGTERM (single process); rerunning the same command resumes
-from it (``--no-resume`` starts over) and continues exactly as if never stopped.
+``--time-limit``, and on the first Ctrl-C or SIGTERM (single process; the command then exits with 130 / 143, not
+0); rerunning the same command resumes from it (``--no-resume`` starts over) and continues exactly as if never
+stopped.
 """
 
 from __future__ import annotations
@@ -53,7 +54,8 @@ from vmbrl3_sb3.io import atomic_write, atomic_write_bytes
 from vmbrl3_sb3.nets.encoders import ENCODER_KINDS, Encoder, make_encoder
 from vmbrl3_sb3.presets import PRESETS, get_preset
 from vmbrl3_sb3.pretrain_data import LossOf, StreamSampler, TokenWindows, setup_distributed
-from vmbrl3_sb3.stopping import StopRequest
+from vmbrl3_sb3.stopping import StopRequest, Terminated
+from vmbrl3_sb3.validation import resolve_device
 from vmbrl3_sb3.world_model import TaskAgnosticModel
 
 STATE_FORMAT = "vmbrl3-pretrain-state-1"
@@ -534,9 +536,11 @@ class Pretrainer:
                 if self.step == 0 and ran > 0 and self._should_stop(ran):  # at a stage boundary
                     self.save_state()
                     self.log(f"stopped before phase {name} (state saved to {self.state_path}); rerun to resume")
+                    self._end_if_signalled()
                     return None
                 finished, ran = self._run_phase(name, steps, ran)
                 if not finished:
+                    self._end_if_signalled()
                     return None
                 self.phase, self.step = self.phase + 1, 0
                 self.save_state()
@@ -544,6 +548,12 @@ class Pretrainer:
         self._finish()
         self.save_state()
         return self.out
+
+    def _end_if_signalled(self) -> None:
+        """After a stop with the state saved: a stop asked by Ctrl-C / SIGTERM ends the command with it (exit code
+        130 / 143), so that ``vmbrl3 pretrain ... && vmbrl3 train ...`` does not go on without the checkpoint."""
+        if self._stop.requested:
+            self._stop.stop()
 
     def _info(self) -> dict[str, Any]:
         cfg = self.cfg
@@ -590,6 +600,7 @@ class Pretrainer:
 def resolve_config(cfg: PretrainConfig) -> PretrainConfig:
     """Fill the per-stage settings from the shared ones and check them; a ValueError says what is wrong."""
     cfg = dataclasses.replace(cfg)
+    resolve_device(cfg.device, "--device")
     if cfg.stage not in ("1", "2", "all"):
         raise ValueError(f"--stage must be 1, 2 or all, got {cfg.stage!r}")
     if cfg.interleave and cfg.stage != "all":
@@ -705,6 +716,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         run_pretrain(parser.parse_args(argv), argv)
     except (ValueError, FileNotFoundError) as err:
         parser.exit(2, f"vmbrl3 pretrain: error: {err}\n")
+    except KeyboardInterrupt as err:
+        terminated = isinstance(err, Terminated)
+        parser.exit(143 if terminated else 130, f"vmbrl3 pretrain: {'terminated' if terminated else 'interrupted'}\n")
 
 
 if __name__ == "__main__":
