@@ -26,6 +26,18 @@ from vmbrl3_sb3.world_model import WorldModel
 RecurrentState = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
+def check_finite_observation(observation: Any) -> None:
+    """A ValueError for an observation holding NaN or inf (a float frame): it would turn the recurrent state and
+    every later action into NaN. Integer frames (the uint8 VMBRL3 takes) are never checked: they cannot be."""
+    values = observation.values() if isinstance(observation, dict) else [observation]
+    for value in values:
+        array = np.asarray(value)
+        if array.dtype.kind in "fc" and not np.isfinite(array).all():
+            bad = int(array.size - np.isfinite(array).sum())
+            raise ValueError(f"the observation holds {bad} NaN/inf value(s) of {array.size}: VMBRL3 takes uint8 frames "
+                             "in [0, 255]; fix the env (or its wrappers) that made it")  # fmt: skip
+
+
 class VMBRL3Policy(BasePolicy):
     """Encoder (stage 1), stacked world model (stages 2-3) and actor-critic.
 
@@ -146,18 +158,21 @@ class VMBRL3Policy(BasePolicy):
         """
         if self.training:  # walking every module each step costs ~1 ms
             self.set_training_mode(False)
+        check_finite_observation(observation)
         obs, vectorized = self.obs_to_tensor(observation)
         n_envs = obs.shape[0]
         if state is None:
             state = self.initial_state(n_envs)
-        keep = np.ones(n_envs, dtype=np.float32)
+        keep = np.ones(n_envs, dtype=bool)
         if episode_start is not None:
-            keep = 1.0 - np.asarray(episode_start, dtype=np.float32).reshape(n_envs)
+            keep = ~np.asarray(episode_start, dtype=bool).reshape(n_envs)
         device = self.device
 
         def to_torch(array: np.ndarray) -> torch.Tensor:
+            # where, not a product with the mask: a reset must clear the state even if it holds NaN (NaN * 0 = NaN)
             mask = torch.as_tensor(keep, device=device).view(-1, *([1] * (array.ndim - 1)))
-            return torch.as_tensor(array, device=device, dtype=torch.float32) * mask
+            value = torch.as_tensor(array, device=device, dtype=torch.float32)
+            return torch.where(mask, value, torch.zeros((), device=device))
 
         tf_deter, tf_stoch, tc_deter, tc_stoch, prev_action = map(to_torch, state)
         tf = State(tf_deter, tf_stoch) if self.world_model.stacked else None

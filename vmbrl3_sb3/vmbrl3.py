@@ -35,7 +35,7 @@ from vmbrl3_sb3.buffers import SequenceBatch, SequenceReplayBuffer
 from vmbrl3_sb3.checkpoint import check_config, load_pretrained, model_config
 from vmbrl3_sb3.health import NumericalGuard
 from vmbrl3_sb3.nets.common import autocast
-from vmbrl3_sb3.policies import VMBRL3Policy
+from vmbrl3_sb3.policies import VMBRL3Policy, check_finite_observation
 from vmbrl3_sb3.presets import get_preset
 from vmbrl3_sb3.validation import check_env_spaces, check_pretrained_fits, check_settings, resolve_device
 from vmbrl3_sb3.world_model import VARIANTS, Observation, TaskAgnosticModel
@@ -317,6 +317,7 @@ class VMBRL3(OffPolicyAlgorithm):
                 f"the environment returned a non-finite reward {reward[bad]} at step {self.num_timesteps}; "
                 "fix the env's reward (VMBRL3 refuses to train on NaN/inf)."
             )
+        check_finite_observation(new_obs)  # before it reaches the replay buffer or the recurrent state
         self._rollout_starts = np.asarray(dones, dtype=bool).copy()
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
 
