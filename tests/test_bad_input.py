@@ -10,6 +10,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 import yaml
 from envs import DotEnv
 from gymnasium import spaces
@@ -251,3 +252,112 @@ def test_disk_full_anywhere_else_is_one_line(capsys, tmp_path, monkeypatch):
     monkeypatch.setattr("vmbrl3_sb3.training._write_config", full)
     _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", "10"),
            "No space left on device", "free space and run again")  # fmt: skip
+
+
+# -- round 2 (issue 17) -------------------------------------------------------------------------------------------
+
+
+class InfDot(DotEnv):
+    """DotEnv whose action space has no bounds."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.action_space = spaces.Box(-np.inf, np.inf, (1,), np.float32)
+
+
+class StepRaises(DotEnv):
+    """DotEnv whose 130th step (over all episodes) raises."""
+
+    steps = 0
+
+    def step(self, action):
+        StepRaises.steps += 1
+        if StepRaises.steps == 130:
+            raise RuntimeError("the simulator diverged")
+        return super().step(action)
+
+
+def test_a_nan_frame_is_refused_and_a_reset_clears_a_poisoned_state():
+    from vmbrl3_sb3 import VMBRL3
+
+    model = VMBRL3(DotEnv(), size="tiny", buffer_size=1000, seed=0)
+    clean = np.transpose(DotEnv().reset(seed=0)[0], (2, 0, 1))
+    start = np.array([True])
+    expected, state = model.predict(clean, None, start, deterministic=True)
+    for bad in (np.nan, np.inf):
+        with pytest.raises(ValueError, match=r"the observation holds 12288 NaN/inf value\(s\).*uint8 frames"):
+            model.predict(np.full(clean.shape, bad, np.float32), state, np.array([False]), deterministic=True)
+    poisoned = tuple(np.full_like(part, np.nan) for part in state)  # e.g. from a caller's own NaN
+    action, fresh = model.predict(clean, poisoned, start, deterministic=True)
+    assert all(np.isfinite(part).all() for part in fresh)
+    np.testing.assert_array_equal(action, expected)
+
+
+def test_settings_no_update_can_run_with(capsys, tmp_path):
+    for key in ("train_freq", "imagination_horizon", "batch_size"):
+        _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "-p", f"{key}=0"),
+               f"{key}=0: must be an integer >= 1", f"-p {key}=")  # fmt: skip
+    _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "-p", "gamma=2"),
+           "gamma=2.0: must be a number in (0, 1]", "-p gamma=0.99")  # fmt: skip
+    assert not any((tmp_path / "runs").glob("*"))  # found before the run: no folder that can be neither rerun
+    # nor resumed
+
+
+def test_action_space_with_infinite_bounds(capsys, tmp_path):
+    _error(capsys, _train(tmp_path, "--env", "test_bad_input:InfDot", "--pretrained", "none"),
+           "VMBRL3 needs a bounded action space", "RescaleAction")  # fmt: skip
+
+
+def test_replay_buffer_larger_than_memory_and_the_image_size_before_it(capsys, tmp_path, tiny_checkpoint):
+    huge = ["-p", "buffer_size=1000000000"]
+    _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", *huge),
+           "buffer_size=1000000000 frames of 3x64x64 need", "lower buffer_size, e.g. -p buffer_size=")  # fmt: skip
+    _error(capsys, _train(tmp_path, "--env", "test_bad_input:BigDot", "--pretrained", str(tiny_checkpoint), *huge),
+           "image_size: checkpoint 64 vs agent 96", "use a checkpoint pre-trained for these")  # fmt: skip
+
+
+@pytest.mark.parametrize("command", ["train", "eval", "pretrain"])
+def test_device_unknown_or_absent(capsys, tmp_path, command):
+    base = {"train": _train(tmp_path, "--env", DOT, "--pretrained", "none"),
+            "eval": ["eval", "--model", str(tmp_path / "agent.zip"), "--env", DOT],
+            "pretrain": _pretrain(tmp_path, tmp_path)}[command]  # fmt: skip
+    if command == "eval":
+        from vmbrl3_sb3 import VMBRL3
+
+        VMBRL3(DotEnv(), size="tiny", buffer_size=1000).save(tmp_path / "agent.zip")
+    _error(capsys, [*base, "--device", "bogus"], "--device 'bogus' is not a torch device", "use auto, cpu, cuda")
+    if not torch.cuda.is_available():  # SB3 alone would run on the CPU silently
+        _error(capsys, [*base, "--device", "cuda"], "--device 'cuda': no CUDA GPU is visible", "use --device cpu")
+
+
+def test_corrupt_run_config(capsys, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yml").write_text("format: vmbrl3-run-1\nenv: [unclosed\n")
+    from vmbrl3_sb3 import VMBRL3
+
+    VMBRL3(DotEnv(), size="tiny", buffer_size=1000).save(run / "final_model.zip")
+    for argv in (["train", "--resume", str(run)], ["eval", "--model", str(run)]):
+        _error(capsys, argv, f"{run / 'config.yml'} is not valid YAML", "restore it")
+
+
+def test_pretrained_checkpoint_without_config(capsys, tmp_path):
+    from safetensors.torch import save_file
+
+    from vmbrl3_sb3.checkpoint import FORMAT
+
+    path = tmp_path / "bare.safetensors"
+    save_file({"encoder.w": torch.zeros(2)}, str(path), metadata={"format": FORMAT})
+    _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", str(path)),
+           f"{path} has no readable 'config' in its metadata", "rebuild it with vmbrl3 pretrain")  # fmt: skip
+
+
+def test_env_raising_in_step_is_one_line_and_keeps_the_checkpoint(capsys, tmp_path):
+    StepRaises.steps = 0
+    argv = _train(tmp_path, "--env", "test_bad_input:StepRaises", "--pretrained", "none", "--steps", "200",
+                  "--checkpoint-freq", "100")  # fmt: skip
+    message = _error(capsys, argv, "the env test_bad_input:StepRaises raised RuntimeError: the simulator diverged",
+                     "fix the env")  # fmt: skip
+    run = tmp_path / "runs" / "test_bad_input-StepRaises_vmbrl3_s0"
+    assert "test_bad_input.py" in message and f"vmbrl3 train --resume {run} --env test_bad_input:StepRaises" in message
+    assert json.loads((run / "checkpoints" / "latest.json").read_text())["num_timesteps"] == 100

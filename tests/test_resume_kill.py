@@ -145,7 +145,8 @@ def test_sigterm_and_ctrl_c_checkpoint_at_the_episode_end_and_stop_with_a_resume
     log = (tmp_path / "train.log").read_text()
     name = signal.Signals(sig).name
     assert f"vmbrl3 train: {name}: training on to the end of the current episode" in log
-    hint = re.search(rf"`vmbrl3 train --resume {re.escape(str(tmp_path / 'runs' / RUN))}` continues from step (\d+)",
+    hint = re.search(rf"`vmbrl3 train --resume {re.escape(str(tmp_path / 'runs' / RUN))} --env {DOT}` continues from "
+                     r"step (\d+)",
                      log)  # fmt: skip
     assert hint is not None and "Traceback" not in log
     step = int(hint.group(1))
@@ -192,7 +193,7 @@ def test_second_sigterm_stops_at_once(tmp_path, monkeypatch, capfd):
     _signal_at_step(monkeypatch, 120, signals=2)
     args = ["train", *TINY, "--steps", "400", "--checkpoint-freq", "100", "--log-dir", str(tmp_path)]
     assert main(args) == 143
-    assert f"`vmbrl3 train --resume {tmp_path / RUN}` continues from step 100" in capfd.readouterr().err
+    assert f"`vmbrl3 train --resume {tmp_path / RUN} --env {DOT}` continues from step 100" in capfd.readouterr().err
     assert _final_state(tmp_path / RUN)["num_timesteps"] == 100  # the periodic checkpoint; no new one
 
 

@@ -140,10 +140,12 @@ class SequenceReplayBuffer(BaseBuffer):
         """The error for a buffer that cannot fit in ``memory`` bytes, with the largest ``buffer_size`` that would."""
         need = self.n_envs * self.buffer_size * per_frame
         there = f", more than this machine's {memory / 2**30:.1f} GiB" if memory else ""
-        fit = f" (at most {int(memory // 2 // per_frame):_} frames use half of it)" if memory else ""
+        half = max(2, int(memory // 2 // per_frame)) if memory else 0
+        nice = half // 10 ** (len(str(half)) - 1) * 10 ** (len(str(half)) - 1)  # its first digit, then zeros
+        fit = f", e.g. -p buffer_size={nice} (half of the memory)" if memory else " (-p buffer_size=...)"
         shape = "x".join(str(n) for n in self.obs_shape)
         return ValueError(f"buffer_size={self.total_buffer_size} frames of {shape} need {need / 2**30:.1f} GiB{there}; "
-                          f"lower buffer_size (-p buffer_size=...){fit}")  # fmt: skip
+                          f"lower buffer_size{fit}")  # fmt: skip
 
     def _allocate(self) -> None:
         """Fresh zeroed arrays (``np.zeros`` pages are committed only when written) and counters."""

@@ -14,7 +14,9 @@ import inspect
 import os
 import signal
 import sys
+import traceback
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -70,6 +72,36 @@ def action_repeat_of(env: gym.Env) -> int:
     return int(getattr(env.unwrapped, "action_repeat", getattr(env, "action_repeat", 1)))
 
 
+class EnvError(ValueError):
+    """An exception the env itself raised in ``reset`` or ``step``, named with the env and where it raised."""
+
+
+class EnvErrors(gym.Wrapper):
+    """Re-raises any exception of the env's ``reset``/``step`` as :class:`EnvError` (a user error: one line from
+    the CLI) naming the env, the exception and the file and line it came from."""
+
+    def __init__(self, env: gym.Env, env_id: str) -> None:
+        super().__init__(env)
+        self.env_id = env_id
+
+    def _call(self, name: str, method: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+        try:
+            return method(*args, **kwargs)
+        except EnvError:
+            raise
+        except Exception as err:  # whatever the env raises is the env's to fix
+            frames = traceback.extract_tb(err.__traceback__)
+            where = f" at {Path(frames[-1].filename).name}:{frames[-1].lineno}" if frames else ""
+            raise EnvError(f"the env {self.env_id} raised {type(err).__name__}: {err} in {name}(){where}; "
+                           "fix the env") from err  # fmt: skip
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict]:
+        return self._call("reset", self.env.reset, **kwargs)
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict]:
+        return self._call("step", self.env.step, action)
+
+
 class AnySuccess(gym.Wrapper):
     """``info["is_success"]``: whether ``info["success"]`` (Meta-world) was true at any step of the episode.
 
@@ -120,7 +152,7 @@ class SeededEpisodes(gym.Wrapper):
 def monitored_env(env_id: str, seed: int | None = None, index: int = 0) -> gym.Env:
     """``env_id`` with success tracking (:class:`AnySuccess`) in SB3's ``Monitor``; with ``seed`` its resets are
     seeded per episode (:class:`SeededEpisodes`, env ``index`` of a vectorised set)."""
-    env: gym.Env = AnySuccess(make_env(env_id))
+    env: gym.Env = AnySuccess(EnvErrors(make_env(env_id), env_id))
     if seed is not None:
         env = SeededEpisodes(env, seed, index)
     return Monitor(env)
@@ -154,4 +186,4 @@ def make_vec_env(env_id: str, n_envs: int = 1, seed: int | None = None) -> VecEn
         ) from err
 
 
-__all__ = ["AnySuccess", "SeededEpisodes", "action_repeat_of", "make_env", "make_vec_env"]
+__all__ = ["AnySuccess", "EnvError", "EnvErrors", "SeededEpisodes", "action_repeat_of", "make_env", "make_vec_env"]

@@ -20,10 +20,11 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from vmbrl3_sb3.envs import make_env
+from vmbrl3_sb3.envs import EnvErrors, make_env
 from vmbrl3_sb3.io import atomic_write_bytes
 from vmbrl3_sb3.resume import latest_checkpoint
 from vmbrl3_sb3.training import FINAL_MODEL, find_run, run_env
+from vmbrl3_sb3.validation import resolve_device
 
 VIDEO_SIZE = 256
 
@@ -66,13 +67,14 @@ def load_for_env(model_path: str | Path, env_id: str | None = None, device: str 
     id: :func:`~vmbrl3_sb3.training.run_env`) and the env id."""
     from vmbrl3_sb3.vmbrl3 import VMBRL3
 
+    resolve_device(device, "--device")
     path = resolve_model(model_path)
     if env_id is None:
         run = find_run(path)
         if run is None:
             raise ValueError(f"pass --env: {path} has no run config.yml beside it to take the env id from")
         env_id = run_env(run[0].get("env"), run[1], None)
-    env = make_env(env_id, render_mode=render_mode)
+    env = EnvErrors(make_env(env_id, render_mode=render_mode), env_id)
     try:
         model = VMBRL3.load(path, device=device)
         check_fits(model, env, path, env_id)

@@ -49,6 +49,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from vmbrl3_sb3.hyperparams import yaml_safe
 from vmbrl3_sb3.io import atomic_write, atomic_write_bytes
+from vmbrl3_sb3.run_folder import resume_command
 from vmbrl3_sb3.stopping import StopRequest
 
 CHECKPOINT_FORMAT = "vmbrl3-train-checkpoint-1"
@@ -189,6 +190,12 @@ def latest_step(run_dir: str | Path) -> int | None:
         return step_of(folder) if folder is not None else None
 
 
+def resume_hint(run_dir: Path) -> str:
+    """```vmbrl3 train --resume RUN` continues from step N`` (or ``from the start``), for messages."""
+    step = latest_step(run_dir)
+    return f"`{resume_command(run_dir)}` continues {f'from step {step}' if step is not None else 'from the start'}"
+
+
 def set_aside(folder: Path) -> Path:
     """Rename an unreadable checkpoint to ``unreadable_step_<N>`` (never pruned nor overwritten); returns the name."""
     target = folder.with_name(f"unreadable_{folder.name}")
@@ -260,7 +267,7 @@ def save_checkpoint(model: Any, run_dir: Path, evaluation: Evaluation | None) ->
             old = "no earlier checkpoint exists: free space and start the run again"
         else:
             old = (f"the previous checkpoint (step {kept}, {run_dir / CHECKPOINTS / LATEST}) is intact: free space, "
-                   f"then `vmbrl3 train --resume {run_dir}` continues from it")
+                   f"then `{resume_command(run_dir)}` continues from it")
         raise OSError(errno.ENOSPC, f"disk full while writing checkpoint {folder} (step {step}) on "
                                     f"{_mount_of(run_dir)}; {old}") from err  # fmt: skip
 
@@ -409,5 +416,5 @@ def _first_line(err: BaseException) -> str:
 __all__ = [
     "CHECKPOINTS", "CheckpointEveryCallback", "Evaluation", "at_episode_boundary", "checkpoint_candidates",
     "latest_checkpoint", "latest_step", "make_logger", "prune_checkpoints", "restore_checkpoint", "restore_newest",
-    "save_checkpoint", "set_aside", "set_pending_logs", "step_of",
+    "resume_hint", "save_checkpoint", "set_aside", "set_pending_logs", "step_of",
 ]  # fmt: skip

@@ -14,11 +14,14 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import os
+import shlex
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from types import TracebackType
 from typing import Any
+
+import yaml
 
 CONFIG = "config.yml"
 LOCK = ".vmbrl3.lock"
@@ -36,6 +39,17 @@ def run_env(stored: Any, run_dir: str | Path, given: str | None) -> str:
         raise ValueError(f"{config} names the env {stored!r}, an import path: importing it would run code the run "
                          f"folder names, so vmbrl3 never does on its own; if you trust it, pass --env {stored}")
     return stored
+
+
+def resume_command(run_dir: str | Path) -> str:
+    """The command that resumes the run in ``run_dir``: with ``--env`` when its env is an import path (which a
+    resume imports only when the user names it)."""
+    try:
+        env = yaml.safe_load((Path(run_dir) / CONFIG).read_text()).get("env")
+    except (OSError, yaml.YAMLError, AttributeError):
+        env = None
+    extra = ["--env", env] if isinstance(env, str) and ":" in env else []
+    return shlex.join(["vmbrl3", "train", "--resume", str(run_dir), *extra])
 
 
 class RunFolderBusy(ValueError):
@@ -112,4 +126,4 @@ def holding(run_dir: Path, config_name: str = CONFIG) -> Iterator[RunLock]:
         lock.release()
 
 
-__all__ = ["LOCK", "RunFolderBusy", "RunLock", "holding", "run_env"]
+__all__ = ["LOCK", "RunFolderBusy", "RunLock", "holding", "resume_command", "run_env"]

@@ -41,7 +41,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalC
 from stable_baselines3.common.logger import TensorBoardOutputFormat
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecTransposeImage
 
-from vmbrl3_sb3.envs import action_repeat_of, make_env, make_vec_env, monitored_env
+from vmbrl3_sb3.envs import EnvError, action_repeat_of, make_env, make_vec_env, monitored_env
 from vmbrl3_sb3.hyperparams import (
     NOT_HYPERPARAMS,
     agent_arguments,
@@ -59,6 +59,7 @@ from vmbrl3_sb3.resume import (
     make_logger,
     prune_checkpoints,
     restore_newest,
+    resume_hint,
     save_checkpoint,
     set_pending_logs,
 )
@@ -338,8 +339,7 @@ def train(
 ) -> Path:
     """Run ``vmbrl3 train``: ``options`` are the flags given (keys of :data:`DEFAULTS`); returns the run folder.
 
-    The run folder is locked (:class:`~vmbrl3_sb3.run_folder.RunLock`) while the run goes on: a second writer
-    stops at once, naming the holder's pid.
+    The run folder is locked while the run goes on (:class:`~vmbrl3_sb3.run_folder.RunLock`).
 
     :param resume: a run folder, or True to continue the run these options name (a new run if there is none).
     :param progress: show a progress bar (default: when stdout is a terminal).
@@ -485,10 +485,12 @@ def _learn(model: Any, run_dir: Path, steps: int, callback: BaseCallback, resume
     try:
         model.learn(remaining, callback=callback, reset_num_timesteps=not resumed, progress_bar=progress)
     except KeyboardInterrupt:
-        step = latest_step(run_dir)
-        where = f"from step {step}" if step is not None else "from the start"
-        print(f"\ninterrupted; `vmbrl3 train --resume {run_dir}` continues {where}", file=sys.stderr)
+        print(f"\ninterrupted; {resume_hint(run_dir)}", file=sys.stderr)
         raise
+    except (EnvError, EOFError, BrokenPipeError, ConnectionResetError) as err:
+        what = str(err) if isinstance(err, EnvError) else "an env worker process died (its error is above); fix the env"
+        raise EnvError(f"{what.removesuffix('; fix the env')} (agent step {model.num_timesteps}); fix the env, then "
+                       f"{resume_hint(run_dir)}") from err
 
 
 __all__ = [
