@@ -251,7 +251,7 @@ def test_disk_full_anywhere_else_is_one_line(capsys, tmp_path, monkeypatch):
 
     monkeypatch.setattr("vmbrl3_sb3.training._write_config", full)
     _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", "10"),
-           "No space left on device", "free space and run again")  # fmt: skip
+           f"disk full while writing {tmp_path / 'runs' / RUN / 'config.yml'}", "free space, then start the run again")
 
 
 # -- round 2 (issue 17) -------------------------------------------------------------------------------------------
@@ -361,3 +361,76 @@ def test_env_raising_in_step_is_one_line_and_keeps_the_checkpoint(capsys, tmp_pa
     run = tmp_path / "runs" / "test_bad_input-StepRaises_vmbrl3_s0"
     assert "test_bad_input.py" in message and f"vmbrl3 train --resume {run} --env test_bad_input:StepRaises" in message
     assert json.loads((run / "checkpoints" / "latest.json").read_text())["num_timesteps"] == 100
+
+
+@pytest.fixture
+def read_only(tmp_path):
+    """A folder nothing can be written into: immutable (``chattr +i``, which holds for root too) or mode 0o555."""
+    folder = tmp_path / "read-only"
+    folder.mkdir()
+    immutable = shutil.which("chattr") is not None and os.system(f"chattr +i '{folder}' 2>/dev/null") == 0
+    if not immutable:
+        folder.chmod(0o555)
+    try:
+        (folder / "probe").write_text("")
+    except OSError:
+        pass
+    else:
+        pytest.skip("cannot make a folder read-only here")
+    yield folder
+    if immutable:
+        os.system(f"chattr -i '{folder}'")
+    folder.chmod(0o755)
+
+
+@pytest.fixture
+def agent_zip(tmp_path):
+    from vmbrl3_sb3 import VMBRL3
+
+    path = tmp_path / "agent.zip"
+    VMBRL3(DotEnv(), size="tiny", buffer_size=1000).save(path)
+    return path
+
+
+def test_read_only_output_folder_is_found_before_the_work(capsys, tmp_path, read_only, agent_zip, monkeypatch):
+    def no_work(*args, **kwargs):
+        raise AssertionError("the work ran before the output folder was checked")
+
+    monkeypatch.setattr("vmbrl3_sb3.evaluation.evaluate", no_work)
+    monkeypatch.setattr("vmbrl3_sb3.imagine.imagination_strip", no_work)
+    monkeypatch.setattr("vmbrl3_sb3.pretrain.Pretrainer._run_phase", no_work)
+    monkeypatch.setattr("vmbrl3_sb3.collect.collect_dmc", no_work)
+    eval_ = ["eval", "--model", str(agent_zip), "--env", DOT]
+    for argv, flag in [([*eval_, "--json", str(read_only / "r.json")], "--json"),
+                       ([*eval_, "--video", str(read_only / "r.mp4")], "--video"),
+                       (["imagine", "--model", str(agent_zip), "--env", DOT, "--out", str(read_only / "s.png")],
+                        "--out"),
+                       (_pretrain(ROOT / "tests", tmp_path)[:4] + [str(read_only / "o.safetensors")]
+                        + _pretrain(ROOT / "tests", tmp_path)[5:], "--out"),
+                       (["collect", "dmc", "--out", str(read_only / "videos"), "--tasks", "cheetah-run"], "--out"),
+                       (["plot", str(tmp_path), "--out", str(read_only / "p.png")], "--out")]:  # fmt: skip
+        _error(capsys, argv, f"{flag} {read_only}", "pass a writable place")
+    _error(capsys, ["train", *TINY, "--env", DOT, "--pretrained", "none", "--log-dir", str(read_only / "runs")],
+           f"cannot write the run folder {read_only / 'runs' / RUN}", "pass a writable --log-dir")  # fmt: skip
+
+
+def test_disk_full_on_a_run_without_checkpoints_names_the_file_and_no_resume(capsys, tmp_path, monkeypatch):
+    import vmbrl3_sb3.io
+
+    real_replace = os.replace
+
+    def replace(src, dst):
+        if str(dst).endswith("final_model.zip"):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # as a full disk's write gives it: no file name
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(vmbrl3_sb3.io.os, "replace", replace)
+    run = tmp_path / "runs" / RUN
+    line = _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", "20",
+                                 "--checkpoint-freq", "0"), f"disk full while writing {run / 'final_model.zip'}",
+                  "start the run again: it has no checkpoint to resume from")  # fmt: skip
+    assert "--resume" not in line
+    line = _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", "120", "--seed", "1",
+                                 "--checkpoint-freq", "100"), "disk full while writing",
+                  "--resume")  # fmt: skip
+    assert "continues from step" in line

@@ -27,6 +27,8 @@ class UnknownName(KeyError):
 
 USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError,
                                                 UnknownName)  # fmt: skip
+#: errnos of a place that cannot be written (vmbrl3_sb3.io.NOT_WRITABLE; not imported: --help stays fast).
+NOT_WRITABLE = (errno.EROFS, errno.EACCES, errno.EPERM)
 ENV_HELP = ("a registered id (DMC-<domain>-<task>, MW-<task>) or any gym.Env class (or factory) by import path, "
             "package.module:EnvClass")  # fmt: skip
 
@@ -113,8 +115,10 @@ def _add_plot(p: argparse.ArgumentParser) -> None:
 
 
 def _run_plot(args: argparse.Namespace) -> None:
+    from vmbrl3_sb3.io import check_writable
     from vmbrl3_sb3.plotting import plot_runs
 
+    check_writable(args.out, "--out")
     plot_runs(args.runs, args.out, table=args.table)
 
 
@@ -210,7 +214,9 @@ def _add_collect(p: argparse.ArgumentParser) -> None:
 
 def _run_collect(args: argparse.Namespace) -> None:
     from vmbrl3_sb3.collect import run_collect
+    from vmbrl3_sb3.io import check_writable
 
+    check_writable(args.out, "--out", folder=True)
     run_collect(args)
 
 
@@ -297,6 +303,17 @@ def _message(err: BaseException) -> str:
     return str(err) or type(err).__name__
 
 
+def _os_message(err: OSError) -> str:
+    """A disk-full or not-writable error as one line: what, which file, what to do."""
+    if err.strerror != os.strerror(err.errno or 0):
+        return str(err.strerror)  # a message of its own, naming the file (e.g. a checkpoint's: what is intact)
+    where = f" ({err.filename})" if err.filename else ""
+    if err.errno == errno.ENOSPC:
+        return f"{err.strerror}{where}; free space on that disk and run again"
+    return (f"{err.strerror}{where}: cannot write there; pass a writable place (--out, --json, --video, --log-dir) "
+            "or fix its permissions")
+
+
 def _on_sigterm(signum: int, frame: Any) -> None:
     raise Terminated
 
@@ -325,12 +342,9 @@ def _run(args: argparse.Namespace) -> int:
         print(f"vmbrl3: error: {_message(err)}", file=sys.stderr)
         return 2
     except OSError as err:
-        if args.debug or err.errno != errno.ENOSPC:
+        if args.debug or err.errno not in (errno.ENOSPC, *NOT_WRITABLE):
             raise
-        where = f" ({err.filename})" if err.filename else ""
-        print(f"vmbrl3: error: {err.strerror}{where}; free space and run again (vmbrl3 train --resume continues "
-              "from the newest checkpoint)" if err.strerror == os.strerror(errno.ENOSPC) else
-              f"vmbrl3: error: {err.strerror}", file=sys.stderr)  # fmt: skip
+        print(f"vmbrl3: error: {_os_message(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as err:
         if args.debug:

@@ -21,12 +21,14 @@ import numpy as np
 import torch
 
 from vmbrl3_sb3.envs import EnvErrors, make_env
-from vmbrl3_sb3.io import atomic_write_bytes
+from vmbrl3_sb3.io import atomic_write_bytes, check_writable
 from vmbrl3_sb3.resume import latest_checkpoint
 from vmbrl3_sb3.training import FINAL_MODEL, find_run, run_env
 from vmbrl3_sb3.validation import resolve_device
 
 VIDEO_SIZE = 256
+#: Loads of a run folder's newest model before giving up, when a training run prunes each one first.
+LOAD_TRIES = 5
 
 
 def resolve_model(path: str | Path) -> Path:
@@ -76,7 +78,17 @@ def load_for_env(model_path: str | Path, env_id: str | None = None, device: str 
         env_id = run_env(run[0].get("env"), run[1], None)
     env = EnvErrors(make_env(env_id, render_mode=render_mode), env_id)
     try:
-        model = VMBRL3.load(path, device=device)
+        for _ in range(LOAD_TRIES - 1):
+            try:
+                model = VMBRL3.load(path, device=device)
+                break
+            except FileNotFoundError:  # a run folder whose training pruned this checkpoint meanwhile: its newest
+                newer = resolve_model(model_path) if Path(model_path).is_dir() else path
+                if newer == path:
+                    raise
+                path = newer
+        else:
+            model = VMBRL3.load(path, device=device)
         check_fits(model, env, path, env_id)
     except BaseException:
         env.close()
@@ -173,6 +185,9 @@ def run_eval(model_path: str | Path, env_id: str | None = None, episodes: int = 
              video: str | Path | None = None, json_path: str | Path | None = None, seed: int = 0,
              device: str = "auto") -> dict[str, Any]:  # fmt: skip
     """``vmbrl3 eval``: evaluate, print a summary, write the video and the JSON if asked."""
+    for path, flag in ((json_path, "--json"), (video, "--video")):
+        if path is not None:
+            check_writable(path, flag)  # before the episodes, not after them
     render_mode = "rgb_array" if video is not None else None
     model, env, env_id = load_for_env(model_path, env_id, device=device, render_mode=render_mode)
     try:

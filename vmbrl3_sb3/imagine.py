@@ -99,7 +99,9 @@ def run_imagine(model_path: str | Path, env_id: str | None, out: str | Path, con
                 seed: int = 0, device: str = "auto") -> Path:  # fmt: skip
     """``vmbrl3 imagine``: write the strip of the model at ``model_path`` in ``env_id`` as a PNG."""
     from vmbrl3_sb3.evaluation import load_for_env
+    from vmbrl3_sb3.io import check_writable
 
+    check_writable(out, "--out")
     model, env, env_id = load_for_env(model_path, env_id, device=device)
     try:
         image = imagination_strip(model, env, context, horizon, seed=seed)

@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import secrets
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
 
-__all__ = ["atomic_save_npz", "atomic_write", "atomic_write_bytes"]
+__all__ = ["NOT_WRITABLE", "atomic_save_npz", "atomic_write", "atomic_write_bytes", "check_writable"]
+
+#: errnos of a place that cannot be written: a read-only file system, permissions, an immutable folder.
+NOT_WRITABLE = (errno.EROFS, errno.EACCES, errno.EPERM)
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -41,17 +46,42 @@ def atomic_write(path: str | os.PathLike[str], writer: Callable[[BinaryIO], None
             break
         except FileExistsError:
             continue
+        except OSError as err:  # name the file asked for, not the temp file
+            raise OSError(err.errno, err.strerror, str(path)) from err
     try:
         with os.fdopen(fd, "wb") as f:
             writer(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        if err.filename is None:  # e.g. ENOSPC from a write: name the file, for the message
+            raise OSError(err.errno, err.strerror, str(path)) from err
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     _fsync_dir(folder)
     return path
+
+
+def check_writable(path: str | os.PathLike[str], flag: str, folder: bool = False) -> Path:
+    """Fail before the work, not after it, when ``path`` cannot be written: creates the folder ``path`` is in (with
+    ``folder``: ``path`` itself) and a temp file there. Returns that folder.
+
+    :param flag: the option that named ``path`` (``--json``), for the message.
+    :raises ValueError: naming ``path``, why, and that another place is needed.
+    """
+    target = Path(path) if folder else Path(path).parent
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=target):
+            pass
+    except OSError as err:
+        raise ValueError(f"{flag} {path}: cannot write into {target} ({err.strerror}); pass a writable place "
+                         "(or fix its permissions)") from err  # fmt: skip
+    return target
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:

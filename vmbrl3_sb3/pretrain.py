@@ -50,7 +50,7 @@ from vmbrl3_sb3.checkpoint import load_pretrained, model_config, save_pretrained
 from vmbrl3_sb3.data import FrameDataset, SequenceDataset, VideoFolder
 from vmbrl3_sb3.images import grid as image_grid
 from vmbrl3_sb3.images import to_uint8, write_png
-from vmbrl3_sb3.io import atomic_write, atomic_write_bytes
+from vmbrl3_sb3.io import atomic_write, atomic_write_bytes, check_writable
 from vmbrl3_sb3.nets.encoders import ENCODER_KINDS, Encoder, make_encoder
 from vmbrl3_sb3.presets import PRESETS, get_preset
 from vmbrl3_sb3.pretrain_data import LossOf, StreamSampler, TokenWindows, setup_distributed
@@ -168,6 +168,9 @@ class Pretrainer:
         self.out = Path(cfg.out)
         self.state_path = self.out.with_name(self.out.name + ".state.pt")
         self.log_dir = Path(cfg.log_dir) if cfg.log_dir else Path("runs") / "pretrain" / self.out.stem
+        if self.dist.main:  # before stage 1, not after it
+            check_writable(self.out, "--out")
+            check_writable(self.log_dir, "--log-dir", folder=True)
         stages = (("mae", cfg.steps1, "1"), ("wm", cfg.steps2, "2"))
         self.phases: list[tuple[str, int]] = (
             [("joint", cfg.steps2)] if cfg.interleave else [(n, s) for n, s, k in stages if cfg.stage in ("all", k)]

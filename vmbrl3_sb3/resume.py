@@ -57,6 +57,7 @@ CHECKPOINTS = "checkpoints"
 LATEST = "latest.json"
 STEP_DIR = re.compile(r"step_\d{9}")
 FILES = ("model.zip", "replay.npz", "state.json")
+FINAL_MODEL = "final_model.zip"
 
 
 class Evaluation(Protocol):
@@ -251,6 +252,33 @@ def make_logger(run_dir: Path, csv_rows: int | None = None) -> Logger:
     return logger
 
 
+def remove_temp_files(run_dir: Path) -> None:
+    """Remove the temp files of atomic writes a killed run left (``.<name>.<hex>.tmp``, never a complete file)."""
+    for path in run_dir.rglob(".*.tmp"):
+        if path.is_file():
+            path.unlink(missing_ok=True)
+
+
+def clear_outputs(run_dir: Path) -> None:
+    """Remove what a killed run left before its first complete checkpoint, before starting it over (half-written
+    ``step_*`` folders included; there is no complete one when this is called)."""
+    for path in [run_dir / "evaluations.npz", run_dir / "progress.csv", run_dir / FINAL_MODEL,
+                 *run_dir.glob("events.out.tfevents.*")]:  # fmt: skip
+        path.unlink(missing_ok=True)
+    prune_checkpoints(run_dir, None)
+
+
+def disk_full(err: OSError, run_dir: Path) -> OSError | None:
+    """For a plain disk-full error (not a checkpoint's, which says more): one that names the file and says how the
+    run goes on, from its newest checkpoint or from the start when it has none; else None."""
+    if err.errno != errno.ENOSPC or err.strerror != os.strerror(errno.ENOSPC):
+        return None
+    then = resume_hint(run_dir) if latest_step(run_dir) is not None else (
+        "start the run again: it has no checkpoint to resume from (--checkpoint-freq 0, or none written yet)")
+    return OSError(errno.ENOSPC, f"disk full while writing {err.filename or 'a file of the run'} on "
+                                 f"{_mount_of(run_dir)}: free space, then {then}", err.filename)  # fmt: skip
+
+
 def save_checkpoint(model: Any, run_dir: Path, evaluation: Evaluation | None) -> Path:
     """Write a complete resumable state into ``checkpoints/step_<N>/``, then point ``latest.json`` at it."""
     step = int(model.num_timesteps)
@@ -415,6 +443,7 @@ def _first_line(err: BaseException) -> str:
 
 __all__ = [
     "CHECKPOINTS", "CheckpointEveryCallback", "Evaluation", "at_episode_boundary", "checkpoint_candidates",
+    "clear_outputs", "disk_full", "remove_temp_files",
     "latest_checkpoint", "latest_step", "make_logger", "prune_checkpoints", "restore_checkpoint", "restore_newest",
     "resume_hint", "save_checkpoint", "set_aside", "set_pending_logs", "step_of",
 ]  # fmt: skip

@@ -106,16 +106,17 @@ class RunLock:
 def holding(run_dir: Path, config_name: str = CONFIG) -> Iterator[RunLock]:
     """Create ``run_dir`` if needed and hold its :class:`RunLock` for the ``with`` block; when the block fails
     before the run wrote ``config_name`` into a folder it created, the folder is removed (no empty run folder is
-    left behind). A lock file that cannot be written (a read-only folder) gives an OSError naming it."""
+    left behind). A folder that cannot be written (read-only) is a ValueError saying so, before any work."""
     created = not run_dir.exists()
-    run_dir.mkdir(parents=True, exist_ok=True)
     lock = RunLock(run_dir)
     try:
+        run_dir.mkdir(parents=True, exist_ok=True)
         lock.acquire()
     except RunFolderBusy:
         raise
     except OSError as err:
-        raise OSError(err.errno, f"cannot lock the run folder: {err.strerror}", str(lock.path)) from err
+        raise ValueError(f"cannot write the run folder {run_dir} ({err.strerror}): pass a writable --log-dir (to "
+                         "resume a run kept on a read-only disk, copy its folder somewhere writable)") from err
     try:
         yield lock
     except BaseException:

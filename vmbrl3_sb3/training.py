@@ -52,12 +52,15 @@ from vmbrl3_sb3.hyperparams import (
 )
 from vmbrl3_sb3.io import atomic_save_npz, atomic_write, atomic_write_bytes
 from vmbrl3_sb3.resume import (
+    FINAL_MODEL,
     CheckpointEveryCallback,
     checkpoint_candidates,
+    clear_outputs,
+    disk_full,
     latest_checkpoint,
     latest_step,
     make_logger,
-    prune_checkpoints,
+    remove_temp_files,
     restore_newest,
     resume_hint,
     save_checkpoint,
@@ -69,7 +72,6 @@ from vmbrl3_sb3.validation import resolve_device
 
 RUN_FORMAT = "vmbrl3-run-1"
 CONFIG = "config.yml"
-FINAL_MODEL = "final_model.zip"
 
 #: ``vmbrl3 train`` settings and their defaults (``hyperparams`` are the ``-p key=value`` overrides).
 DEFAULTS: dict[str, Any] = {
@@ -271,24 +273,6 @@ class ImaginationCallback(BaseCallback):
             self.env.close()
 
 
-# ------------------------------------------------------------------------------------------ leftovers
-
-
-def _remove_temp_files(run_dir: Path) -> None:
-    """Remove the temp files of atomic writes a killed run left (``.<name>.<hex>.tmp``, never a complete file)."""
-    for path in run_dir.rglob(".*.tmp"):
-        if path.is_file():
-            path.unlink(missing_ok=True)
-
-
-def _clear_outputs(run_dir: Path) -> None:
-    """Remove what a killed run left before its first checkpoint, before starting it over."""
-    for path in [run_dir / "evaluations.npz", run_dir / "progress.csv", run_dir / FINAL_MODEL,
-                 *run_dir.glob("events.out.tfevents.*")]:  # fmt: skip
-        path.unlink(missing_ok=True)
-    prune_checkpoints(run_dir, None)
-
-
 # ------------------------------------------------------------------------------------------ the run
 
 
@@ -349,7 +333,13 @@ def train(
     if "device" in options:
         resolve_device(options["device"], "--device")
     with holding(run_dir, CONFIG):
-        return _train(options, resume, progress, command)
+        try:
+            return _train(options, resume, progress, command)
+        except OSError as err:
+            full = disk_full(err, run_dir)
+            if full is None:
+                raise
+            raise full from err
 
 
 def _train(options: dict[str, Any], resume: str | bool | None, progress: bool | None, command: str | None) -> Path:
@@ -357,7 +347,7 @@ def _train(options: dict[str, Any], resume: str | bool | None, progress: bool | 
     run_dir, config = locate_run(options, resume)  # again, under the lock
     candidates, problem = checkpoint_candidates(run_dir) if config is not None else ([], None)
     if config is not None:
-        _remove_temp_files(run_dir)
+        remove_temp_files(run_dir)
         settings = _check_same(options, config, run_dir)
         settings["env"] = run_env(settings.get("env"), run_dir, options.get("env"))
         settings["log_dir"] = str(run_dir.parent)
@@ -367,7 +357,7 @@ def _train(options: dict[str, Any], resume: str | bool | None, progress: bool | 
                              "so it cannot go on; start another run")  # fmt: skip
         if not candidates:
             print(f"{run_dir} has no complete checkpoint yet: starting it over", file=sys.stderr)
-            _clear_outputs(run_dir)
+            clear_outputs(run_dir)
     else:
         settings = _settings(options)
     agent = agent_arguments(settings["env"], settings)
