@@ -179,7 +179,7 @@ def test_bad_envs_get_clear_errors():
 
 
 def test_parameter_counts_of_the_presets():
-    tiny = VMBRL3(DotEnv(), size="tiny")
+    tiny = VMBRL3(DotEnv(), size="tiny", buffer_size=1000)  # a 1e6 buffer held 12 GiB in the test process
     assert param_count(tiny.policy) - param_count(tiny.policy.behavior.target_critic) < 1_000_000
     paper = VMBRL3(DotEnv(), size="paper", buffer_size=1000)
     total = param_count(paper.policy) - param_count(paper.policy.behavior.target_critic)

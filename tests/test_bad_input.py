@@ -10,6 +10,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 import yaml
 from envs import DotEnv
 from gymnasium import spaces
@@ -249,7 +250,7 @@ def test_disk_full_while_saving_keeps_the_previous_checkpoint(capsys, tmp_path, 
     with zipfile.ZipFile(run / "checkpoints" / "step_000000050" / "model.zip") as zf:
         assert zf.testzip() is None
     monkeypatch.setattr(vmbrl3_sb3.io.os, "replace", real_replace)
-    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    assert main(["train", "--resume", str(run), "--env", DOT, "--no-progress"]) == 0
     assert json.loads((run / "checkpoints" / "latest.json").read_text())["num_timesteps"] == 150
 
 
@@ -259,4 +260,186 @@ def test_disk_full_anywhere_else_is_one_line(capsys, tmp_path, monkeypatch):
 
     monkeypatch.setattr("vmbrl3_sb3.training._write_config", full)
     _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", "10"),
-           "No space left on device", "free space and run again")  # fmt: skip
+           f"disk full while writing {tmp_path / 'runs' / RUN / 'config.yml'}", "free space, then start the run again")
+
+
+# -- round 2 (issue 17) -------------------------------------------------------------------------------------------
+
+
+class InfDot(DotEnv):
+    """DotEnv whose action space has no bounds."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.action_space = spaces.Box(-np.inf, np.inf, (1,), np.float32)
+
+
+class StepRaises(DotEnv):
+    """DotEnv whose 130th step (over all episodes) raises."""
+
+    steps = 0
+
+    def step(self, action):
+        StepRaises.steps += 1
+        if StepRaises.steps == 130:
+            raise RuntimeError("the simulator diverged")
+        return super().step(action)
+
+
+def test_a_nan_frame_is_refused_and_a_reset_clears_a_poisoned_state():
+    from vmbrl3_sb3 import VMBRL3
+
+    model = VMBRL3(DotEnv(), size="tiny", buffer_size=1000, seed=0)
+    clean = np.transpose(DotEnv().reset(seed=0)[0], (2, 0, 1))
+    start = np.array([True])
+    expected, state = model.predict(clean, None, start, deterministic=True)
+    for bad in (np.nan, np.inf):
+        with pytest.raises(ValueError, match=r"the observation holds 12288 NaN/inf value\(s\).*uint8 frames"):
+            model.predict(np.full(clean.shape, bad, np.float32), state, np.array([False]), deterministic=True)
+    poisoned = tuple(np.full_like(part, np.nan) for part in state)  # e.g. from a caller's own NaN
+    action, fresh = model.predict(clean, poisoned, start, deterministic=True)
+    assert all(np.isfinite(part).all() for part in fresh)
+    np.testing.assert_array_equal(action, expected)
+
+
+def test_settings_no_update_can_run_with(capsys, tmp_path):
+    for key in ("train_freq", "imagination_horizon", "batch_size"):
+        _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "-p", f"{key}=0"),
+               f"{key}=0: must be an integer >= 1", f"-p {key}=")  # fmt: skip
+    _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "-p", "gamma=2"),
+           "gamma=2.0: must be a number in (0, 1]", "-p gamma=0.99")  # fmt: skip
+    assert not any((tmp_path / "runs").glob("*"))  # found before the run: no folder that can be neither rerun
+    # nor resumed
+
+
+def test_action_space_with_infinite_bounds(capsys, tmp_path):
+    _error(capsys, _train(tmp_path, "--env", "test_bad_input:InfDot", "--pretrained", "none"),
+           "VMBRL3 needs a bounded action space", "RescaleAction")  # fmt: skip
+
+
+def test_replay_buffer_larger_than_memory_and_the_image_size_before_it(capsys, tmp_path, tiny_checkpoint):
+    huge = ["-p", "buffer_size=1000000000"]
+    _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", *huge),
+           "buffer_size=1000000000 frames of 3x64x64 need", "lower buffer_size, e.g. -p buffer_size=")  # fmt: skip
+    _error(capsys, _train(tmp_path, "--env", "test_bad_input:BigDot", "--pretrained", str(tiny_checkpoint), *huge),
+           "image_size: checkpoint 64 vs agent 96", "use a checkpoint pre-trained for these")  # fmt: skip
+
+
+@pytest.mark.parametrize("command", ["train", "eval", "pretrain"])
+def test_device_unknown_or_absent(capsys, tmp_path, command):
+    base = {"train": _train(tmp_path, "--env", DOT, "--pretrained", "none"),
+            "eval": ["eval", "--model", str(tmp_path / "agent.zip"), "--env", DOT],
+            "pretrain": _pretrain(tmp_path, tmp_path)}[command]  # fmt: skip
+    if command == "eval":
+        from vmbrl3_sb3 import VMBRL3
+
+        VMBRL3(DotEnv(), size="tiny", buffer_size=1000).save(tmp_path / "agent.zip")
+    _error(capsys, [*base, "--device", "bogus"], "--device 'bogus' is not a torch device", "use auto, cpu, cuda")
+    if not torch.cuda.is_available():  # SB3 alone would run on the CPU silently
+        _error(capsys, [*base, "--device", "cuda"], "--device 'cuda': no CUDA GPU is visible", "use --device cpu")
+
+
+def test_corrupt_run_config(capsys, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yml").write_text("format: vmbrl3-run-1\nenv: [unclosed\n")
+    from vmbrl3_sb3 import VMBRL3
+
+    VMBRL3(DotEnv(), size="tiny", buffer_size=1000).save(run / "final_model.zip")
+    for argv in (["train", "--resume", str(run)], ["eval", "--model", str(run)]):
+        _error(capsys, argv, f"{run / 'config.yml'} is not valid YAML", "restore it")
+
+
+def test_pretrained_checkpoint_without_config(capsys, tmp_path):
+    from safetensors.torch import save_file
+
+    from vmbrl3_sb3.checkpoint import FORMAT
+
+    path = tmp_path / "bare.safetensors"
+    save_file({"encoder.w": torch.zeros(2)}, str(path), metadata={"format": FORMAT})
+    _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", str(path)),
+           f"{path} has no readable 'config' in its metadata", "rebuild it with vmbrl3 pretrain")  # fmt: skip
+
+
+def test_env_raising_in_step_is_one_line_and_keeps_the_checkpoint(capsys, tmp_path):
+    StepRaises.steps = 0
+    argv = _train(tmp_path, "--env", "test_bad_input:StepRaises", "--pretrained", "none", "--steps", "200",
+                  "--checkpoint-freq", "100")  # fmt: skip
+    message = _error(capsys, argv, "the env test_bad_input:StepRaises raised RuntimeError: the simulator diverged",
+                     "fix the env")  # fmt: skip
+    run = tmp_path / "runs" / "test_bad_input-StepRaises_scratch_s0"
+    assert "test_bad_input.py" in message and f"vmbrl3 train --resume {run} --env test_bad_input:StepRaises" in message
+    assert json.loads((run / "checkpoints" / "latest.json").read_text())["num_timesteps"] == 100
+
+
+@pytest.fixture
+def read_only(tmp_path):
+    """A folder nothing can be written into: immutable (``chattr +i``, which holds for root too) or mode 0o555."""
+    folder = tmp_path / "read-only"
+    folder.mkdir()
+    immutable = shutil.which("chattr") is not None and os.system(f"chattr +i '{folder}' 2>/dev/null") == 0
+    if not immutable:
+        folder.chmod(0o555)
+    try:
+        (folder / "probe").write_text("")
+    except OSError:
+        pass
+    else:
+        pytest.skip("cannot make a folder read-only here")
+    yield folder
+    if immutable:
+        os.system(f"chattr -i '{folder}'")
+    folder.chmod(0o755)
+
+
+@pytest.fixture
+def agent_zip(tmp_path):
+    from vmbrl3_sb3 import VMBRL3
+
+    path = tmp_path / "agent.zip"
+    VMBRL3(DotEnv(), size="tiny", buffer_size=1000).save(path)
+    return path
+
+
+def test_read_only_output_folder_is_found_before_the_work(capsys, tmp_path, read_only, agent_zip, monkeypatch):
+    def no_work(*args, **kwargs):
+        raise AssertionError("the work ran before the output folder was checked")
+
+    monkeypatch.setattr("vmbrl3_sb3.evaluation.evaluate", no_work)
+    monkeypatch.setattr("vmbrl3_sb3.imagine.imagination_strip", no_work)
+    monkeypatch.setattr("vmbrl3_sb3.pretrain.Pretrainer._run_phase", no_work)
+    monkeypatch.setattr("vmbrl3_sb3.collect.collect_dmc", no_work)
+    eval_ = ["eval", "--model", str(agent_zip), "--env", DOT]
+    for argv, flag in [([*eval_, "--json", str(read_only / "r.json")], "--json"),
+                       ([*eval_, "--video", str(read_only / "r.mp4")], "--video"),
+                       (["imagine", "--model", str(agent_zip), "--env", DOT, "--out", str(read_only / "s.png")],
+                        "--out"),
+                       (_pretrain(ROOT / "tests", tmp_path)[:4] + [str(read_only / "o.safetensors")]
+                        + _pretrain(ROOT / "tests", tmp_path)[5:], "--out"),
+                       (["collect", "dmc", "--out", str(read_only / "videos"), "--tasks", "cheetah-run"], "--out"),
+                       (["plot", str(tmp_path), "--out", str(read_only / "p.png")], "--out")]:  # fmt: skip
+        _error(capsys, argv, f"{flag} {read_only}", "pass a writable place")
+    _error(capsys, ["train", *TINY, "--env", DOT, "--pretrained", "none", "--log-dir", str(read_only / "runs")],
+           f"cannot write the run folder {read_only / 'runs' / RUN}", "pass a writable --log-dir")  # fmt: skip
+
+
+def test_disk_full_on_a_run_without_checkpoints_names_the_file_and_no_resume(capsys, tmp_path, monkeypatch):
+    import vmbrl3_sb3.io
+
+    real_replace = os.replace
+
+    def replace(src, dst):
+        if str(dst).endswith("final_model.zip"):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # as a full disk's write gives it: no file name
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(vmbrl3_sb3.io.os, "replace", replace)
+    run = tmp_path / "runs" / RUN
+    line = _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", "20",
+                                 "--checkpoint-freq", "0"), f"disk full while writing {run / 'final_model.zip'}",
+                  "start the run again: it has no checkpoint to resume from")  # fmt: skip
+    assert "--resume" not in line
+    line = _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", "120", "--seed", "1",
+                                 "--checkpoint-freq", "100"), "disk full while writing",
+                  "--resume")  # fmt: skip
+    assert "continues from step" in line

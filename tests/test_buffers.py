@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import time
 
 import gymnasium as gym
@@ -265,16 +267,24 @@ def test_bytes_per_frame_and_lazy_allocation():
     assert buf.nbytes == 1000 * buf.bytes_per_frame
     if not os.path.exists("/proc/self/statm"):
         pytest.skip("resident memory is read from /proc/self/statm")
-    rss = resident_bytes()
-    big = SequenceReplayBuffer(300_000, obs, spaces.Box(-1, 1, (6,), np.float32), device="cpu")
-    assert big.nbytes > 3.6e9
-    assert resident_bytes() - rss < 100e6  # np.zeros: pages are committed when written
-    del big
-
-
-def resident_bytes() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    # In a fresh process: in this one, memory that earlier tests freed and the allocator kept
+    # (vmbrl3_sb3.allocator) would be handed out again and zeroed, committing its pages.
+    code = (
+        "import numpy as np, os\n"
+        "from gymnasium import spaces\n"
+        "from vmbrl3_sb3.buffers import SequenceReplayBuffer\n"
+        "def rss():\n"
+        "    return int(open('/proc/self/statm').read().split()[1]) * os.sysconf('SC_PAGE_SIZE')\n"
+        "before = rss()\n"
+        "big = SequenceReplayBuffer(300_000, spaces.Box(0, 255, (3, 64, 64), np.uint8),\n"
+        "                           spaces.Box(-1, 1, (6,), np.float32), device='cpu')\n"
+        "print(big.nbytes, rss() - before)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    nbytes, grown = map(int, done.stdout.split()[-2:])
+    assert nbytes > 3.6e9
+    assert grown < 100e6  # np.zeros: pages are committed when written
 
 
 @pytest.mark.parametrize(

@@ -106,7 +106,8 @@ def test_train_writes_the_run_folder(run, zoo):
     assert latest["num_timesteps"] == 150
     folder = run / "checkpoints" / latest["dir"]
     assert sorted(p.name for p in folder.iterdir()) == ["model.zip", "replay.npz", "state.json"]
-    assert [p.name for p in (run / "checkpoints").glob("step_*")] == [latest["dir"]]  # older ones pruned
+    assert sorted(p.name for p in (run / "checkpoints").glob("step_*")) == ["step_000000100", latest["dir"]]  # the
+    # one before the newest is kept (a fallback), older ones are pruned
     state = json.loads((folder / "state.json").read_text())
     assert state["num_timesteps"] == 150 and {"torch", "numpy", "python", "action_space"} <= set(state["rng"])
     assert state["evaluation"]["timesteps"] == [0, 50, 100, 150] and state["logger"]["csv_rows"] == len(rows)
@@ -138,11 +139,11 @@ def test_resume_continues_the_step_counter(run, tmp_path):
     assert config["resumed"][0]["from"] == 150 and config["settings"]["steps"] == 200
     steps = [int(r["time/total_timesteps"]) for r in csv.DictReader((resumed / "progress.csv").open())]
     assert steps == sorted(steps) and steps[-1] == 200
-    assert [p.name for p in (resumed / "checkpoints").glob("step_*")] == ["step_000000200"]
+    assert sorted(p.name for p in (resumed / "checkpoints").glob("step_*")) == ["step_000000150", "step_000000200"]
 
     twin = tmp_path / "twin"  # resuming the same checkpoint again (by its folder) gives the same agent
     shutil.copytree(run, twin)
-    assert main(["train", "--resume", str(twin), "--steps", "200", "--no-progress"]) == 0
+    assert main(["train", "--resume", str(twin), "--env", DOT, "--steps", "200", "--no-progress"]) == 0
     state, twin_state = model.policy.state_dict(), VMBRL3.load(twin / "final_model.zip").policy.state_dict()
     assert all(torch.equal(value, twin_state[key]) for key, value in state.items() if torch.is_tensor(value))
 
@@ -180,15 +181,15 @@ def test_env_kwargs_and_tensorboard_log(zoo, tmp_path, capsys):
         assert (evaluations["ep_lengths"] == 30).all()  # the eval env got them too
     assert list((tensorboard / RUN).glob("events.out.tfevents.*")) and not list(run.glob("events.out.tfevents.*"))
     result = tmp_path / "eval.json"
-    assert main(["eval", "--model", str(run), "--episodes", "1", "--json", str(result)]) == 0
+    assert main(["eval", "--model", str(run), "--env", DOT, "--episodes", "1", "--json", str(result)]) == 0
     assert json.loads(result.read_text())["lengths"] == [30]  # the run's env kwargs by default
-    assert main(["eval", "--model", str(run), "--episodes", "1", "--env-kwargs", "episode_length:20",
+    assert main(["eval", "--model", str(run), "--env", DOT, "--episodes", "1", "--env-kwargs", "episode_length:20",
                  "--json", str(result)]) == 0  # fmt: skip
     assert json.loads(result.read_text())["lengths"] == [20]
     capsys.readouterr()
     _error(capsys, [*args[:5], "nope:1", *args[5:], "--seed", "1"],
            f"--env-kwargs {{'episode_length': 30, 'nope': 1}}: {DOT} does not take them")
-    _error(capsys, ["eval", "--model", str(run), "--env-kwargs", "episode_length"], "expected KEY:VALUE")
+    _error(capsys, ["eval", "--model", str(run), "--env", DOT, "--env-kwargs", "episode_length"], "expected KEY:VALUE")
     assert sorted(p.name for p in log_dir.iterdir()) == [RUN]  # the refused runs left no folder
 
 
@@ -220,7 +221,7 @@ def test_eval_writes_video_and_json(run, tmp_path, capsys):
     from vmbrl3_sb3.video import video_codec
 
     video, result = tmp_path / "agent.mp4", tmp_path / "agent.json"
-    argv = ["eval", "--model", str(run), "--episodes", "2", "--video", str(video)]
+    argv = ["eval", "--model", str(run), "--env", DOT, "--episodes", "2", "--video", str(video)]
     assert main([*argv, "--json", str(result)]) == 0
     data = json.loads(result.read_text())
     assert data["env"] == DOT and data["lengths"] == [50, 50] and data["success_rate"] is None
@@ -234,7 +235,8 @@ def test_eval_writes_video_and_json(run, tmp_path, capsys):
     reader.close()
     err = capsys.readouterr().err
     assert "episode 1/2: return" in err and "episode 2/2: return" in err and "video 102 frames" in err
-    assert main(["eval", "--model", str(run), "--episodes", "1", "--stochastic", "--json", str(result)]) == 0
+    argv = ["eval", "--model", str(run), "--env", DOT, "--episodes", "1", "--stochastic", "--json", str(result)]
+    assert main(argv) == 0
     assert json.loads(result.read_text())["deterministic"] is False
 
 
@@ -269,7 +271,7 @@ def test_bootstrap_band_and_iqm():
 
 def test_imagine_writes_a_labelled_strip(run, tmp_path):
     out = tmp_path / "strip.png"
-    argv = ["imagine", "--model", str(run / "final_model.zip"), "--out", str(out), "--context", "3"]
+    argv = ["imagine", "--model", str(run / "final_model.zip"), "--env", DOT, "--out", str(out), "--context", "3"]
     assert main([*argv, "--horizon", "4"]) == 0
     image = (matplotlib.image.imread(out) * 255).round().astype(np.uint8)
     assert image.shape == (HEADER_HEIGHT + 3 * 66 + 2, LABEL_WIDTH + 7 * 66 + 2, 3)  # truth / model / error rows

@@ -16,7 +16,8 @@ from vmbrl3_sb3.training import RUN_FORMAT
 def _run(folder, env, variant, seed, scores, successes=False):
     """A run folder as vmbrl3 train leaves it: config.yml and evaluations.npz (3 episodes per evaluation)."""
     folder.mkdir(parents=True)
-    config = {"format": RUN_FORMAT, "env": env, "variant": variant, "seed": seed, "action_repeat": 2}
+    config = {"format": RUN_FORMAT, "env": env, "variant": variant, "seed": seed, "action_repeat": 2, "settings": {},
+              "resumed": []}  # fmt: skip
     (folder / "config.yml").write_text(yaml.safe_dump(config))
     results = np.repeat(np.asarray(scores, dtype=np.float64)[:, None], 3, axis=1)
     arrays = {"timesteps": 1000 * np.arange(1, len(scores) + 1), "results": results,
@@ -38,7 +39,8 @@ def log_dir(tmp_path):
                 scores = slope * np.arange(1, 6) + rng.normal(0, 0.5, 5)
                 _run(root / f"{env}_{variant}_s{seed}", env, variant, seed, scores)
     (root / "fresh_run").mkdir()
-    (root / "fresh_run" / "config.yml").write_text(yaml.safe_dump({"format": RUN_FORMAT}))
+    fresh = {"format": RUN_FORMAT, "env": "DMC-cheetah-run", "settings": {}, "resumed": []}  # no evaluations yet
+    (root / "fresh_run" / "config.yml").write_text(yaml.safe_dump(fresh))
     return root
 
 

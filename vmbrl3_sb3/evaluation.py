@@ -20,13 +20,16 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from vmbrl3_sb3.envs import make_env
-from vmbrl3_sb3.io import atomic_write_bytes
+from vmbrl3_sb3.envs import EnvErrors, make_env
+from vmbrl3_sb3.io import atomic_write_bytes, check_writable
 from vmbrl3_sb3.resume import latest_checkpoint
-from vmbrl3_sb3.training import FINAL_MODEL, find_config
+from vmbrl3_sb3.training import FINAL_MODEL, find_run, run_env
+from vmbrl3_sb3.validation import resolve_device
 from vmbrl3_sb3.video import VideoRecorder
 
 VIDEO_SIZE = 256
+#: Loads of a run folder's newest model before giving up, when a training run prunes each one first.
+LOAD_TRIES = 5
 
 
 def resolve_model(path: str | Path) -> Path:
@@ -66,22 +69,34 @@ def load_for_env(model_path: str | Path, env_id: str | None = None, device: str 
                  ) -> tuple[Any, gym.Env, str]:  # fmt: skip
     """The model, a fitting env and the env id.
 
-    ``env_id`` and ``env_kwargs`` default to those of the run's config.yml (the run's ``--env-kwargs`` apply
-    whenever the env is the run's own).
+    ``env_id`` defaults to the one in the run's config.yml, which must then be a registered id
+    (:func:`~vmbrl3_sb3.training.run_env`); ``env_kwargs`` to the run's ``--env-kwargs`` whenever the env is the
+    run's own.
     """
     from vmbrl3_sb3.vmbrl3 import VMBRL3
 
+    resolve_device(device, "--device")
     path = resolve_model(model_path)
-    config = find_config(path)
+    run = find_run(path)
     if env_id is None:
-        if config is None:
+        if run is None:
             raise ValueError(f"pass --env: {path} has no run config.yml beside it to take the env id from")
-        env_id = str(config["env"])
-    if env_kwargs is None and config is not None and config["env"] == env_id:
-        env_kwargs = config["settings"].get("env_kwargs") or {}
-    env = make_env(env_id, render_mode=render_mode, env_kwargs=env_kwargs)
+        env_id = run_env(run[0].get("env"), run[1], None)
+    if env_kwargs is None and run is not None and run[0].get("env") == env_id:
+        env_kwargs = run[0]["settings"].get("env_kwargs") or {}
+    env = EnvErrors(make_env(env_id, render_mode=render_mode, env_kwargs=env_kwargs), env_id)
     try:
-        model = VMBRL3.load(path, device=device)
+        for _ in range(LOAD_TRIES - 1):
+            try:
+                model = VMBRL3.load(path, device=device)
+                break
+            except FileNotFoundError:  # a run folder whose training pruned this checkpoint meanwhile: its newest
+                newer = resolve_model(model_path) if Path(model_path).is_dir() else path
+                if newer == path:
+                    raise
+                path = newer
+        else:
+            model = VMBRL3.load(path, device=device)
         check_fits(model, env, path, env_id)
     except BaseException:
         env.close()
@@ -154,6 +169,9 @@ def run_eval(model_path: str | Path, env_id: str | None = None, episodes: int = 
              device: str = "auto", env_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
     """``vmbrl3 eval``: evaluate (deterministic by default), print a line per episode and a summary, and write the
     video (H.264 mp4) and the JSON if asked."""
+    for path, flag in ((json_path, "--json"), (video, "--video")):
+        if path is not None:
+            check_writable(path, flag)  # before the episodes, not after them
     render_mode = "rgb_array" if video is not None else None
     model, env, env_id = load_for_env(model_path, env_id, device=device, render_mode=render_mode,
                                       env_kwargs=env_kwargs)  # fmt: skip

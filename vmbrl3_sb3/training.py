@@ -1,7 +1,7 @@
 """The ``vmbrl3 train`` run: run folder, config, logs, evaluations, resumable checkpoints.
 
 A run lives in ``LOG_DIR/<env>_<variant>_s<seed>/`` (another run of the same flags in ``..._2/``, ``..._3/``:
-:mod:`vmbrl3_sb3.run_folders`)::
+:mod:`vmbrl3_sb3.run_folder`)::
 
     config.yml            everything used: settings, every agent argument, pretrained path + sha256, versions
     progress.csv          SB3 logger (also printed), and tensorboard events beside it (or in --tensorboard-log)
@@ -11,8 +11,10 @@ A run lives in ``LOG_DIR/<env>_<variant>_s<seed>/`` (another run of the same fla
     checkpoints/
       step_000010000/     model.zip (networks, optimizers, counters), replay.npz, state.json (RNG states,
                           logger and evaluation positions)
-      latest.json         pointer to the newest complete checkpoint, written last
+      latest.json         pointer to the newest complete checkpoint, written last (the one before it is kept
+                          until the next is complete)
     final_model.zip
+    .vmbrl3.lock          the run's lock, held by the ``vmbrl3 train`` writing it (its pid inside)
 
 Checkpoints (:mod:`vmbrl3_sb3.resume`) are written atomically, ``latest.json`` last, so a run killed
 at any moment resumes (``--resume``) from its newest complete one, exactly when it was taken at an episode
@@ -26,7 +28,6 @@ import contextlib
 import datetime
 import functools
 import inspect
-import os
 import platform
 import shutil
 import sys
@@ -38,10 +39,10 @@ import numpy as np
 import torch
 import yaml
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
-from stable_baselines3.common.logger import CSVOutputFormat, Logger, TensorBoardOutputFormat, make_output_format
+from stable_baselines3.common.logger import TensorBoardOutputFormat
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecTransposeImage
 
-from vmbrl3_sb3.envs import action_repeat_of, make_env, make_vec_env, monitored_env
+from vmbrl3_sb3.envs import EnvError, action_repeat_of, make_env, make_vec_env, monitored_env
 from vmbrl3_sb3.hyperparams import (
     NOT_HYPERPARAMS,
     agent_arguments,
@@ -52,21 +53,27 @@ from vmbrl3_sb3.hyperparams import (
 )
 from vmbrl3_sb3.io import atomic_save_npz, atomic_write, atomic_write_bytes
 from vmbrl3_sb3.resume import (
+    BEST_MODEL,
+    FINAL_MODEL,
     CheckpointEveryCallback,
+    checkpoint_candidates,
+    clear_outputs,
+    disk_full,
     latest_checkpoint,
     latest_step,
-    prune_checkpoints,
-    restore_checkpoint,
+    make_logger,
+    remove_temp_files,
+    restore_newest,
+    resume_hint,
     save_checkpoint,
     set_pending_logs,
 )
-from vmbrl3_sb3.run_folders import next_run_dir, run_name
+from vmbrl3_sb3.run_folder import holding, next_run_dir, run_env, run_name
 from vmbrl3_sb3.stopping import StopRequest
+from vmbrl3_sb3.validation import resolve_device
 
 RUN_FORMAT = "vmbrl3-run-1"
 CONFIG = "config.yml"
-FINAL_MODEL = "final_model.zip"
-BEST_MODEL = "best_model.zip"
 
 #: ``vmbrl3 train`` settings and their defaults (``hyperparams`` are the ``-p key=value`` overrides).
 DEFAULTS: dict[str, Any] = {
@@ -100,19 +107,33 @@ def read_config(run_dir: str | Path) -> dict[str, Any]:
     path = Path(run_dir) / CONFIG
     if not path.is_file():
         raise FileNotFoundError(f"{run_dir} is not a vmbrl3 train run folder (no {CONFIG} in it)")
-    with open(path) as f:
-        config = yaml.safe_load(f)
+    try:
+        with open(path) as f:
+            config = yaml.safe_load(f)
+    except (yaml.YAMLError, UnicodeDecodeError) as err:
+        detail = " ".join(str(err).split())
+        raise ValueError(f"{path} is not valid YAML ({detail}); restore it (every run writes it atomically, so "
+                         "someone edited it) or start another run") from err  # fmt: skip
     if not isinstance(config, dict) or config.get("format") != RUN_FORMAT:
         raise ValueError(f"{path} is not a vmbrl3 run config (format {RUN_FORMAT})")
+    resumed = config.setdefault("resumed", [])
+    if "env" not in config or not isinstance(config.get("settings"), dict) or not isinstance(resumed, list):
+        raise ValueError(f"{path} lacks its env, settings or resume list: restore it or start another run")
     return config
+
+
+def find_run(model_path: str | Path) -> tuple[dict[str, Any], Path] | None:
+    """The config.yml and folder of the run a model file belongs to (its folder or up to two above), if any."""
+    for folder in list(Path(model_path).resolve().parents)[:3]:
+        if (folder / CONFIG).is_file():
+            return read_config(folder), folder
+    return None
 
 
 def find_config(model_path: str | Path) -> dict[str, Any] | None:
     """The config.yml of the run a model file belongs to (its folder or up to two folders above), if any."""
-    for folder in list(Path(model_path).resolve().parents)[:3]:
-        if (folder / CONFIG).is_file():
-            return read_config(folder)
-    return None
+    found = find_run(model_path)
+    return found[0] if found is not None else None
 
 
 def _write_config(run_dir: Path, config: dict[str, Any]) -> None:
@@ -262,53 +283,6 @@ class ImaginationCallback(BaseCallback):
             self.env.close()
 
 
-# ------------------------------------------------------------------------------------------ logging
-
-
-class _ContinuedCSV(CSVOutputFormat):
-    """SB3's CSV output continuing a ``progress.csv`` from its first ``rows`` rows (those before the checkpoint)."""
-
-    def __init__(self, filename: str, kept: list[str]) -> None:
-        atomic_write_bytes(filename, "".join(kept).encode())  # a kill now leaves the old rows or the kept ones
-        self.file = open(filename, "r+")  # noqa: SIM115 (closed by close(), as SB3's)
-        self.file.seek(0, os.SEEK_END)
-        self.keys = kept[0].rstrip("\n").split(",") if kept else []
-        self.separator, self.quotechar = ",", '"'
-
-
-def make_logger(run_dir: Path, csv_rows: int | None = None, tensorboard_log: str | Path | None = None) -> Logger:
-    """stdout, ``progress.csv`` in ``run_dir`` and tensorboard (``tensorboard_log/<run folder name>/``, by default
-    ``run_dir``); with ``csv_rows`` the CSV keeps that many old rows."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    formats = [make_output_format("stdout", str(run_dir))]
-    if csv_rows is None:
-        formats.append(make_output_format("csv", str(run_dir)))
-    else:
-        path = run_dir / "progress.csv"
-        lines = path.read_text().splitlines(keepends=True) if path.is_file() else []
-        formats.append(_ContinuedCSV(str(path), lines[: 1 + csv_rows] if lines and csv_rows > 0 else []))
-    events = run_dir if tensorboard_log is None else Path(tensorboard_log) / run_dir.name
-    formats.append(make_output_format("tensorboard", str(events)))
-    logger = Logger(str(run_dir), formats)
-    logger.log(f"Logging to {run_dir}")  # as SB3's configure
-    return logger
-
-
-def _remove_temp_files(run_dir: Path) -> None:
-    """Remove the temp files of atomic writes a killed run left (``.<name>.<hex>.tmp``, never a complete file)."""
-    for path in run_dir.rglob(".*.tmp"):
-        if path.is_file():
-            path.unlink(missing_ok=True)
-
-
-def _clear_outputs(run_dir: Path) -> None:
-    """Remove what a killed run left before its first checkpoint, before starting it over."""
-    for path in [run_dir / "evaluations.npz", run_dir / "progress.csv", run_dir / FINAL_MODEL, run_dir / BEST_MODEL,
-                 *run_dir.glob("events.out.tfevents.*")]:  # fmt: skip
-        path.unlink(missing_ok=True)
-    prune_checkpoints(run_dir, None)
-
-
 # ------------------------------------------------------------------------------------------ the run
 
 
@@ -365,23 +339,41 @@ def train(
 ) -> Path:
     """Run ``vmbrl3 train``: ``options`` are the flags given (keys of :data:`DEFAULTS`); returns the run folder.
 
+    The run folder is locked while the run goes on (:class:`~vmbrl3_sb3.run_folder.RunLock`).
+
     :param resume: a run folder, or True to continue the run these options name (a new run if there is none).
     :param progress: show a progress bar (default: when stdout is a terminal).
     :param command: the command line, recorded in config.yml.
     """
-    run_dir, config = locate_run(options, resume)
-    checkpoint = latest_checkpoint(run_dir) if config is not None else None
+    run_dir, _ = locate_run(options, resume)
+    if "device" in options:
+        resolve_device(options["device"], "--device")
+    with holding(run_dir, CONFIG):
+        try:
+            return _train(run_dir, options, progress, command)
+        except OSError as err:
+            full = disk_full(err, run_dir)
+            if full is None:
+                raise
+            raise full from err
+
+
+def _train(run_dir: Path, options: dict[str, Any], progress: bool | None, command: str | None) -> Path:
+    """:func:`train` in ``run_dir``, once it is locked (its config is read under the lock)."""
+    config = read_config(run_dir) if (run_dir / CONFIG).is_file() else None
+    candidates, problem = checkpoint_candidates(run_dir) if config is not None else ([], None)
     if config is not None:
-        _remove_temp_files(run_dir)
+        remove_temp_files(run_dir)
         settings = _check_same(options, config, run_dir)
+        settings["env"] = run_env(settings.get("env"), run_dir, options.get("env"))
         settings["log_dir"] = str(run_dir.parent)
         config["settings"] = settings
-        if checkpoint is None and (run_dir / FINAL_MODEL).is_file():
+        if not candidates and (run_dir / FINAL_MODEL).is_file():
             raise ValueError(f"--resume {run_dir}: the run has finished and kept no checkpoint (--checkpoint-freq 0), "
                              "so it cannot go on; start another run")  # fmt: skip
-        if checkpoint is None:
+        if not candidates:
             print(f"{run_dir} has no complete checkpoint yet: starting it over", file=sys.stderr)
-            _clear_outputs(run_dir)
+            clear_outputs(run_dir)
     else:
         settings = _settings(options)
     agent = agent_arguments(settings["env"], settings)
@@ -389,29 +381,22 @@ def train(
     probe = make_env(settings["env"], env_kwargs=env_kwargs)
     try:
         _check_spaces(settings["env"], probe)
-        if checkpoint is None:
+        if not candidates:
             created = config["created"] if config is not None else None
             config = _new_config(settings, agent, probe, command)
             config["created"] = created or config["created"]
     finally:
         probe.close()
-    created = not run_dir.exists()
     env = make_vec_env(settings["env"], int(settings["n_envs"]), seed=int(settings["seed"]), env_kwargs=env_kwargs)
     eval_env = VecTransposeImage(DummyVecEnv([functools.partial(monitored_env, settings["env"],
                                                                 env_kwargs=env_kwargs)]))  # fmt: skip
     callbacks: list[BaseCallback] = []
     try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        try:
-            model, state = _model(run_dir, env, settings, agent, config, checkpoint)
-        except BaseException:
-            if created:  # nothing of the run was written yet: leave no empty run folder behind
-                shutil.rmtree(run_dir, ignore_errors=True)
-            raise
+        model, state = _model(run_dir, env, settings, agent, config, candidates, problem)
         _write_config(run_dir, config)
         with _stop_request(run_dir, settings) as stop:
             callbacks = _callbacks(run_dir, eval_env, settings, state, stop)
-            _learn(model, run_dir, int(settings["steps"]), CallbackList(callbacks), resumed=checkpoint is not None,
+            _learn(model, run_dir, int(settings["steps"]), CallbackList(callbacks), resumed=state is not None,
                    progress=sys.stdout.isatty() if progress is None else progress)  # fmt: skip
         evaluation = next((c for c in callbacks if isinstance(c, RunEvalCallback)), None)
         atomic_write(run_dir / FINAL_MODEL, model.save)
@@ -430,7 +415,7 @@ def train(
 
 def _check_spaces(env_id: str, env: gym.Env) -> None:
     """The agent's space checks, before any vectorised env is built, naming the env."""
-    from vmbrl3_sb3.vmbrl3 import check_env_spaces
+    from vmbrl3_sb3.validation import check_env_spaces
 
     try:
         check_env_spaces(env.observation_space, env.action_space)
@@ -439,18 +424,22 @@ def _check_spaces(env_id: str, env: gym.Env) -> None:
 
 
 def _model(run_dir: Path, env: VecEnv, settings: dict[str, Any], agent: dict[str, Any], config: dict[str, Any],
-           checkpoint: Path | None) -> tuple[Any, dict[str, Any] | None]:  # fmt: skip
-    """A new agent, or the agent of ``checkpoint`` with its replay buffer, RNG states and logger position."""
+           candidates: list[Path], problem: str | None) -> tuple[Any, dict[str, Any] | None]:  # fmt: skip
+    """A new agent (no ``candidates``), or the agent of the newest readable checkpoint of ``candidates`` (newest
+    first) with its replay buffer, RNG states and logger position; ``problem`` says what is wrong with latest.json.
+
+    A checkpoint that cannot be read is never deleted (:func:`~vmbrl3_sb3.resume.restore_newest`).
+    """
     from vmbrl3_sb3.vmbrl3 import VMBRL3
 
     seed = int(settings["seed"])
-    if checkpoint is None:
+    if not candidates:
         kwargs = {**agent, "pretrained": config["pretrained"]["path"] if config["pretrained"] else None}
         model = VMBRL3(env, seed=seed, device=settings["device"], **kwargs)  # agent: the zoo merged with the flags
         model.set_logger(make_logger(run_dir, tensorboard_log=settings["tensorboard_log"]))
         return model, None
-    model = VMBRL3.load(checkpoint / "model.zip", env=env, device=settings["device"])
-    state = restore_checkpoint(model, checkpoint, seed)
+    model, state = restore_newest(candidates, problem, lambda c: VMBRL3.load(c / "model.zip", env=env,
+                                                                          device=settings["device"]), seed)  # fmt: skip
     model.set_logger(make_logger(run_dir, state["logger"]["csv_rows"], settings["tensorboard_log"]))
     if "pending" in state["logger"]:
         set_pending_logs(model.logger, state["logger"]["pending"])
@@ -505,14 +494,16 @@ def _learn(model: Any, run_dir: Path, steps: int, callback: BaseCallback, resume
     try:
         model.learn(remaining, callback=callback, reset_num_timesteps=not resumed, progress_bar=progress)
     except KeyboardInterrupt:
-        step = latest_step(run_dir)
-        where = f"from step {step}" if step is not None else "from the start"
-        print(f"\ninterrupted; `vmbrl3 train --resume {run_dir}` continues {where}", file=sys.stderr)
+        print(f"\ninterrupted; {resume_hint(run_dir)}", file=sys.stderr)
         raise
+    except (EnvError, EOFError, BrokenPipeError, ConnectionResetError) as err:
+        what = str(err) if isinstance(err, EnvError) else "an env worker process died (its error is above); fix the env"
+        raise EnvError(f"{what.removesuffix('; fix the env')} (agent step {model.num_timesteps}); fix the env, then "
+                       f"{resume_hint(run_dir)}") from err
 
 
 __all__ = [
     "DEFAULTS", "CheckpointEveryCallback", "ImaginationCallback", "RunEvalCallback", "agent_arguments",
-    "check_hyperparam", "find_config", "latest_checkpoint", "latest_step", "make_logger",
+    "check_hyperparam", "find_config", "find_run", "latest_checkpoint", "latest_step", "make_logger",
     "next_run_dir", "parse_hyperparams", "read_config", "run_name", "save_checkpoint", "train",
 ]  # fmt: skip
