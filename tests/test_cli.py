@@ -399,3 +399,15 @@ def test_a_variant_has_one_color_in_every_panel():
         for line in ax.get_lines():
             colors.setdefault(line.get_label().split()[0], set()).add(line.get_color())
     assert colors["scratch"] and len(colors["scratch"]) == 1 and colors["scratch"] != colors["vmbrl3"]
+
+
+def test_a_run_without_pre_trained_weights_warns_once_in_one_line(tmp_path):
+    """What a user sees: one ``vmbrl3: warning: ...`` line, not a Python warning with a file path, nor two."""
+    code = ("import sys\nfrom vmbrl3_sb3.cli import main\n"
+            f"sys.exit(main(['train', '--env', 'tests.envs:DotEnv', '--pretrained', 'none', *{TINY!r}, '--steps', "
+            f"'10', '--eval-freq', '0', '--checkpoint-freq', '0', '--log-dir', {str(tmp_path)!r}]))")  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                          cwd=Path(__file__).resolve().parent.parent)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    lines = [line for line in done.stderr.splitlines() if "no pre-trained checkpoint" in line]
+    assert len(lines) == 1 and lines[0].startswith("vmbrl3: warning: no pre-trained checkpoint for tests.envs:DotEnv")

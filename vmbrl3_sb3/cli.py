@@ -15,6 +15,7 @@ import shlex
 import signal
 import sys
 import threading
+import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -358,6 +359,17 @@ def _on_sigterm(signum: int, frame: Any) -> None:
     raise Terminated
 
 
+def _format_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                    line: str | None = None) -> str:  # fmt: skip
+    """The package's own user warnings as one line ``vmbrl3: warning: ...``; any other warning as Python shows it."""
+    if issubclass(category, UserWarning) and f"{os.sep}vmbrl3_sb3{os.sep}" in filename:
+        return f"vmbrl3: warning: {message}\n"
+    return _PYTHON_FORMAT(message, category, filename, lineno, line)
+
+
+_PYTHON_FORMAT = warnings.formatwarning
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``vmbrl3 ARGS``; returns the exit code (0, 2 for a user error, 130 on Ctrl-C, 143 on SIGTERM)."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -366,9 +378,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     previous = signal.getsignal(signal.SIGTERM)
     if previous == signal.SIG_DFL and threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _on_sigterm)  # e.g. a job scheduler's stop: say where to resume
+    warnings.formatwarning = _format_warning
     try:
-        return _run(args)
+        with warnings.catch_warnings():
+            warnings.simplefilter("once", UserWarning)  # e.g. the settings are merged both to name and to run
+            return _run(args)
     finally:
+        warnings.formatwarning = _PYTHON_FORMAT
         if signal.getsignal(signal.SIGTERM) is _on_sigterm:
             signal.signal(signal.SIGTERM, previous)
 
