@@ -268,7 +268,9 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
         ``env`` (a ``gym.Env`` or VecEnv) is what the agent trains on; by default the env ``env_id`` names.
         ``pretrained=None`` (or ``"none"``, or ``variant="scratch"``) trains without pre-trained weights.
         """
-        return cls(env if env is not None else env_id, **zoo_arguments(env_id, overrides))
+        if env is None:
+            return cls(env_id, **overrides)  # an id: the metaclass makes the one merge
+        return cls(env, **zoo_arguments(env_id, overrides))
 
     # -- set-up ---------------------------------------------------------------------------------------
     def load_pretrained(self, path: str | Path) -> None:
