@@ -88,6 +88,25 @@ def test_collection_resumes(mw_dir: Path) -> None:
         collect_metaworld(mw_dir, **{**kwargs, "max_frames": 30})
 
 
+def test_metaworld_mixed_policy(tmp_path: Path) -> None:
+    """``mixed`` cycles expert, smooth (exploratory) and random episodes; the scripted ones replay from the seed."""
+    stats = collect_metaworld(tmp_path, tasks=["reach"], cameras=["corner2"], episodes_per_task=3, max_frames=20,
+                              policy="mixed", progress=False)  # fmt: skip
+    assert stats["episodes"] == 3
+    assert json.loads((tmp_path / "manifest.json").read_text())["policy"] == "mixed"
+    actions = {}
+    for episode in range(3):
+        with np.load(tmp_path / f"reach__corner2__{episode:04d}.npz") as z:
+            actions[episode], seed = z["actions"], int(z["seed"])
+        if episode:
+            kind = ("expert", "smooth", "random")[episode]
+            planned = scripted_actions(kind, 10, 4, np.random.default_rng(seed))
+            np.testing.assert_array_equal(actions[episode], planned)
+    assert not np.allclose(actions[0], scripted_actions("smooth", 10, 4, np.random.default_rng(0)))
+    with pytest.raises(ValueError, match="unknown Meta-world policy"):
+        collect_metaworld(tmp_path / "bad", tasks=["reach"], policy="sine", progress=False)
+
+
 def test_dmc_collection(tmp_path: Path) -> None:
     stats = collect_dmc(tmp_path, ["cheetah-run"], episodes_per_task=3, max_frames=16, progress=False)
     assert stats["episodes"] == 3

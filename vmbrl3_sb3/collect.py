@@ -5,8 +5,8 @@ Collection writes one ``.npz`` per episode and camera (``frames`` (T, H, W, 3) u
 them. Both are written atomically, the manifest after every episode, so an interrupted collection picks
 up where it stopped when run again.
 
-- Meta-world: the scripted expert policies of all v3 tasks, with Gaussian action noise, seen from several
-  cameras. The extra cameras are rendered from the same physics with the env's own renderer class, so
+- Meta-world: the scripted expert policies of all v3 tasks, with Gaussian action noise, or exploratory
+  (smoothed-random) and random actions, seen from several cameras. The extra cameras are rendered from the same physics with the env's own renderer class, so
   every view is exactly what the agent would see through ``wrappers.MetaWorldPixelEnv(camera=...)``.
 - DMC: random, smoothed-random (Ornstein-Uhlenbeck) or sinusoidal actions.
 """
@@ -29,6 +29,9 @@ from vmbrl3_sb3.io import atomic_save_npz, atomic_write_bytes
 
 DEFAULT_CAMERAS = ("corner", "corner2", "corner3")
 DMC_POLICIES = ("random", "smooth", "sine", "mixed")
+#: Meta-world policies: the task's scripted expert (plus ``noise``), smoothed-random (exploratory) or uniform
+#: random actions, or ``mixed``: episode k of a task uses ``("expert", "smooth", "random")[k % 3]``.
+METAWORLD_POLICIES = ("expert", "smooth", "random", "mixed")
 #: Collection settings that change what an episode looks like: a rerun into the same folder must match them.
 EPISODE_KEYS = ("source", "image_size", "action_repeat", "max_frames", "noise", "policy", "seed")
 
@@ -150,15 +153,17 @@ def _run_jobs(
 
 
 class _MetaWorldRecorder:
-    """Runs expert episodes (with Gaussian action noise) and renders them from every camera.
+    """Runs episodes of ``policy`` (see :data:`METAWORLD_POLICIES`) and renders them from every camera.
 
     One env per task is kept between its episodes (making one takes about a second); the first camera is the
     env's own observation, the others are rendered from the same physics by the same renderer class.
     """
 
-    def __init__(self, cameras: Sequence[str], size: int, action_repeat: int, max_frames: int, noise: float):
+    def __init__(self, cameras: Sequence[str], size: int, action_repeat: int, max_frames: int, noise: float,
+                 policy: str = "expert"):  # fmt: skip
         self.cameras, self.size, self.action_repeat, self.max_frames, self.noise = (
             list(cameras), size, action_repeat, max_frames, noise)  # fmt: skip
+        self.policy = policy
         self.task: str | None = None
         self.env: Any = None
         self.extra: list[Any] = []
@@ -178,14 +183,20 @@ class _MetaWorldRecorder:
 
         if job.task != self.task:
             self._open(job.task)
-        env, policy = self.env, ENV_POLICY_MAP[f"{job.task}-v3"]()
+        env, expert = self.env, ENV_POLICY_MAP[f"{job.task}-v3"]()
+        kind = METAWORLD_POLICIES[job.episode % 3] if self.policy == "mixed" else self.policy
         rng = np.random.default_rng(job.seed)
+        dim = env.action_space.shape[0]
+        plan = None if kind == "expert" else scripted_actions(kind, -(-self.max_frames // self.action_repeat), dim, rng)
         obs, info = env.reset(seed=job.seed)
         views = [[obs], *([r.render(env.data)] for r in self.extra)]
         actions, rewards, success = [], [], []
         done = False
         while not done:
-            action = policy.get_action(info["state"]) + self.noise * rng.standard_normal(env.action_space.shape)
+            if plan is None:
+                action = expert.get_action(info["state"]) + self.noise * rng.standard_normal(dim)
+            else:
+                action = plan[len(actions)]
             action = np.clip(action, -1.0, 1.0).astype(np.float32)
             obs, reward, terminated, truncated, info = env.step(action)
             views[0].append(obs)
@@ -218,13 +229,15 @@ def collect_metaworld(
     action_repeat: int = 2,
     max_frames: int = 500,
     progress: bool = True,
+    policy: str = "expert",
 ) -> dict[str, float]:
-    """Render Meta-world expert episodes into ``out`` (one ``.npz`` per episode and camera).
+    """Render Meta-world episodes into ``out`` (one ``.npz`` per episode and camera).
 
     :param tasks: task names without ``-v3`` (default: all 50 v3 tasks), minus ``exclude``.
     :param exclude: tasks to leave out; recorded as ``held_out_tasks`` in the manifest.
     :param cameras: Meta-world camera names (``corner``, ``corner2``, ``corner3``, ``corner4``, ``topview``, ...).
     :param noise: std of the Gaussian noise added to the expert's actions (then clipped to [-1, 1]).
+    :param policy: one of :data:`METAWORLD_POLICIES`; ``smooth`` and ``random`` are :func:`scripted_actions`.
     :param max_frames: simulator frames per episode (500 is Meta-world's); an episode has
         ``max_frames / action_repeat + 1`` video frames, the reset frame included.
     :return: what this call did: ``episodes`` (rollouts run), ``frames`` (written, all cameras), ``seconds``.
@@ -238,16 +251,18 @@ def collect_metaworld(
     tasks = [t for t in tasks if t not in set(exclude)]
     if not tasks or not cameras or episodes_per_task < 1:
         raise ValueError("need at least one task, one camera and one episode per task")
+    if policy not in METAWORLD_POLICIES:
+        raise ValueError(f"unknown Meta-world policy {policy!r}; choose one of {METAWORLD_POLICIES}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     settings = {"source": "metaworld", "image_size": size, "action_repeat": action_repeat,
-                "max_frames": max_frames, "noise": noise, "policy": "expert", "seed": seed}  # fmt: skip
+                "max_frames": max_frames, "noise": noise, "policy": policy, "seed": seed}  # fmt: skip
     manifest = Manifest(out, settings)
     manifest.extend("tasks", tasks)
     manifest.extend("cameras", cameras)
     manifest.extend("held_out_tasks", [t for t in exclude if t not in manifest.data["tasks"]])
     jobs = _jobs(out, tasks, cameras, episodes_per_task, seed)
-    recorder = _MetaWorldRecorder(cameras, size, action_repeat, max_frames, noise)
+    recorder = _MetaWorldRecorder(cameras, size, action_repeat, max_frames, noise, policy)
     try:
         return _run_jobs(manifest, jobs, recorder, "collect metaworld", progress)
     finally:
@@ -272,7 +287,7 @@ def scripted_actions(kind: str, steps: int, dim: int, rng: np.random.Generator) 
         period, phase, amp = rng.uniform(10, 60, dim), rng.uniform(0, 2 * np.pi, dim), rng.uniform(0.5, 1, dim)
         t = np.arange(steps)[:, None]
         return (amp * np.sin(2 * np.pi * t / period + phase)).astype(np.float32)
-    raise ValueError(f"unknown DMC policy {kind!r}; choose one of {DMC_POLICIES}")
+    raise ValueError(f"unknown scripted policy {kind!r}; choose one of random, smooth, sine")
 
 
 def _dmc_rollout(
@@ -352,12 +367,14 @@ def add_collect_arguments(subparsers: argparse._SubParsersAction | argparse.Argu
     subparsers of an ``ArgumentParser`` (e.g. the ``collect`` command's)."""
     if isinstance(subparsers, argparse.ArgumentParser):
         subparsers = subparsers.add_subparsers(dest="source", required=True)
-    mw = subparsers.add_parser("metaworld", help="Meta-world expert videos from several cameras")
+    mw = subparsers.add_parser("metaworld", help="Meta-world videos (experts, exploratory, random) from several cameras")
     mw.add_argument("--tasks", default="all", help="comma-separated v3 tasks without -v3, or 'all'")
     mw.add_argument("--exclude", default="", help="tasks to leave out (recorded as held out)")
     mw.add_argument("--cameras", default=",".join(DEFAULT_CAMERAS), help="comma-separated camera names")
     mw.add_argument("--episodes-per-task", type=int, default=2)
-    mw.add_argument("--noise", type=float, default=0.1, help="std of Gaussian action noise")
+    mw.add_argument("--noise", type=float, default=0.1, help="std of Gaussian noise on the expert's actions")
+    mw.add_argument("--policy", choices=METAWORLD_POLICIES, default="expert",
+                    help="expert (scripted, plus --noise), smooth (exploratory), random, or mixed (by episode)")
     mw.add_argument("--max-frames", type=int, default=500, help="simulator frames per episode")
     mw.set_defaults(source="metaworld")
     dmc = subparsers.add_parser("dmc", help="DMC videos of random or scripted actions")
@@ -382,7 +399,7 @@ def run_collect(args: argparse.Namespace) -> dict[str, float]:
     if args.source == "metaworld":
         tasks = None if args.tasks == "all" else _names(args.tasks)
         stats = collect_metaworld(args.out, tasks, _names(args.exclude), _names(args.cameras),
-                                  args.episodes_per_task, args.noise, **common)  # fmt: skip
+                                  args.episodes_per_task, args.noise, policy=args.policy, **common)  # fmt: skip
     else:
         stats = collect_dmc(args.out, _names(args.tasks), args.episodes_per_task, args.policy, args.camera, **common)
     rate = stats["frames"] / max(stats["seconds"], 1e-9)

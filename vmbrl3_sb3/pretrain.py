@@ -407,6 +407,8 @@ class Pretrainer:
         context = min(5, tokens.shape[1] - 1)
         pred, target = self.wm.open_loop(tokens, context), tokens[:, context:]
         out["val_open_loop_mse"] = (pred - target).pow(2).mean().item()
+        mode = self.wm.open_loop(tokens, context, deterministic=True)  # the prior's point prediction
+        out["val_open_loop_mse_mode"] = (mode - target).pow(2).mean().item()
         out["val_open_loop_mse_copy_last"] = (tokens[:, context - 1 : context] - target).pow(2).mean().item()
         return out
 

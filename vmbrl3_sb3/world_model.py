@@ -110,13 +110,14 @@ class TaskAgnosticModel(nn.Module):
         return loss, {"tf_rep_loss": rep.item(), "tf_kl": kl.item(), "tf_loss": loss.item()}, states, embed
 
     @torch.no_grad()
-    def open_loop(self, tokens: torch.Tensor, context: int) -> torch.Tensor:
-        """Filter ``context`` frames, then predict the rest with the prior: (B, T, L, D) -> (B, T-context, L, D)."""
+    def open_loop(self, tokens: torch.Tensor, context: int, deterministic: bool = False) -> torch.Tensor:
+        """Filter ``context`` frames, then predict the rest with the prior (sampled, or its mode when
+        ``deterministic``): (B, T, L, D) -> (B, T-context, L, D)."""
         states, _, _, _ = self.observe(tokens[:, :context])
         state = State(states.deter[:, -1], states.stoch[:, -1])
         feats = []
         for _ in range(tokens.shape[1] - context):
-            state = self.rssm.imagine_step(state, None)
+            state = self.rssm.imagine_step(state, None, deterministic)
             feats.append(state.feat())
         return self.representation(torch.stack(feats, 1))
 
