@@ -6,7 +6,8 @@ them. Both are written atomically, the manifest after every episode, so an inter
 up where it stopped when run again.
 
 - Meta-world: the scripted expert policies of all v3 tasks, with Gaussian action noise, or exploratory
-  (smoothed-random) and random actions, seen from several cameras. The extra cameras are rendered from the same physics with the env's own renderer class, so
+  (smoothed-random) and random actions, seen from several cameras. The extra cameras are rendered from the
+  same physics with the env's own renderer class, so
   every view is exactly what the agent would see through ``wrappers.MetaWorldPixelEnv(camera=...)``.
 - DMC: random, smoothed-random (Ornstein-Uhlenbeck) or sinusoidal actions.
 """
@@ -367,7 +368,7 @@ def add_collect_arguments(subparsers: argparse._SubParsersAction | argparse.Argu
     subparsers of an ``ArgumentParser`` (e.g. the ``collect`` command's)."""
     if isinstance(subparsers, argparse.ArgumentParser):
         subparsers = subparsers.add_subparsers(dest="source", required=True)
-    mw = subparsers.add_parser("metaworld", help="Meta-world videos (experts, exploratory, random) from several cameras")
+    mw = subparsers.add_parser("metaworld", help="Meta-world videos from several cameras")
     mw.add_argument("--tasks", default="all", help="comma-separated v3 tasks without -v3, or 'all'")
     mw.add_argument("--exclude", default="", help="tasks to leave out (recorded as held out)")
     mw.add_argument("--cameras", default=",".join(DEFAULT_CAMERAS), help="comma-separated camera names")
