@@ -50,6 +50,8 @@ class VMBRL3Policy(BasePolicy):
     :param concat_embed: feed the embedding to the task-conditional posterior too.
     :param use_continuation: learn a continuation head (tasks that terminate).
     :param freeze_task_agnostic: keep the task-agnostic model fixed (not in any optimizer).
+    :param train_embedding: with a frozen task-agnostic model, its token encoder (the embedding) still learns.
+    :param intrinsic_bonus: build the world model's :class:`~vmbrl3_sb3.intrinsic.IntrinsicBonus`.
     :param encoder_lr: learning rate of the MAE fine-tuning on replay.
     :param actor_lr: actor learning rate.
     :param critic_lr: critic learning rate.
@@ -68,6 +70,8 @@ class VMBRL3Policy(BasePolicy):
         concat_embed: bool = True,
         use_continuation: bool = False,
         freeze_task_agnostic: bool = False,
+        train_embedding: bool = False,
+        intrinsic_bonus: bool = False,
         encoder_lr: float = 3e-4,
         actor_lr: float = 8e-5,
         critic_lr: float = 8e-5,
@@ -78,6 +82,7 @@ class VMBRL3Policy(BasePolicy):
         self.size, self.encoder_kind, self.variant = size, encoder, variant
         self.concat_embed, self.use_continuation = concat_embed, use_continuation
         self.freeze_task_agnostic = freeze_task_agnostic
+        self.train_embedding, self.intrinsic_bonus = train_embedding, intrinsic_bonus
         self.encoder_lr, self.actor_lr, self.critic_lr, self.adam_eps = encoder_lr, actor_lr, critic_lr, adam_eps
         self.behavior_kwargs = dict(behavior_kwargs or {})
         preset = get_preset(size)
@@ -91,6 +96,7 @@ class VMBRL3Policy(BasePolicy):
             variant=variant,
             concat_embed=concat_embed,
             use_continuation=use_continuation,
+            intrinsic_bonus=intrinsic_bonus,
         )
         self.behavior = ActorCritic(
             self.world_model.task_conditional.rssm.feat_dim,
@@ -104,6 +110,7 @@ class VMBRL3Policy(BasePolicy):
         )
         if freeze_task_agnostic and self.world_model.stacked:
             self.world_model.task_agnostic.requires_grad_(False)
+            self.world_model.task_agnostic.token_encoder.requires_grad_(train_embedding)
         self.encoder_optimizer = torch.optim.Adam(self.encoder.parameters(), lr=encoder_lr, eps=adam_eps)
         self.model_optimizer = torch.optim.Adam(
             self.model_parameters(), lr=lr_schedule(1), eps=adam_eps
@@ -122,6 +129,8 @@ class VMBRL3Policy(BasePolicy):
             concat_embed=self.concat_embed,
             use_continuation=self.use_continuation,
             freeze_task_agnostic=self.freeze_task_agnostic,
+            train_embedding=self.train_embedding,
+            intrinsic_bonus=self.intrinsic_bonus,
             encoder_lr=self.encoder_lr,
             actor_lr=self.actor_lr,
             critic_lr=self.critic_lr,

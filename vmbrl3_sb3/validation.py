@@ -18,7 +18,8 @@ from gymnasium import spaces
 INT_SETTINGS: dict[str, tuple[int, int]] = {
     "batch_size": (1, 16), "batch_length": (1, 50), "train_freq": (1, 5), "imagination_horizon": (1, 15),
     "mae_batch_size": (1, 256), "target_update_interval": (1, 100), "learning_starts": (0, 1000),
-    "pretrain_gradient_steps": (0, 100), "gradient_steps": (-1, 1),
+    "pretrain_gradient_steps": (0, 100), "gradient_steps": (-1, 1), "encoder_warmup_steps": (0, 5000),
+    "encoder_lr_warmup": (0, 2500),
 }  # fmt: skip
 #: Float settings: key -> (low, high, whether low itself is allowed, a good value to suggest); high is allowed.
 FLOAT_SETTINGS: dict[str, tuple[float, float, bool, float]] = {
@@ -26,6 +27,7 @@ FLOAT_SETTINGS: dict[str, tuple[float, float, bool, float]] = {
     "mask_ratio": (0.0, 0.99, True, 0.75), "free_nats": (0.0, float("inf"), True, 1.0),
     "grad_clip": (0.0, float("inf"), False, 100.0), "encoder_lr": (0.0, float("inf"), False, 3e-4),
     "actor_lr": (0.0, float("inf"), False, 8e-5), "critic_lr": (0.0, float("inf"), False, 8e-5),
+    "beta_pre": (0.0, float("inf"), True, 0.0), "intrinsic_beta": (0.0, float("inf"), True, 0.1),
 }  # fmt: skip
 
 

@@ -3,10 +3,28 @@
 Per training update (:meth:`VMBRL3.train`), on a batch of ``batch_size`` sequences of
 ``batch_length`` frames from the :class:`~vmbrl3_sb3.buffers.SequenceReplayBuffer`:
 
-1. the MAE keeps fine-tuning on replay frames (masked reconstruction, mask ``mask_ratio``);
+1. the MAE keeps fine-tuning on replay frames (masked reconstruction, mask ``mask_ratio``), unless
+   ``finetune_encoder=False``; ``encoder_warmup_steps`` MAE-only steps on the prefill data come first;
 2. the frames' mask-0 tokens are computed once and feed both stacked models;
-3. the world model takes a step on eq. 6 (task-agnostic model frozen by default);
+3. the world model takes a step on eq. 6 (task-agnostic model frozen by default), the reward target
+   optionally raised by APV's intrinsic bonus;
 4. the actor-critic learns in imagination from every posterior state (DreamerV2).
+
+The stage-3 choices, and what the paper and the public VMBRL3 (TensorFlow) code do:
+
+- ``freeze_pretrained``: the paper's implementation details freeze the task-agnostic model; its overview
+  fine-tunes "the autoencoder and world model" online, as the public code does (``freeze_pretrained=False``).
+- ``beta_pre``: eq. 6's weight of the task-agnostic model's own loss; the paper and the public code
+  (``loss_scales.af_kl: 0``) use 0, so a fine-tuned task-agnostic model learns through the task-conditional
+  loss alone.
+- ``train_embedding``: with a frozen task-agnostic model, its token encoder (the embedding) still learns
+  (the public code trains it together with the task-agnostic RSSM).
+- ``finetune_encoder``, ``encoder_warmup_steps``, ``encoder_lr_warmup``: the public code adapts the MAE for
+  5,000 steps on the prefill data (learning rate warmed up over 2,500) and keeps fine-tuning it on replay
+  while the models reading its tokens train too; held fixed (``finetune_encoder=False``) it stays consistent
+  with frozen readers.
+- ``intrinsic_beta``: APV's video-based intrinsic bonus (:mod:`vmbrl3_sb3.intrinsic`): the public code uses
+  0.1 on DMC and 1.0 on Meta-world; the paper does not mention it.
 
 SB3 supplies the rest: the rollout loop, callbacks, logger, progress bar and the zip format.
 """
@@ -98,9 +116,22 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
     :param kl_balance: KL balancing, weight of training the prior (0.8).
     :param free_nats: free nats of the KL (1.0).
     :param kl_scale: beta, weight of the task-conditional KL (1.0).
-    :param beta_pre: weight of the task-agnostic loss when that model is trained (1.0; 0 while frozen).
+    :param beta_pre: weight of the task-agnostic model's own loss (eq. 4) when that model trains (0, the paper's
+        and the public code's beta_tf during fine-tuning: it then learns through the task-conditional loss only;
+        ignored while frozen). ``scratch`` trains its task-agnostic model the same way, so that it differs from
+        a fine-tuned ``vmbrl3`` only in the initial weights.
     :param freeze_pretrained: keep the pre-trained task-agnostic model frozen (True, the paper);
         False fine-tunes it (the public TensorFlow code). Without pre-trained weights it always trains.
+    :param train_embedding: with a frozen task-agnostic model, still train its token encoder (the embedding the
+        posteriors read) through the task-conditional loss (False).
+    :param finetune_encoder: keep fine-tuning the MAE on replay every update (True); False holds it fixed
+        after the warm-up.
+    :param encoder_warmup_steps: MAE-only updates on the prefill data before the first world-model update
+        (0; the public code: 5000).
+    :param encoder_lr_warmup: MAE updates over which its learning rate rises linearly from 0 to ``encoder_lr``
+        (0: none; the public code: 2500).
+    :param intrinsic_beta: weight of APV's video-based intrinsic bonus added to the reward targets (0: off; the
+        public code: 0.1 on DMC, 1.0 on Meta-world). Needs a stacked variant and ``batch_length`` >= 5.
     :param concat_embed: the task-conditional posterior also sees the embedding (True for DMC).
     :param use_continuation: learn a continuation head, for tasks that terminate (False).
     :param entropy_coef: actor entropy bonus (1e-4).
@@ -151,8 +182,13 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
         kl_balance: float = 0.8,
         free_nats: float = 1.0,
         kl_scale: float = 1.0,
-        beta_pre: float = 1.0,
+        beta_pre: float = 0.0,
         freeze_pretrained: bool = True,
+        train_embedding: bool = False,
+        finetune_encoder: bool = True,
+        encoder_warmup_steps: int = 0,
+        encoder_lr_warmup: int = 0,
+        intrinsic_beta: float = 0.0,
         concat_embed: bool = True,
         use_continuation: bool = False,
         entropy_coef: float = 1e-4,
@@ -185,7 +221,14 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
                        learning_starts=learning_starts, imagination_horizon=imagination_horizon,
                        mae_batch_size=mae_batch_size, target_update_interval=target_update_interval, gamma=gamma,
                        lambda_=lambda_, kl_balance=kl_balance, free_nats=free_nats, mask_ratio=mask_ratio,
-                       grad_clip=grad_clip, encoder_lr=encoder_lr, actor_lr=actor_lr, critic_lr=critic_lr)  # fmt: skip
+                       grad_clip=grad_clip, encoder_lr=encoder_lr, actor_lr=actor_lr, critic_lr=critic_lr,
+                       beta_pre=beta_pre, intrinsic_beta=intrinsic_beta, encoder_warmup_steps=encoder_warmup_steps,
+                       encoder_lr_warmup=encoder_lr_warmup)  # fmt: skip
+        if intrinsic_beta > 0 and variant == "naive_finetune":
+            raise ValueError("intrinsic_beta reads the task-agnostic model's states, which variant='naive_finetune' "
+                             "does not have: use intrinsic_beta=0 or a stacked variant")  # fmt: skip
+        if intrinsic_beta > 0 and batch_length < 5:
+            raise ValueError(f"intrinsic_beta averages 5 frames: batch_length={batch_length} is too short (use >= 5)")
         resolve_device(device)  # SB3 would train on the CPU silently when the GPU asked for is not there
         if isinstance(env, str):
             env = wrappers.make(env)
@@ -199,6 +242,12 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
         self.kl_balance, self.free_nats, self.kl_scale, self.beta_pre = kl_balance, free_nats, kl_scale, beta_pre
         self.mask_ratio = 0.0 if encoder == "cnn" else mask_ratio
         self.mae_batch_size = mae_batch_size
+        self.train_embedding = bool(train_embedding and self.frozen)
+        self.finetune_encoder = finetune_encoder
+        self.encoder_warmup_steps, self.encoder_lr_warmup = encoder_warmup_steps, encoder_lr_warmup
+        self.encoder_lr = encoder_lr
+        self.intrinsic_beta = intrinsic_beta
+        self._encoder_updates = 0
         if autocast not in AUTOCAST:
             raise ValueError(f"autocast must be one of {list(AUTOCAST)}, got {autocast!r}")
         self.autocast = autocast
@@ -218,6 +267,8 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
             "concat_embed": concat_embed,
             "use_continuation": use_continuation,
             "freeze_task_agnostic": self.frozen,
+            "train_embedding": self.train_embedding,
+            "intrinsic_bonus": intrinsic_beta > 0,
             "encoder_lr": encoder_lr,
             "actor_lr": actor_lr,
             "critic_lr": critic_lr,
@@ -359,6 +410,7 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
         self.policy.set_training_mode(True)
         if self._n_updates == 0:
             gradient_steps = max(gradient_steps, self.pretrain_gradient_steps)
+            self.warm_up_encoder()
         totals: dict[str, float] = {}
         for _ in range(gradient_steps):
             for key, value in self._update(batch_size).items():
@@ -397,25 +449,49 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
     def _amp(self) -> torch.autocast:
         return autocast(self.device.type, self.autocast_dtype)
 
+    def warm_up_encoder(self) -> None:
+        """The MAE-only updates of ``encoder_warmup_steps`` on replay (the prefill data), once, before RL."""
+        todo = self.encoder_warmup_steps - self._encoder_updates
+        if todo <= 0:
+            return
+        loss = 0.0
+        for step in range(todo):
+            batch = self.replay_buffer.sample(self.batch_size, self.batch_length)
+            loss = self.encoder_step(batch.obs.flatten(0, 1))["mae_loss"]
+            if self.verbose >= 1 and (step + 1) % 500 == 0:
+                print(f"encoder warm-up: {step + 1}/{todo} MAE updates, mae_loss {loss:.4f}")
+        self.logger.record("train/encoder_warmup_mae_loss", loss)
+
+    def encoder_step(self, frames: torch.Tensor) -> dict[str, float]:
+        """One MAE update on ``mae_batch_size`` of ``frames`` (N, 3, H, W), its learning rate warmed up over
+        ``encoder_lr_warmup`` MAE updates."""
+        policy = self.policy
+        if self.encoder_lr_warmup:
+            scale = min(1.0, (self._encoder_updates + 1) / self.encoder_lr_warmup)
+            for group in policy.encoder_optimizer.param_groups:
+                group["lr"] = self.encoder_lr * scale
+        pick = torch.randperm(frames.shape[0], device=frames.device)[: self.mae_batch_size]
+        with self._amp():
+            encoder_loss, metrics = policy.encoder.loss(frames[pick], self.mask_ratio)
+        metrics["encoder_grad_norm"] = self.guard.step(
+            "encoder", policy.encoder_optimizer, encoder_loss, policy.encoder.parameters(), self.grad_clip
+        )
+        self._encoder_updates += 1
+        return metrics
+
     def update_world_model(self, batch: SequenceBatch) -> tuple[dict[str, float], Observation]:
-        """The encoder's MAE step, then the world model's (eq. 6), on a batch of sequences (B, T, ...).
+        """The encoder's MAE step (unless ``finetune_encoder=False``), then the world model's (eq. 6), on a batch
+        of sequences (B, T, ...).
 
         The frames' tokens are computed once, after the encoder step, and feed both stacked models.
         Returns the metrics and the posterior :class:`~vmbrl3_sb3.world_model.Observation` of the batch
         (imagination starts from its states).
         """
         policy = self.policy
-        frames = batch.obs.flatten(0, 1)
         metrics: dict[str, float] = {}
-
-        with record_function("encoder_update"):
-            pick = torch.randperm(frames.shape[0], device=frames.device)[: self.mae_batch_size]
-            with self._amp():
-                encoder_loss, encoder_metrics = policy.encoder.loss(frames[pick], self.mask_ratio)
-            metrics.update(encoder_metrics)
-            metrics["encoder_grad_norm"] = self.guard.step(
-                "encoder", policy.encoder_optimizer, encoder_loss, policy.encoder.parameters(), self.grad_clip
-            )
+        if self.finetune_encoder:
+            with record_function("encoder_update"):
+                metrics.update(self.encoder_step(batch.obs.flatten(0, 1)))
         with torch.no_grad(), record_function("features"), self._amp():
             tokens = policy.encoder.features(batch.obs).float()
 
@@ -431,7 +507,8 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
                     free_nats=self.free_nats,
                     kl_scale=self.kl_scale,
                     beta_pre=0.0 if self.frozen else self.beta_pre,
-                    frozen=self.frozen,
+                    frozen=self.frozen and not self.train_embedding,
+                    intrinsic_beta=self.intrinsic_beta,
                 )
             metrics.update(model_metrics)
             metrics["model_grad_norm"] = self.guard.step(

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.profiler import record_function
 
+from vmbrl3_sb3.intrinsic import IntrinsicBonus
 from vmbrl3_sb3.nets.common import mlp, sincos_2d, transformer
 from vmbrl3_sb3.nets.rssm import RSSM, State, kl_balance_loss
 from vmbrl3_sb3.presets import SizePreset
@@ -183,6 +184,8 @@ class WorldModel(nn.Module):
     :param variant: ``"vmbrl3"``, ``"scratch"`` or ``"naive_finetune"``.
     :param concat_embed: also feed the embedding to the task-conditional posterior (APV's ``concat_embed``).
     :param use_continuation: learn a continuation head.
+    :param intrinsic_bonus: keep an :class:`~vmbrl3_sb3.intrinsic.IntrinsicBonus` over the task-agnostic
+        states (stacked variants only), added to the reward targets in :meth:`loss`.
     """
 
     def __init__(
@@ -194,6 +197,7 @@ class WorldModel(nn.Module):
         variant: str = "vmbrl3",
         concat_embed: bool = True,
         use_continuation: bool = False,
+        intrinsic_bonus: bool = False,
     ) -> None:
         super().__init__()
         if variant not in VARIANTS:
@@ -210,6 +214,10 @@ class WorldModel(nn.Module):
         self.task_conditional = TaskConditionalModel(
             post_in, action_dim, num_tokens, token_dim, preset, use_continuation
         )
+        if intrinsic_bonus and not self.stacked:
+            raise ValueError("the intrinsic bonus reads the task-agnostic model's states: use a stacked variant "
+                             "(vmbrl3 or scratch), or intrinsic_beta=0")  # fmt: skip
+        self.intrinsic = IntrinsicBonus(self.task_agnostic.rssm.feat_dim) if intrinsic_bonus else None
 
     @property
     def stacked(self) -> bool:
@@ -258,20 +266,32 @@ class WorldModel(nn.Module):
         kl_scale: float = 1.0,
         beta_pre: float = 0.0,
         frozen: bool = True,
+        intrinsic_beta: float = 0.0,
     ) -> tuple[torch.Tensor, dict[str, float], Observation]:
         """Eq. 6 on a batch of sequences (B, T, ...).
 
         Representation NLL + reward NLL (+ continuation BCE) + kl_scale * balanced KL of the
         task-conditional model, plus ``beta_pre`` times the task-agnostic loss (eq. 4) when it is trained.
+        With ``intrinsic_beta`` > 0 the reward head learns ``reward + intrinsic_beta * bonus`` (APV), on the
+        first T - window + 1 steps (the bonus averages a window of task-agnostic states).
         """
         obs = self.observe(tokens, actions, frozen=frozen)
         tc = self.task_conditional
         feat = obs.states.feat()
         rep = tc.representation.nll(feat, tokens)
-        reward = 0.5 * (tc.predict_reward(feat).float() - rewards).pow(2).mean()
+        metrics: dict[str, float] = {}
+        predicted = tc.predict_reward(feat).float()
+        if intrinsic_beta > 0:
+            if self.intrinsic is None:
+                raise ValueError("intrinsic_beta > 0 needs a world model built with intrinsic_bonus=True")
+            bonus = self.intrinsic(obs.tf_states.feat().detach())
+            steps = bonus.shape[1]
+            rewards, predicted = rewards[:, :steps] + intrinsic_beta * bonus, predicted[:, :steps]
+            metrics["intrinsic_bonus"] = bonus.mean().item()
+        reward = 0.5 * (predicted - rewards).pow(2).mean()
         kl_loss, kl = kl_balance_loss(obs.post, obs.prior, kl_balance, free_nats)
         loss = rep + reward + kl_scale * kl_loss
-        metrics = {"rep_loss": rep.item(), "reward_loss": reward.item(), "kl": kl.item()}
+        metrics.update(rep_loss=rep.item(), reward_loss=reward.item(), kl=kl.item())
         if tc.continuation is not None:
             cont = F.binary_cross_entropy_with_logits(
                 tc.continuation(feat).squeeze(-1).float(), 1.0 - is_terminal.float()
