@@ -93,7 +93,7 @@ def episodes(folders: list[Path], held_out: int) -> tuple[list[dict[str, np.ndar
             raise ValueError(f"{folder} has {len(names)} episodes; need more than --held-out {held_out}")
         for i, name in enumerate(names):
             with np.load(folder / name) as z:
-                episode = {key: z[key] for key in ("frames", "actions", "rewards")}
+                episode = {key: z[key] for key in ("frames", "actions", "rewards", "seed")}
             (test if i >= len(names) - held_out else train).append(episode)
     return train, test
 

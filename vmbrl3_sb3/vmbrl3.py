@@ -410,7 +410,9 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
         self.policy.set_training_mode(True)
         if self._n_updates == 0:
             gradient_steps = max(gradient_steps, self.pretrain_gradient_steps)
-            self.warm_up_encoder()
+            warm_up_loss = self.warm_up_encoder()
+            if warm_up_loss is not None:
+                self.logger.record("train/encoder_warmup_mae_loss", warm_up_loss)
         totals: dict[str, float] = {}
         for _ in range(gradient_steps):
             for key, value in self._update(batch_size).items():
@@ -449,18 +451,19 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
     def _amp(self) -> torch.autocast:
         return autocast(self.device.type, self.autocast_dtype)
 
-    def warm_up_encoder(self) -> None:
-        """The MAE-only updates of ``encoder_warmup_steps`` on replay (the prefill data), once, before RL."""
+    def warm_up_encoder(self) -> float | None:
+        """The MAE-only updates of ``encoder_warmup_steps`` on replay (the prefill data), once, before RL.
+
+        Returns the last update's MAE loss, or None when there was nothing left to do.
+        """
         todo = self.encoder_warmup_steps - self._encoder_updates
-        if todo <= 0:
-            return
-        loss = 0.0
+        loss = None
         for step in range(todo):
             batch = self.replay_buffer.sample(self.batch_size, self.batch_length)
             loss = self.encoder_step(batch.obs.flatten(0, 1))["mae_loss"]
             if self.verbose >= 1 and (step + 1) % 500 == 0:
                 print(f"encoder warm-up: {step + 1}/{todo} MAE updates, mae_loss {loss:.4f}")
-        self.logger.record("train/encoder_warmup_mae_loss", loss)
+        return loss
 
     def encoder_step(self, frames: torch.Tensor) -> dict[str, float]:
         """One MAE update on ``mae_batch_size`` of ``frames`` (N, 3, H, W), its learning rate warmed up over
