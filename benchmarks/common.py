@@ -62,6 +62,20 @@ def machine_info(packages: tuple[str, ...] = ("torch", "numpy", "mujoco", "gymna
     }
 
 
+def git_commit() -> str | None:
+    """The commit of the checkout the benchmark runs from (``+dirty`` when files differ from it), or None."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head.stdout.strip() + ("+dirty" if dirty else "")
+
+
 def command_line() -> str:
     """The command that ran this process, with the :data:`ENV_VARS` that were set, e.g. for a JSON report."""
     env = " ".join(f"{name}={shlex.quote(os.environ[name])}" for name in ENV_VARS if name in os.environ)

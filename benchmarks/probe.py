@@ -3,9 +3,9 @@
 For each target task a fixed downstream dataset is used (Meta-world: the transfer benchmark's scripted
 experts with weak and strong action noise; DMC: random actions), split by episode. The
 physical state of every frame (``info["state"]``) is recovered by replaying each episode's actions from
-its seed. For each setting and seed a fresh agent (``--size``, ``small`` by default) is fine-tuned for K updates on the training
-episodes exactly as during RL (:meth:`VMBRL3.update_world_model`, batch 16x50; the behavior is not
-trained: it changes none of the representations), then on the held-out episodes:
+its seed. For each setting and seed a fresh agent (``--size``, ``small`` by default) is fine-tuned for K
+updates on the training as during RL (:meth:`VMBRL3.update_world_model`, batch 16x50; the behavior is not trained: it changes
+none of the representations), then on the held-out episodes:
 
 - ``r2_<part>_<representation>``: held-out R^2 of a ridge regression from each representation (the MAE
   tokens, the embedding, the task-agnostic state (h_tf, z_tf), the task-conditional state (h, z)) to each
@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 import wrappers
-from benchmarks.common import StealMeter, command_line, machine_info, write_json
+from benchmarks.common import StealMeter, command_line, git_commit, machine_info, write_json
 from benchmarks.transfer import collect, episodes, evaluate, fill
 from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.buffers import SequenceReplayBuffer
@@ -365,6 +365,7 @@ def main() -> None:
         "command": command_line(),
         "description": __doc__.split("\n\n")[1].replace("\n", " "),
         "machine": machine_info(packages=("torch", "numpy", "mujoco", "dm-control", "metaworld")),
+        "commit": git_commit(),
         **steal.as_dict(),
         "seconds": round(time.perf_counter() - start, 1),
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
