@@ -4,8 +4,8 @@ For each target task a fixed downstream dataset is used (Meta-world: the transfe
 experts with weak and strong action noise; DMC: random actions), split by episode. The
 physical state of every frame (``info["state"]``) is recovered by replaying each episode's actions from
 its seed. For each setting and seed a fresh agent (``--size``, ``small`` by default) is fine-tuned for K
-updates on the training as during RL (:meth:`VMBRL3.update_world_model`, batch 16x50; the behavior is not trained: it changes
-none of the representations), then on the held-out episodes:
+updates on the training episodes as during RL (:meth:`VMBRL3.update_world_model`, batch 16x50; the
+behavior is not trained: it changes none of the representations), then on the held-out episodes:
 
 - ``r2_<part>_<representation>``: held-out R^2 of a ridge regression from each representation (the MAE
   tokens, the embedding, the task-agnostic state (h_tf, z_tf), the task-conditional state (h, z)) to each
