@@ -12,7 +12,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from vmbrl3_sb3.io import atomic_write
+from vmbrl3_sb3.common.io import atomic_write
 
 ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "MUJOCO_GL", "PYOPENGL_PLATFORM", "LP_NUM_THREADS")
 """Environment variables that change benchmark results; recorded when set."""

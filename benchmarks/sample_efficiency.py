@@ -60,8 +60,8 @@ from benchmarks.study_runner import (
     run_finished,
     steps_done,
 )
-from vmbrl3_sb3.plotting import Curve, bootstrap_band, figure, group_curves, load_curve, on_common_grid
-from vmbrl3_sb3.training import read_config, run_name
+from vmbrl3_sb3.app.plotting import Curve, bootstrap_band, figure, group_curves, load_curve, on_common_grid
+from vmbrl3_sb3.app.training import read_config, run_name
 
 RESULTS = Path(__file__).resolve().parent / "results"
 RUNS = Path(__file__).resolve().parent / "runs" / "sample_efficiency"
@@ -100,7 +100,7 @@ def planned_runs(tasks: list[str], variants: list[str], seeds: list[int]) -> lis
 
 def train_command(task: str, variant: str, seed: int, args: argparse.Namespace) -> list[str]:
     """The ``vmbrl3 train --resume`` command of one run."""
-    cmd = [sys.executable, "-m", "vmbrl3_sb3.cli", "train", "--env", task, "--variant", variant, "--seed", str(seed),
+    cmd = [sys.executable, "-m", "vmbrl3_sb3.app.cli", "train", "--env", task, "--variant", variant, "--seed", str(seed),
            "--size", args.size, "--steps", str(args.steps), "--log-dir", str(Path(args.runs_dir).resolve()),
            "--eval-freq", str(args.eval_freq), "--eval-episodes", str(args.eval_episodes),
            "--checkpoint-freq", str(args.eval_freq), "--device", "cpu", "--no-progress"]  # fmt: skip
@@ -328,7 +328,7 @@ def write_png(curves: list[Curve], tasks: dict[str, dict[str, Any]], path: Path,
               returns: Sequence[Curve] = ()) -> Path | None:  # fmt: skip
     """The curves (plotting.figure), then the ``returns`` in panels of their own, with each panel's target as a
     dashed line; None without curves."""
-    from vmbrl3_sb3.io import atomic_write_bytes
+    from vmbrl3_sb3.common.io import atomic_write_bytes
 
     if not curves:
         return None
@@ -445,7 +445,7 @@ def _check_tasks(parser: argparse.ArgumentParser, tasks: list[str]) -> None:
 def _check_hyperparams(parser: argparse.ArgumentParser, items: list[str]) -> None:
     if not items:
         return
-    from vmbrl3_sb3.hyperparams import parse_hyperparams
+    from vmbrl3_sb3.app.hyperparams import parse_hyperparams
 
     try:
         parsed = parse_hyperparams(items)

@@ -306,7 +306,7 @@ class Soak:
         a = self.args
         hyper = {"buffer_size": a.buffer_size, "learning_starts": a.learning_starts, "train_freq": a.train_freq,
                  "pretrain_gradient_steps": a.pretrain_gradient_steps}  # fmt: skip
-        cmd = [sys.executable, "-m", "vmbrl3_sb3.cli", "train", "--env", a.env, "--size", a.size, "--pretrained",
+        cmd = [sys.executable, "-m", "vmbrl3_sb3.app.cli", "train", "--env", a.env, "--size", a.size, "--pretrained",
                "none", "--eval-freq", "0", "--steps", str(TOTAL_STEPS), "--checkpoint-freq", str(a.checkpoint_freq),
                "--seed", str(a.seed), "--device", "cpu", "--log-dir", str(self.log_dir), "--no-progress"]  # fmt: skip
         for key, value in hyper.items():
@@ -318,7 +318,7 @@ class Soak:
     def resume_command(self) -> list[str]:
         # an import-path env (tests.envs:DotEnv) is named again: a run folder's is never imported on its own
         env = ["--env", self.args.env] if ":" in self.args.env else []
-        return [sys.executable, "-m", "vmbrl3_sb3.cli", "train", "--resume", str(self.run_dir), *env, "--no-progress"]
+        return [sys.executable, "-m", "vmbrl3_sb3.app.cli", "train", "--resume", str(self.run_dir), *env, "--no-progress"]
 
     def environment(self) -> dict[str, str]:
         env = dict(os.environ)

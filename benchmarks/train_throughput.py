@@ -10,7 +10,7 @@ The replay buffer holds random frames: speed does not depend on the pixels.
 latents), alternating updates in one run. ``--thp-compare`` times fresh processes with PyTorch's
 transparent-huge-page allocation off and on (``THP_MEM_ALLOC_ENABLE``; nothing turns it on), alternating;
 ``--autocast-compare`` alternates updates of one agent in float32 and under bf16 autocast (opt-in on the
-CPU). ``--malloc-compare`` times fresh processes with :mod:`vmbrl3_sb3.allocator` off and on (on by default:
+CPU). ``--malloc-compare`` times fresh processes with :mod:`vmbrl3_sb3.agent.allocator` off and on (on by default:
 the agent keeps freed memory, so updates stop page-faulting their activations in). ``--memory`` reports the
 replay bytes per stored frame against the raw 64x64x3 frame, and the peak RSS of a ``small`` agent whose
 100k-frame buffer is full, while it updates (in a fresh process, so that nothing else counts).
@@ -269,7 +269,7 @@ ENV_COMPARES = {
 def env_compare(name: str, size: str, reps: int, rounds: int = 2) -> dict:
     """Seconds per update in fresh processes with ``ENV_COMPARES[name]`` off and on, alternating ``rounds`` times.
 
-    ``thp``: PyTorch's transparent-huge-page allocation. ``malloc``: :mod:`vmbrl3_sb3.allocator` (big blocks
+    ``thp``: PyTorch's transparent-huge-page allocation. ``malloc``: :mod:`vmbrl3_sb3.agent.allocator` (big blocks
     from the heap, never trimmed); without it each update page-faults its big activations in afresh. Each
     probe also reports its minor page faults and system CPU seconds per update.
     """
@@ -349,7 +349,7 @@ def main() -> None:
     parser.add_argument("--autocast-compare", nargs="*", metavar="PRESET",
                         help="float32 vs bf16 autocast, alternating updates of one agent")
     parser.add_argument("--malloc-compare", nargs="*", metavar="PRESET",
-                        help="vmbrl3_sb3.allocator off vs on (fresh processes)")
+                        help="vmbrl3_sb3.agent.allocator off vs on (fresh processes)")
     parser.add_argument("--memory-probe", nargs=2, metavar=("PRESET", "FRAMES"), help=argparse.SUPPRESS)
     parser.add_argument("--time-probe", nargs=2, metavar=("PRESET", "REPS"), help=argparse.SUPPRESS)
     args = parser.parse_args()

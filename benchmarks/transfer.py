@@ -46,11 +46,11 @@ import torch
 import wrappers
 from benchmarks.common import StealMeter, command_line, machine_info, write_json
 from vmbrl3_sb3 import VMBRL3
-from vmbrl3_sb3.buffers import SequenceBatch, SequenceReplayBuffer
-from vmbrl3_sb3.collect import collect_dmc, collect_metaworld
-from vmbrl3_sb3.data import MANIFEST
-from vmbrl3_sb3.io import atomic_write_bytes
-from vmbrl3_sb3.world_model import VARIANTS
+from vmbrl3_sb3.agent.buffers import SequenceBatch, SequenceReplayBuffer
+from vmbrl3_sb3.agent.world_model import VARIANTS
+from vmbrl3_sb3.common.io import atomic_write_bytes
+from vmbrl3_sb3.pretraining.collect import collect_dmc, collect_metaworld
+from vmbrl3_sb3.pretraining.data import MANIFEST
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = Path(__file__).resolve().parent / "results"

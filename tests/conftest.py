@@ -20,10 +20,10 @@ import pytest  # noqa: E402
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory):
     """A stage-1+2 checkpoint of the tiny preset with random weights (the format, not the learning)."""
-    from vmbrl3_sb3.checkpoint import model_config, save_pretrained
+    from vmbrl3_sb3.agent.world_model import TaskAgnosticModel
+    from vmbrl3_sb3.common.checkpoint import model_config, save_pretrained
+    from vmbrl3_sb3.common.presets import get_preset
     from vmbrl3_sb3.nets.encoders import make_encoder
-    from vmbrl3_sb3.presets import get_preset
-    from vmbrl3_sb3.world_model import TaskAgnosticModel
 
     torch.manual_seed(123)
     preset = get_preset("tiny")

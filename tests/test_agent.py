@@ -119,7 +119,7 @@ def test_frozen_task_agnostic_model_is_bit_identical_after_learn(tiny_checkpoint
 
 
 def test_pretrained_weights_are_loaded(tiny_checkpoint):
-    from vmbrl3_sb3.checkpoint import load_pretrained
+    from vmbrl3_sb3.common.checkpoint import load_pretrained
 
     ckpt = load_pretrained(tiny_checkpoint)
     model = VMBRL3(DotEnv(), pretrained=tiny_checkpoint, **FAST)

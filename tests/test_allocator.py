@@ -1,4 +1,4 @@
-"""vmbrl3_sb3.allocator: with it, a big tensor allocated again after a free reuses its pages (few page faults)."""
+"""vmbrl3_sb3.agent.allocator: with it, a big tensor allocated again after a free reuses its pages (few page faults)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import pytest
 PROBE = r"""
 import json, resource
 import torch
-from vmbrl3_sb3.allocator import keep_freed_memory
+from vmbrl3_sb3.agent.allocator import keep_freed_memory
 applied = keep_freed_memory()
 x = torch.ones(16 * 2**20)  # 64 MB: over glibc's largest mmap threshold (32 MiB)
 def step():  # like an update: big temporaries, freed at the end

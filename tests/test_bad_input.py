@@ -15,9 +15,9 @@ import yaml
 from envs import DotEnv
 from gymnasium import spaces
 
-from vmbrl3_sb3.cli import main
-from vmbrl3_sb3.io import atomic_save_npz
-from vmbrl3_sb3.zoo import ZOO_DIR, sha256_of
+from vmbrl3_sb3.app.cli import main
+from vmbrl3_sb3.common.io import atomic_save_npz
+from vmbrl3_sb3.common.zoo import ZOO_DIR, sha256_of
 
 ROOT = Path(__file__).resolve().parent.parent
 DOT = "tests.envs:DotEnv"
@@ -201,7 +201,7 @@ def test_several_envs_with_a_non_vectorisable_env(capsys, tmp_path, monkeypatch)
     def workers_die(factories):
         raise EOFError
 
-    monkeypatch.setattr("vmbrl3_sb3.envs.SubprocVecEnv", workers_die)
+    monkeypatch.setattr("vmbrl3_sb3.app.envs.SubprocVecEnv", workers_die)
     _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--n-envs", "2"),
            f"--n-envs 2: {DOT} cannot be vectorised", "run with --n-envs 1")  # fmt: skip
     _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--n-envs", "0"),
@@ -230,7 +230,7 @@ def test_non_finite_reward_stops_with_the_checkpoint_intact(capsys, tmp_path):
 
 
 def test_disk_full_while_saving_keeps_the_previous_checkpoint(capsys, tmp_path, monkeypatch):
-    import vmbrl3_sb3.io
+    import vmbrl3_sb3.common.io
 
     real_replace = os.replace
 
@@ -239,7 +239,7 @@ def test_disk_full_while_saving_keeps_the_previous_checkpoint(capsys, tmp_path, 
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(dst))
         return real_replace(src, dst)
 
-    monkeypatch.setattr(vmbrl3_sb3.io.os, "replace", replace)
+    monkeypatch.setattr(vmbrl3_sb3.common.io.os, "replace", replace)
     argv = _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", "150", "--checkpoint-freq", "50")
     run = tmp_path / "runs" / RUN
     message = _error(capsys, argv, f"disk full while writing checkpoint {run / 'checkpoints' / 'step_000000100'}",
@@ -249,7 +249,7 @@ def test_disk_full_while_saving_keeps_the_previous_checkpoint(capsys, tmp_path, 
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.json", "step_000000050"]
     with zipfile.ZipFile(run / "checkpoints" / "step_000000050" / "model.zip") as zf:
         assert zf.testzip() is None
-    monkeypatch.setattr(vmbrl3_sb3.io.os, "replace", real_replace)
+    monkeypatch.setattr(vmbrl3_sb3.common.io.os, "replace", real_replace)
     assert main(["train", "--resume", str(run), "--env", DOT, "--no-progress"]) == 0
     assert json.loads((run / "checkpoints" / "latest.json").read_text())["num_timesteps"] == 150
 
@@ -258,7 +258,7 @@ def test_disk_full_anywhere_else_is_one_line(capsys, tmp_path, monkeypatch):
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp_path / "runs" / RUN / "config.yml"))
 
-    monkeypatch.setattr("vmbrl3_sb3.training._write_config", full)
+    monkeypatch.setattr("vmbrl3_sb3.app.training._write_config", full)
     _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", "10"),
            f"disk full while writing {tmp_path / 'runs' / RUN / 'config.yml'}", "free space, then start the run again")
 
@@ -353,7 +353,7 @@ def test_corrupt_run_config(capsys, tmp_path):
 def test_pretrained_checkpoint_without_config(capsys, tmp_path):
     from safetensors.torch import save_file
 
-    from vmbrl3_sb3.checkpoint import FORMAT
+    from vmbrl3_sb3.common.checkpoint import FORMAT
 
     path = tmp_path / "bare.safetensors"
     save_file({"encoder.w": torch.zeros(2)}, str(path), metadata={"format": FORMAT})
@@ -405,10 +405,10 @@ def test_read_only_output_folder_is_found_before_the_work(capsys, tmp_path, read
     def no_work(*args, **kwargs):
         raise AssertionError("the work ran before the output folder was checked")
 
-    monkeypatch.setattr("vmbrl3_sb3.evaluation.evaluate", no_work)
-    monkeypatch.setattr("vmbrl3_sb3.imagine.imagination_strip", no_work)
-    monkeypatch.setattr("vmbrl3_sb3.pretrain.Pretrainer._run_phase", no_work)
-    monkeypatch.setattr("vmbrl3_sb3.collect.collect_dmc", no_work)
+    monkeypatch.setattr("vmbrl3_sb3.app.evaluation.evaluate", no_work)
+    monkeypatch.setattr("vmbrl3_sb3.agent.imagine.imagination_strip", no_work)
+    monkeypatch.setattr("vmbrl3_sb3.pretraining.pretrain.Pretrainer._run_phase", no_work)
+    monkeypatch.setattr("vmbrl3_sb3.pretraining.collect.collect_dmc", no_work)
     eval_ = ["eval", "--model", str(agent_zip), "--env", DOT]
     for argv, flag in [([*eval_, "--json", str(read_only / "r.json")], "--json"),
                        ([*eval_, "--video", str(read_only / "r.mp4")], "--video"),
@@ -424,7 +424,7 @@ def test_read_only_output_folder_is_found_before_the_work(capsys, tmp_path, read
 
 
 def test_disk_full_on_a_run_without_checkpoints_names_the_file_and_no_resume(capsys, tmp_path, monkeypatch):
-    import vmbrl3_sb3.io
+    import vmbrl3_sb3.common.io
 
     real_replace = os.replace
 
@@ -433,7 +433,7 @@ def test_disk_full_on_a_run_without_checkpoints_names_the_file_and_no_resume(cap
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # as a full disk's write gives it: no file name
         return real_replace(src, dst)
 
-    monkeypatch.setattr(vmbrl3_sb3.io.os, "replace", replace)
+    monkeypatch.setattr(vmbrl3_sb3.common.io.os, "replace", replace)
     run = tmp_path / "runs" / RUN
     line = _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", "20",
                                  "--checkpoint-freq", "0"), f"disk full while writing {run / 'final_model.zip'}",

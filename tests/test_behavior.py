@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from vmbrl3_sb3.behavior import ActorCritic, lambda_return
+from vmbrl3_sb3.agent.behavior import ActorCritic, lambda_return
 from vmbrl3_sb3.nets.distributions import TanhNormal, TruncNormal, make_action_dist
 
 # ---------------------------------------------------------------- lambda_return

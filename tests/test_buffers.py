@@ -13,8 +13,8 @@ import pytest
 import torch as th
 from gymnasium import spaces
 
-from vmbrl3_sb3.buffers import SequenceBatch, SequenceReplayBuffer
-from vmbrl3_sb3.io import atomic_save_npz, atomic_write
+from vmbrl3_sb3.agent.buffers import SequenceBatch, SequenceReplayBuffer
+from vmbrl3_sb3.common.io import atomic_save_npz, atomic_write
 
 OBS = spaces.Box(0, 255, (3, 8, 8), np.uint8)
 ACT = spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -268,11 +268,11 @@ def test_bytes_per_frame_and_lazy_allocation():
     if not os.path.exists("/proc/self/statm"):
         pytest.skip("resident memory is read from /proc/self/statm")
     # In a fresh process: in this one, memory that earlier tests freed and the allocator kept
-    # (vmbrl3_sb3.allocator) would be handed out again and zeroed, committing its pages.
+    # (vmbrl3_sb3.agent.allocator) would be handed out again and zeroed, committing its pages.
     code = (
         "import numpy as np, os\n"
         "from gymnasium import spaces\n"
-        "from vmbrl3_sb3.buffers import SequenceReplayBuffer\n"
+        "from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer\n"
         "def rss():\n"
         "    return int(open('/proc/self/statm').read().split()[1]) * os.sysconf('SC_PAGE_SIZE')\n"
         "before = rss()\n"

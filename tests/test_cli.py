@@ -14,9 +14,9 @@ import torch
 import yaml
 from envs import DotEnv
 
-from vmbrl3_sb3.cli import main
-from vmbrl3_sb3.images import HEADER_HEIGHT, LABEL_WIDTH, MARK
-from vmbrl3_sb3.zoo import ZOO_DIR, sha256_of
+from vmbrl3_sb3.app.cli import main
+from vmbrl3_sb3.common.images import HEADER_HEIGHT, LABEL_WIDTH, MARK
+from vmbrl3_sb3.common.zoo import ZOO_DIR, sha256_of
 
 DOT = "tests.envs:DotEnv"
 RUN = "tests.envs-DotEnv_vmbrl3_s0"
@@ -208,7 +208,7 @@ def test_several_envs_run_in_subprocesses(tmp_path, capsys, monkeypatch):
     def workers_die(factories):
         raise EOFError
 
-    monkeypatch.setattr("vmbrl3_sb3.envs.SubprocVecEnv", workers_die)
+    monkeypatch.setattr("vmbrl3_sb3.app.envs.SubprocVecEnv", workers_die)
     _error(capsys, [*args, "--seed", "1", "--n-envs", "2"], f"--n-envs 2: {DOT} cannot be vectorised")
 
 
@@ -218,7 +218,7 @@ def test_several_envs_run_in_subprocesses(tmp_path, capsys, monkeypatch):
 def test_eval_writes_video_and_json(run, tmp_path, capsys):
     import imageio_ffmpeg
 
-    from vmbrl3_sb3.video import video_codec
+    from vmbrl3_sb3.app.video import video_codec
 
     video, result = tmp_path / "agent.mp4", tmp_path / "agent.json"
     argv = ["eval", "--model", str(run), "--env", DOT, "--episodes", "2", "--video", str(video)]
@@ -257,7 +257,7 @@ def test_plot_curves_and_table(run, tmp_path):
 
 
 def test_bootstrap_band_and_iqm():
-    from vmbrl3_sb3.plotting import bootstrap_band, interquartile_mean
+    from vmbrl3_sb3.app.plotting import bootstrap_band, interquartile_mean
 
     assert interquartile_mean([1, 2, 3, 4, 5, 6, 7, 100]) == pytest.approx(4.5)
     assert interquartile_mean([2.0]) == 2.0
@@ -321,7 +321,7 @@ def test_each_command_has_help_with_examples(command, capsys):
 
 
 def test_hyperparameters_are_parsed_as_yaml_and_checked():
-    from vmbrl3_sb3.hyperparams import parse_hyperparams
+    from vmbrl3_sb3.app.hyperparams import parse_hyperparams
 
     parsed = parse_hyperparams(["learning_rate=1e-4", "freeze_pretrained=false", "batch_size=8", "gamma=1",
                                 "policy_kwargs={}", "pretrained=null"])  # fmt: skip
@@ -374,7 +374,7 @@ def test_debug_shows_the_traceback():
 
 
 def test_collect_then_pretrain_through_the_cli(tmp_path):
-    from vmbrl3_sb3.checkpoint import load_pretrained
+    from vmbrl3_sb3.common.checkpoint import load_pretrained
 
     videos, out = tmp_path / "videos", tmp_path / "tiny.safetensors"
     assert main(["collect", "dmc", "--out", str(videos), "--tasks", "cheetah-run", "--episodes-per-task", "2",
@@ -388,7 +388,7 @@ def test_collect_then_pretrain_through_the_cli(tmp_path):
 
 
 def test_a_variant_has_one_color_in_every_panel():
-    from vmbrl3_sb3.plotting import Curve, figure
+    from vmbrl3_sb3.app.plotting import Curve, figure
 
     def curve(env, variant):
         return Curve(Path("."), env, variant, 0, np.array([0.0, 10.0]), np.array([0.0, 1.0]), "return")
@@ -403,7 +403,7 @@ def test_a_variant_has_one_color_in_every_panel():
 
 def test_a_run_without_pre_trained_weights_warns_once_in_one_line(tmp_path):
     """What a user sees: one ``vmbrl3: warning: ...`` line, not a Python warning with a file path, nor two."""
-    code = ("import sys\nfrom vmbrl3_sb3.cli import main\n"
+    code = ("import sys\nfrom vmbrl3_sb3.app.cli import main\n"
             f"sys.exit(main(['train', '--env', 'tests.envs:DotEnv', '--pretrained', 'none', *{TINY!r}, '--steps', "
             f"'10', '--eval-freq', '0', '--checkpoint-freq', '0', '--log-dir', {str(tmp_path)!r}]))")  # fmt: skip
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,

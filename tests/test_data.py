@@ -11,9 +11,15 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from vmbrl3_sb3.collect import add_collect_arguments, collect_dmc, collect_metaworld, run_collect, scripted_actions
-from vmbrl3_sb3.data import FrameDataset, SequenceDataset, VideoFolder
-from vmbrl3_sb3.io import atomic_save_npz
+from vmbrl3_sb3.common.io import atomic_save_npz
+from vmbrl3_sb3.pretraining.collect import (
+    add_collect_arguments,
+    collect_dmc,
+    collect_metaworld,
+    run_collect,
+    scripted_actions,
+)
+from vmbrl3_sb3.pretraining.data import FrameDataset, SequenceDataset, VideoFolder
 
 CAMERAS = ["corner2", "topview"]
 pytestmark = pytest.mark.filterwarnings("ignore:Constant.*may be too high")  # metaworld's scripted policies

@@ -9,9 +9,9 @@ import pytest
 import yaml
 from loopback import refused_url, send, serve
 
-from vmbrl3_sb3.cli import main
-from vmbrl3_sb3.download import DownloadError, download
-from vmbrl3_sb3.zoo import resolve_pretrained, sha256_of
+from vmbrl3_sb3.app.cli import main
+from vmbrl3_sb3.common.download import DownloadError, download
+from vmbrl3_sb3.common.zoo import resolve_pretrained, sha256_of
 
 PAYLOAD = bytes(range(256)) * 4096  # 1 MiB
 SHA = hashlib.sha256(PAYLOAD).hexdigest()

@@ -13,9 +13,9 @@ from envs import DotEnv
 from stable_baselines3 import SAC
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from vmbrl3_sb3.checkpoint import load_pretrained
+from vmbrl3_sb3.common.checkpoint import load_pretrained
+from vmbrl3_sb3.common.presets import get_preset
 from vmbrl3_sb3.nets.encoders import make_encoder
-from vmbrl3_sb3.presets import get_preset
 from wrappers.encoder import MAEFeatures, VecMAEFeatures
 
 

@@ -7,10 +7,10 @@ import dataclasses
 import pytest
 import torch
 
+from vmbrl3_sb3.common.presets import PRESETS
 from vmbrl3_sb3.nets.common import param_count
 from vmbrl3_sb3.nets.encoders import ENCODER_KINDS, Encoder, make_encoder
 from vmbrl3_sb3.nets.mae import MaskedAutoencoder, random_masking
-from vmbrl3_sb3.presets import PRESETS
 
 TINY = PRESETS["tiny"]
 MAE_KINDS = ("conv_mae", "mae")

@@ -6,9 +6,9 @@ import pytest
 import yaml
 
 from vmbrl3_sb3 import VMBRL3
-from vmbrl3_sb3.collect import collect_metaworld
-from vmbrl3_sb3.pretrain import main as pretrain_main
-from vmbrl3_sb3.zoo import ZOO_DIR, resolve_pretrained, sha256_of
+from vmbrl3_sb3.common.zoo import ZOO_DIR, resolve_pretrained, sha256_of
+from vmbrl3_sb3.pretraining.collect import collect_metaworld
+from vmbrl3_sb3.pretraining.pretrain import main as pretrain_main
 
 pytestmark = pytest.mark.filterwarnings("ignore:Constant.*may be too high")
 

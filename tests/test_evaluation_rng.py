@@ -5,7 +5,7 @@ import torch
 from envs import DotEnv
 
 from vmbrl3_sb3 import VMBRL3
-from vmbrl3_sb3.imagine import imagination_strip
+from vmbrl3_sb3.agent.imagine import imagination_strip
 
 
 def test_the_imagination_strip_leaves_the_training_rng_as_it_was():

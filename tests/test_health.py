@@ -14,7 +14,7 @@ from envs import DotEnv
 from stable_baselines3.common.logger import Logger
 
 from vmbrl3_sb3 import VMBRL3
-from vmbrl3_sb3.health import NonFiniteError, NumericalGuard
+from vmbrl3_sb3.agent.health import NonFiniteError, NumericalGuard
 
 FAST = dict(size="tiny", learning_starts=100, batch_size=4, batch_length=16, pretrain_gradient_steps=2,
             buffer_size=5_000, mae_batch_size=32)
@@ -71,7 +71,7 @@ def test_non_finite_step_is_skipped_bit_identical(bad, caplog):
         loss = _loss(net)
     else:
         loss = _loss(net) + torch.tensor(float("nan"))
-    with caplog.at_level(logging.WARNING, logger="vmbrl3_sb3.health"):
+    with caplog.at_level(logging.WARNING, logger="vmbrl3_sb3.agent.health"):
         norm = guard.step("world_model", opt, loss, net.parameters(), clip=100.0)
     if bad == "nan_grad":
         handle.remove()
@@ -176,7 +176,7 @@ def test_agent_nan_reward_head_stops_learn_with_weights_intact(caplog):
     agent = _agent()
     _nan_reward_head(agent, lambda: True)
     before = _guarded_state(agent)
-    with caplog.at_level(logging.WARNING, logger="vmbrl3_sb3.health"):
+    with caplog.at_level(logging.WARNING, logger="vmbrl3_sb3.agent.health"):
         with pytest.raises(NonFiniteError, match=r"5 updates in a row.*world_model"):
             agent.learn(400)
     _assert_state_equal(before, _guarded_state(agent))
@@ -200,7 +200,7 @@ def test_agent_skips_a_few_bad_updates_and_goes_on(caplog):
             calls["n"] += 1
 
     agent._update = counted
-    with caplog.at_level(logging.WARNING, logger="vmbrl3_sb3.health"):
+    with caplog.at_level(logging.WARNING, logger="vmbrl3_sb3.agent.health"):
         agent.learn(130)
     assert calls["n"] >= 4
     _assert_state_equal(snapshots[0], snapshots[2])

@@ -11,9 +11,9 @@ from envs import DotEnv
 from fake_hub import fake_hub
 from loopback import refused_url
 
-from vmbrl3_sb3.cli import main
-from vmbrl3_sb3.hub import HubError, pull, push
-from vmbrl3_sb3.zoo import resolve_pretrained, sha256_of
+from vmbrl3_sb3.app.cli import main
+from vmbrl3_sb3.app.hub import HubError, pull, push
+from vmbrl3_sb3.common.zoo import resolve_pretrained, sha256_of
 
 pytest.importorskip("huggingface_hub")
 REPO = "someone/vmbrl3-tiny"

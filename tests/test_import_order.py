@@ -60,8 +60,8 @@ def loaded_after(code: str) -> list[str]:
     [
         "import wrappers",
         "import vmbrl3_sb3",
-        "import vmbrl3_sb3.behavior",
-        "from vmbrl3_sb3.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass",
+        "import vmbrl3_sb3.agent.behavior",
+        "from vmbrl3_sb3.app.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass",
     ],
     ids=["wrappers", "vmbrl3_sb3", "behavior", "cli-help"],
 )

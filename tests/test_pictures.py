@@ -7,9 +7,9 @@ import torch
 from envs import DotEnv
 
 from vmbrl3_sb3 import VMBRL3
-from vmbrl3_sb3.image_callback import ImageLogCallback
-from vmbrl3_sb3.images import HEADER_HEIGHT, LABEL_WIDTH, MARK
-from vmbrl3_sb3.imagine import error_frames, make_strip
+from vmbrl3_sb3.agent.image_callback import ImageLogCallback
+from vmbrl3_sb3.agent.imagine import error_frames, make_strip
+from vmbrl3_sb3.common.images import HEADER_HEIGHT, LABEL_WIDTH, MARK
 
 TINY = {"size": "tiny", "learning_starts": 100, "batch_size": 4, "batch_length": 16, "pretrain_gradient_steps": 1,
         "mae_batch_size": 16, "buffer_size": 2000}  # fmt: skip

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import yaml
 
-from vmbrl3_sb3.aggregate import BAND_LABEL, bootstrap_band, iqm_with_ci
-from vmbrl3_sb3.cli import main
-from vmbrl3_sb3.io import atomic_save_npz
-from vmbrl3_sb3.plotting import figure, find_runs, load_curve
-from vmbrl3_sb3.training import RUN_FORMAT
+from vmbrl3_sb3.app.aggregate import BAND_LABEL, bootstrap_band, iqm_with_ci
+from vmbrl3_sb3.app.cli import main
+from vmbrl3_sb3.app.plotting import figure, find_runs, load_curve
+from vmbrl3_sb3.app.training import RUN_FORMAT
+from vmbrl3_sb3.common.io import atomic_save_npz
 
 
 def _run(folder, env, variant, seed, scores, successes=False):

@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 import torch
 
-from vmbrl3_sb3.checkpoint import load_pretrained
-from vmbrl3_sb3.collect import collect_metaworld
-from vmbrl3_sb3.io import atomic_save_npz
+from vmbrl3_sb3.agent.world_model import TaskAgnosticModel
+from vmbrl3_sb3.common.checkpoint import load_pretrained
+from vmbrl3_sb3.common.io import atomic_save_npz
+from vmbrl3_sb3.common.presets import get_preset
 from vmbrl3_sb3.nets.encoders import make_encoder
-from vmbrl3_sb3.presets import get_preset
-from vmbrl3_sb3.pretrain import PretrainConfig, _param_hash, main, pretrain
-from vmbrl3_sb3.world_model import TaskAgnosticModel
+from vmbrl3_sb3.pretraining.collect import collect_metaworld
+from vmbrl3_sb3.pretraining.pretrain import PretrainConfig, _param_hash, main, pretrain
 
 pytestmark = pytest.mark.filterwarnings("ignore:Constant.*may be too high")  # metaworld's scripted policies
 FAST = ["--size", "tiny", "--seq-len", "8", "--batch-size1", "8", "--batch-size2", "2", "--eval-batches", "1"]
@@ -85,7 +85,7 @@ def test_collect_then_pretrain(metaworld_dir: Path, tmp_path: Path) -> None:
     assert data["videos"] == 4 and data["frames"] == 4 * 16 and data["tasks"] == ["reach"]
     assert data["cameras"] == ["corner2", "corner3"] and data["held_out_tasks"] == ["drawer-open"]
     assert data["split"]["val_videos"] == 2  # both cameras of the held-out rollout
-    assert "vmbrl3_sb3.pretrain" in info["command"] and "--steps 3" in info["command"]
+    assert "vmbrl3_sb3.pretraining.pretrain" in info["command"] and "--steps 3" in info["command"]
     assert (tmp_path / "logs" / "mae_recon.png").is_file()
     assert (tmp_path / "logs" / "open_loop.png").is_file()
     assert any(p.name.startswith("events.out.tfevents") for p in (tmp_path / "logs").iterdir())
@@ -143,7 +143,7 @@ def test_longer_rerun_continues(squares: Path, tmp_path: Path) -> None:
 def test_ctrl_c_saves_state(squares: Path, tmp_path: Path) -> None:
     """The first SIGINT stops after the current step with the training state saved; a rerun resumes."""
     out = tmp_path / "sig.safetensors"
-    cmd = [sys.executable, "-m", "vmbrl3_sb3.pretrain", "--data", str(squares), "--out", str(out), "--stage", "1",
+    cmd = [sys.executable, "-m", "vmbrl3_sb3.pretraining.pretrain", "--data", str(squares), "--out", str(out), "--stage", "1",
            "--steps", "100000", "--log-every", "5", "--log-dir", str(tmp_path / "logs"), *FAST]  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -161,8 +161,8 @@ def test_ctrl_c_saves_state(squares: Path, tmp_path: Path) -> None:
 
 def test_sigterm_to_vmbrl3_pretrain_exits_143_with_a_resumable_state(squares, tmp_path, monkeypatch, capsys):
     """In stage 2, so that stage 1's end is in the state too; the rerun finishes from it."""
-    from vmbrl3_sb3.cli import main as cli
-    from vmbrl3_sb3.pretrain import Pretrainer
+    from vmbrl3_sb3.app.cli import main as cli
+    from vmbrl3_sb3.pretraining.pretrain import Pretrainer
 
     update, sent = Pretrainer._update, []
 
@@ -200,7 +200,7 @@ def test_ddp_two_processes(metaworld_dir: Path, tmp_path: Path) -> None:
     """torchrun with 2 CPU processes (gloo): both ranks end with the same parameters, only rank 0 writes."""
     out, dump = tmp_path / "ddp.safetensors", tmp_path / "dump"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "vmbrl3_sb3.pretrain", "--data", str(metaworld_dir), "--out", str(out), "--steps", "3",
+           "-m", "vmbrl3_sb3.pretraining.pretrain", "--data", str(metaworld_dir), "--out", str(out), "--steps", "3",
            "--log-dir", str(tmp_path / "logs"), "--debug-dump", str(dump), "--checkpoint-every", "2",
            *FAST]  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -220,7 +220,7 @@ def test_ddp_two_processes(metaworld_dir: Path, tmp_path: Path) -> None:
 
 
 def test_cli_help_and_errors(squares: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    result = subprocess.run([sys.executable, "-m", "vmbrl3_sb3.pretrain", "--help"], capture_output=True, text=True)
+    result = subprocess.run([sys.executable, "-m", "vmbrl3_sb3.pretraining.pretrain", "--help"], capture_output=True, text=True)
     assert result.returncode == 0 and "--interleave" in result.stdout and "torchrun" in result.stdout
     out = str(tmp_path / "x.safetensors")
     for args, message in [

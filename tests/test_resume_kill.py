@@ -17,9 +17,9 @@ import pytest
 import torch
 import yaml
 
-from vmbrl3_sb3.buffers import SequenceReplayBuffer
-from vmbrl3_sb3.cli import main
-from vmbrl3_sb3.run_folder import LOCK
+from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer
+from vmbrl3_sb3.app.cli import main
+from vmbrl3_sb3.app.run_folder import LOCK
 
 ROOT = Path(__file__).resolve().parent.parent
 RUN = "tests.envs-DotEnv_scratch_s0"  # --pretrained none: a scratch run
@@ -108,7 +108,7 @@ def _signal_after_checkpoint(tmp_path: Path, sig: int, n_envs: int = 1) -> int:
     log_dir, run_dir = tmp_path / "runs", tmp_path / "runs" / RUN
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": path}  # this checkout, not another install
-    args = [sys.executable, "-m", "vmbrl3_sb3.cli", "train", *TINY, "--steps", "400", "--checkpoint-freq", "100",
+    args = [sys.executable, "-m", "vmbrl3_sb3.app.cli", "train", *TINY, "--steps", "400", "--checkpoint-freq", "100",
             "--log-dir", str(log_dir), "--n-envs", str(n_envs)]  # fmt: skip
     pointer = run_dir / "checkpoints" / "latest.json"
     with open(tmp_path / "train.log", "wb") as out:

@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from vmbrl3_sb3.cli import main
-from vmbrl3_sb3.rl_zoo import rl_zoo_hyperparams, write_rl_zoo_hyperparams
-from vmbrl3_sb3.zoo import hyperparams, zoo_arguments
+from vmbrl3_sb3.app.cli import main
+from vmbrl3_sb3.app.rl_zoo import rl_zoo_hyperparams, write_rl_zoo_hyperparams
+from vmbrl3_sb3.common.zoo import hyperparams, zoo_arguments
 
 pytest.importorskip("rl_zoo3")
 TESTS = Path(__file__).resolve().parent

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from vmbrl3_sb3.cli import main
-from vmbrl3_sb3.run_folder import LOCK, RunLock
+from vmbrl3_sb3.app.cli import main
+from vmbrl3_sb3.app.run_folder import LOCK, RunLock
 
 ROOT = Path(__file__).resolve().parent.parent
 DOT = "tests.envs:DotEnv"
@@ -133,7 +133,7 @@ def test_a_run_folder_env_import_path_is_never_imported_alone(run, tmp_path, mon
 
 
 def test_a_second_writer_is_refused_naming_the_holder_and_the_lock_goes_with_it(run, capsys):
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom vmbrl3_sb3.run_folder import RunLock\n"
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom vmbrl3_sb3.app.run_folder import RunLock\n"
                                f"RunLock({str(run)!r}).acquire()\nprint('held', flush=True)\ntime.sleep(120)"],
                               cwd=ROOT, stdout=subprocess.PIPE, text=True)  # fmt: skip
     try:

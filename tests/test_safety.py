@@ -1,7 +1,7 @@
 """Loading files from strangers never runs their code; broken files give one clear error naming them.
 
-The ``VMBRL3.load`` tests run once the agent's ``save``/``load`` use :mod:`vmbrl3_sb3.safe_zip`
-(skipped before that); the rest test :mod:`vmbrl3_sb3.safe_zip` and the other loaders directly.
+The ``VMBRL3.load`` tests run once the agent's ``save``/``load`` use :mod:`vmbrl3_sb3.agent.safe_zip`
+(skipped before that); the rest test :mod:`vmbrl3_sb3.agent.safe_zip` and the other loaders directly.
 """
 
 from __future__ import annotations
@@ -26,13 +26,13 @@ from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from vmbrl3_sb3 import VMBRL3, safe_zip
-from vmbrl3_sb3.buffers import SequenceReplayBuffer
-from vmbrl3_sb3.checkpoint import load_pretrained
+from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer
+from vmbrl3_sb3.common.checkpoint import load_pretrained
 
 FAST = dict(size="tiny", learning_starts=100, batch_size=4, batch_length=16, pretrain_gradient_steps=2,
             buffer_size=5_000, mae_batch_size=32)
 WIRED = "load" in VMBRL3.__dict__ and "save" in VMBRL3.__dict__
-needs_wiring = pytest.mark.skipif(not WIRED, reason="VMBRL3.save/load do not use vmbrl3_sb3.safe_zip yet")
+needs_wiring = pytest.mark.skipif(not WIRED, reason="VMBRL3.save/load do not use vmbrl3_sb3.agent.safe_zip yet")
 
 
 class Payload:

@@ -119,11 +119,11 @@ def test_aggregation_frames_to_target_and_ratio(tmp_path, capsys):
 def test_pace_per_thread_count():
     """Wall time per agent step for each OMP_NUM_THREADS; a stopped invocation that redid work adds seconds only."""
     invocations = [
-        {"command": "OMP_NUM_THREADS=1 python -m vmbrl3_sb3.cli train", "wall_seconds": 100.0, "steps_before": 0,
+        {"command": "OMP_NUM_THREADS=1 python -m vmbrl3_sb3.app.cli train", "wall_seconds": 100.0, "steps_before": 0,
          "steps_after": 1000},
-        {"command": "OMP_NUM_THREADS=2 python -m vmbrl3_sb3.cli train", "wall_seconds": 60.0, "steps_before": 1000,
+        {"command": "OMP_NUM_THREADS=2 python -m vmbrl3_sb3.app.cli train", "wall_seconds": 60.0, "steps_before": 1000,
          "steps_after": 2000},
-        {"command": "OMP_NUM_THREADS=2 python -m vmbrl3_sb3.cli train", "wall_seconds": 10.0, "steps_before": 2000,
+        {"command": "OMP_NUM_THREADS=2 python -m vmbrl3_sb3.app.cli train", "wall_seconds": 10.0, "steps_before": 2000,
          "steps_after": 2000},
     ]  # fmt: skip
     one, two = pace(invocations, 4000)
@@ -192,7 +192,7 @@ def test_tiny_study_stops_at_time_limit_resumes_and_skips_finished(tmp_path, tin
     assert scratch["frames_to_target"] is not None and scratch["sample_efficiency_ratio"] == pytest.approx(1.0)
     for run in report["runs"]:
         assert run["complete"] and run["steps_done"] == 200 and run["last_exit_code"] == 0 and run["wall_seconds"] > 0
-        assert "OMP_NUM_THREADS=1 python -m vmbrl3_sb3.cli train" in run["train_command"]
+        assert "OMP_NUM_THREADS=1 python -m vmbrl3_sb3.app.cli train" in run["train_command"]
         assert [(p["threads"], p["invocations"], p["steps"]) for p in run["pace"]] == [(1, run["invocations"], 200)]
     logs = {p.name: p.read_bytes() for p in (runs / "logs").iterdir()}
     assert b"final model:" in logs[f"{first}.log"] and b"final model:" in logs[f"{second}.log"]
@@ -473,7 +473,7 @@ def test_success_rate_task_also_summarized_by_return(tmp_path, capsys):
 
 
 def test_load_curve_picks_a_metric_and_says_when_it_cannot(tmp_path):
-    from vmbrl3_sb3.plotting import load_curve
+    from vmbrl3_sb3.app.plotting import load_curve
 
     _run(tmp_path, "MW-drawer-open", "scratch", 0, [0.2, 0.4], True, True, returns=[10.0, 30.0])
     _run(tmp_path, "DMC-cheetah-run", "scratch", 0, [5.0, 7.0], True, False)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from benchmarks import transfer
-from vmbrl3_sb3.buffers import SequenceReplayBuffer
+from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer
 
 TASK = "DMC-cartpole-balance"  # 1-dim actions
 

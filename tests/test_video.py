@@ -8,7 +8,7 @@ from gymnasium.wrappers import RecordVideo
 from stable_baselines3.common.vec_env import DummyVecEnv, VecVideoRecorder
 
 import wrappers  # noqa: F401  (registers the ids)
-from vmbrl3_sb3.video import VideoRecorder, video_codec
+from vmbrl3_sb3.app.video import VideoRecorder, video_codec
 
 
 def frames_in(path) -> int:

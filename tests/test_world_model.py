@@ -5,9 +5,9 @@ import math
 import pytest
 import torch
 
+from vmbrl3_sb3.agent.world_model import TaskAgnosticModel, WorldModel
+from vmbrl3_sb3.common.presets import get_preset
 from vmbrl3_sb3.nets.rssm import RSSM, State, categorical_kl, kl_balance_loss
-from vmbrl3_sb3.presets import get_preset
-from vmbrl3_sb3.world_model import TaskAgnosticModel, WorldModel
 
 TINY = get_preset("tiny")
 L, D, A = 64, TINY.mae_width, 2

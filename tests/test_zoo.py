@@ -7,8 +7,8 @@ import yaml
 from envs import DotEnv
 
 from vmbrl3_sb3 import VMBRL3
-from vmbrl3_sb3.checkpoint import load_pretrained
-from vmbrl3_sb3.zoo import hyperparams, locate, registry, resolve_pretrained, sha256_of
+from vmbrl3_sb3.common.checkpoint import load_pretrained
+from vmbrl3_sb3.common.zoo import hyperparams, locate, registry, resolve_pretrained, sha256_of
 
 
 @pytest.fixture
@@ -88,7 +88,7 @@ def test_shipped_registry_entries_are_complete():
 
 
 def test_the_shipped_checkpoint_loads_by_name():
-    from vmbrl3_sb3.checkpoint import load_pretrained
+    from vmbrl3_sb3.common.checkpoint import load_pretrained
 
     path = resolve_pretrained("metaworld-small")
     entry = registry()["metaworld-small"]
@@ -106,7 +106,7 @@ def test_the_shipped_checkpoint_loads_by_name():
 @pytest.mark.parametrize("name", ["metaworld-small-mae", "metaworld-small-cnn"])
 def test_the_encoder_ablation_checkpoints_load_by_name(name):
     """The ablation's mae / cnn checkpoints: their sha256, and an agent with that encoder takes their weights."""
-    from vmbrl3_sb3.checkpoint import load_pretrained
+    from vmbrl3_sb3.common.checkpoint import load_pretrained
 
     entry = registry()[name]
     path = resolve_pretrained(name)
@@ -145,7 +145,7 @@ def test_explicit_none_and_envs_without_an_id_train_from_scratch_and_say_so():
 
 
 def test_the_zoo_picks_the_checkpoint_of_the_size_preset():
-    from vmbrl3_sb3.zoo import zoo_arguments
+    from vmbrl3_sb3.common.zoo import zoo_arguments
 
     assert zoo_arguments("DMC-cheetah-run", {})["pretrained"] == "metaworld-small"
     assert zoo_arguments("DMC-cheetah-run", {"size": "tiny"})["pretrained"] == "metaworld-tiny"

@@ -7,7 +7,7 @@ __version__ = "0.1.0"
 
 def __getattr__(name: str):
     if name == "VMBRL3":
-        from vmbrl3_sb3.vmbrl3 import VMBRL3
+        from vmbrl3_sb3.agent.vmbrl3 import VMBRL3
 
         return VMBRL3
     raise AttributeError(name)

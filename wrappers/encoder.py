@@ -31,10 +31,10 @@ class FeatureEncoder:
     """
 
     def __init__(self, checkpoint: str | Path, output: str = "pooled", device: str = "auto") -> None:
-        from vmbrl3_sb3.checkpoint import load_pretrained
+        from vmbrl3_sb3.common.checkpoint import load_pretrained
+        from vmbrl3_sb3.common.presets import get_preset
+        from vmbrl3_sb3.common.zoo import resolve_pretrained
         from vmbrl3_sb3.nets.encoders import make_encoder
-        from vmbrl3_sb3.presets import get_preset
-        from vmbrl3_sb3.zoo import resolve_pretrained
 
         if output not in OUTPUTS:
             raise ValueError(f"output must be one of {OUTPUTS}, got {output!r}")

@@ -11,8 +11,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from vmbrl3_sb3.common.presets import SizePreset
 from vmbrl3_sb3.nets.encoders import Encoder, check_mask_ratio
-from vmbrl3_sb3.presets import SizePreset
 
 STRIDE = 16  # 4 stride-2 layers
 

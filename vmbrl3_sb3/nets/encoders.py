@@ -12,7 +12,7 @@ import abc
 import torch
 from torch import Tensor, nn
 
-from vmbrl3_sb3.presets import SizePreset
+from vmbrl3_sb3.common.presets import SizePreset
 
 # Pixels are scaled to [0, 1], then shifted and scaled by these fixed numbers so that inputs and
 # reconstruction targets are roughly zero-mean with unit-ish variance (a fixed std instead of

@@ -11,9 +11,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from vmbrl3_sb3.common.presets import SizePreset
 from vmbrl3_sb3.nets.common import init_linear, sincos_2d, transformer
 from vmbrl3_sb3.nets.encoders import Encoder, check_mask_ratio
-from vmbrl3_sb3.presets import SizePreset
 
 PATCH_SIZE = 8
 """The paper's patch: the conv stem's 3 stride-2 layers."""

@@ -1,0 +1,225 @@
+"""Environments for training and evaluation: ids or import paths -> gym envs and seeded VecEnvs.
+
+``make_env`` accepts a registered id (``DMC-cheetah-run``, ``MW-drawer-open``) or any ``gym.Env`` class or
+factory by import path (``package.module:EnvClass``); ``make_vec_env`` wraps K of them (``SubprocVecEnv``
+when K > 1) with Monitor, success tracking and per-episode seeding (so a resumed run resets its envs as an
+uninterrupted one would).
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib
+import inspect
+import os
+import signal
+import sys
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+
+from vmbrl3_sb3.common.stopping import STOP_SIGNALS
+
+
+def _import_env(spec: str) -> Callable[..., gym.Env]:
+    """``module:attr`` -> a ``gym.Env`` class or factory; the current folder is importable (as ``python -m``)."""
+    module_name, _, attr = spec.partition(":")
+    if not module_name or not attr:
+        raise ValueError(f"env import path {spec!r} must look like 'package.module:EnvClass'")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        if os.getcwd() in sys.path or "" in sys.path:
+            raise ValueError(f"cannot import {module_name!r} for --env {spec}: {err}") from err
+        sys.path.insert(0, os.getcwd())
+        return _import_env(spec)
+    try:
+        return functools.reduce(getattr, attr.split("."), module)
+    except AttributeError as err:
+        raise ValueError(f"--env {spec}: {module_name} has no {attr!r}") from err
+
+
+def parse_env_kwargs(pairs: list[str] | None) -> dict[str, Any]:
+    """``--env-kwargs`` as rl-zoo writes it, ``KEY:VALUE`` (or ``KEY=VALUE``) pairs -> a dict, values read as YAML.
+
+    >>> parse_env_kwargs(["size:84", "camera=corner"])
+    {'size': 84, 'camera': 'corner'}
+    """
+    import yaml
+
+    kwargs: dict[str, Any] = {}
+    for pair in pairs or []:
+        cut = min((i for i in (pair.find(":"), pair.find("=")) if i > 0), default=-1)
+        key, value = pair[:cut].strip(), pair[cut + 1 :]
+        if cut < 0 or not key.isidentifier():
+            raise ValueError(f"--env-kwargs {pair!r}: expected KEY:VALUE, e.g. --env-kwargs size:84 action_repeat:4")
+        try:
+            kwargs[key] = yaml.safe_load(value) if value.strip() else ""
+        except yaml.YAMLError as err:
+            raise ValueError(f"--env-kwargs {pair!r}: the value is not YAML ({err.problem})") from err
+    return kwargs
+
+
+def make_env(env_id: str, render_mode: str | None = None, env_kwargs: dict[str, Any] | None = None) -> gym.Env:
+    """A registered id (``DMC-cheetah-run``) or any ``gym.Env`` class/factory by import path (``pkg.mod:MyEnv``).
+
+    ``render_mode="rgb_array"`` is passed where the env takes it (for videos); ``env_kwargs`` always (``--env-kwargs``).
+    """
+    env_kwargs = dict(env_kwargs or {})
+    try:
+        return _make_env(env_id, render_mode, env_kwargs)
+    except TypeError as err:
+        if not env_kwargs or "argument" not in str(err):
+            raise
+        raise ValueError(f"--env-kwargs {env_kwargs}: {env_id} does not take them ({err}); pass only arguments "
+                         "of the env, e.g. --env-kwargs size:84") from err  # fmt: skip
+
+
+def _make_env(env_id: str, render_mode: str | None, env_kwargs: dict[str, Any]) -> gym.Env:
+    kwargs = {} if render_mode is None else {"render_mode": render_mode}
+    if ":" not in env_id:
+        import wrappers
+
+        return wrappers.make(env_id, **kwargs, **env_kwargs)
+    factory = _import_env(env_id)
+    try:
+        accepted = inspect.signature(factory).parameters
+    except (TypeError, ValueError):
+        accepted = {}
+    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in accepted.values())
+    env = factory(**{k: v for k, v in kwargs.items() if k in accepted or takes_any}, **env_kwargs)
+    if not isinstance(env, gym.Env):
+        raise ValueError(f"--env {env_id} made a {type(env).__name__}, not a gymnasium.Env")
+    return env
+
+
+def action_repeat_of(env: gym.Env) -> int:
+    """Simulator frames per agent step (``env.action_repeat``, else 1)."""
+    return int(getattr(env.unwrapped, "action_repeat", getattr(env, "action_repeat", 1)))
+
+
+class EnvError(ValueError):
+    """An exception the env itself raised in ``reset`` or ``step``, named with the env and where it raised."""
+
+
+class EnvErrors(gym.Wrapper):
+    """Re-raises any exception of the env's ``reset``/``step`` as :class:`EnvError` (a user error: one line from
+    the CLI) naming the env, the exception and the file and line it came from."""
+
+    def __init__(self, env: gym.Env, env_id: str) -> None:
+        super().__init__(env)
+        self.env_id = env_id
+
+    def _call(self, name: str, method: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+        try:
+            return method(*args, **kwargs)
+        except EnvError:
+            raise
+        except Exception as err:  # whatever the env raises is the env's to fix
+            frames = traceback.extract_tb(err.__traceback__)
+            where = f" at {Path(frames[-1].filename).name}:{frames[-1].lineno}" if frames else ""
+            raise EnvError(f"the env {self.env_id} raised {type(err).__name__}: {err} in {name}(){where}; "
+                           "fix the env") from err  # fmt: skip
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict]:
+        return self._call("reset", self.env.reset, **kwargs)
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict]:
+        return self._call("step", self.env.step, action)
+
+
+class AnySuccess(gym.Wrapper):
+    """``info["is_success"]``: whether ``info["success"]`` (Meta-world) was true at any step of the episode.
+
+    SB3's ``EvalCallback`` reads ``is_success`` at the episode's end and records a success rate.
+    """
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict]:
+        self._success = False
+        return self.env.reset(**kwargs)
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if "success" in info:
+            self._success = self._success or bool(info["success"])
+            info = {**info, "is_success": self._success}
+        return obs, reward, terminated, truncated, info
+
+
+class SeededEpisodes(gym.Wrapper):
+    """Seeds every reset from ``(seed, index, episode)``, ignoring the seed passed to ``reset``.
+
+    ``next_episode`` is the index of the episode the next reset starts; a checkpoint stores it, so a resumed
+    run resets its envs as the uninterrupted run did (SB3's ``DummyVecEnv`` auto-resets without a seed).
+    """
+
+    def __init__(self, env: gym.Env, seed: int, index: int) -> None:
+        super().__init__(env)
+        self.base_seed, self.index, self.next_episode = int(seed), int(index), 0
+
+    def episode_seed(self, episode: int) -> int:
+        """The reset seed of episode ``episode``."""
+        return int(np.random.SeedSequence([self.base_seed, self.index, episode]).generate_state(1)[0])
+
+    def set_next_episode(self, episode: int) -> None:
+        """Make the next reset start episode ``episode``."""
+        self.next_episode = int(episode)
+
+    def get_next_episode(self) -> int:
+        """The index of the episode the next reset starts."""
+        return self.next_episode
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
+        seed = self.episode_seed(self.next_episode)
+        self.next_episode += 1
+        return self.env.reset(seed=seed, options=options)
+
+
+def monitored_env(env_id: str, seed: int | None = None, index: int = 0,
+                  env_kwargs: dict[str, Any] | None = None) -> gym.Env:  # fmt: skip
+    """``env_id`` with success tracking (:class:`AnySuccess`) in SB3's ``Monitor``; with ``seed`` its resets are
+    seeded per episode (:class:`SeededEpisodes`, env ``index`` of a vectorised set)."""
+    env: gym.Env = AnySuccess(EnvErrors(make_env(env_id, env_kwargs=env_kwargs), env_id))
+    if seed is not None:
+        env = SeededEpisodes(env, seed, index)
+    return Monitor(env)
+
+
+def _worker_env(env_id: str, seed: int | None, index: int, env_kwargs: dict[str, Any] | None = None) -> gym.Env:
+    """:func:`monitored_env` in a ``SubprocVecEnv`` worker, which ignores Ctrl-C and SIGTERM: the training process
+    handles them (it may train on to an episode boundary) and closes its workers (they also exit when it dies)."""
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
+    return monitored_env(env_id, seed, index, env_kwargs)
+
+
+def make_vec_env(env_id: str, n_envs: int = 1, seed: int | None = None,
+                 env_kwargs: dict[str, Any] | None = None) -> VecEnv:  # fmt: skip
+    """``n_envs`` monitored copies: ``DummyVecEnv`` for one, ``SubprocVecEnv`` (one process each) for more.
+
+    With ``seed``, every reset of env ``i`` is seeded from ``(seed, i, episode index)`` (:class:`SeededEpisodes`);
+    ``env_kwargs`` go to every copy.
+    """
+    if n_envs < 1:
+        raise ValueError(f"--n-envs must be at least 1, got {n_envs}")
+    if n_envs == 1:
+        return DummyVecEnv([functools.partial(monitored_env, env_id, seed, 0, env_kwargs)])
+    try:
+        return SubprocVecEnv([functools.partial(_worker_env, env_id, seed, i, env_kwargs) for i in range(n_envs)])
+    except (EOFError, ConnectionError, OSError) as err:
+        raise ValueError(
+            f"--n-envs {n_envs}: {env_id} cannot be vectorised: its worker processes died while starting "
+            f"({type(err).__name__}: {err}). The env must be buildable in a fresh process (a registered id or an "
+            "importable class, no state from the parent process); run with --n-envs 1, or see the workers' errors "
+            "above."
+        ) from err
+
+
+__all__ = ["AnySuccess", "EnvError", "EnvErrors", "SeededEpisodes", "action_repeat_of", "make_env", "make_vec_env",
+           "parse_env_kwargs"]

@@ -1,0 +1,201 @@
+"""``vmbrl3 eval``: returns, success rates and episode lengths of a trained agent, and a video of it.
+
+Episode ``k`` is reset with ``seed + k``, so an evaluation is reproducible; the agent acts with its policy's
+mode unless asked to sample (``--stochastic``), as SB3's ``evaluate_policy`` and rl-zoo's ``enjoy``. Meta-world
+counts an episode a success when ``info["success"]`` was true at any step. The video (H.264 mp4,
+:mod:`vmbrl3_sb3.app.video`) shows the episodes one after another at a watchable size: the env's ``render()``
+with ``render_mode="rgb_array"`` (256x256 for the DMC and Meta-world envs), or the observation scaled up
+(nearest neighbour) for envs that do not render.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from vmbrl3_sb3.app.envs import EnvErrors, make_env
+from vmbrl3_sb3.app.resume import latest_checkpoint
+from vmbrl3_sb3.app.training import FINAL_MODEL, find_run, run_env
+from vmbrl3_sb3.app.video import VideoRecorder
+from vmbrl3_sb3.common.io import atomic_write_bytes, check_writable
+from vmbrl3_sb3.common.validation import resolve_device
+
+VIDEO_SIZE = 256
+#: Loads of a run folder's newest model before giving up, when a training run prunes each one first.
+LOAD_TRIES = 5
+
+
+def resolve_model(path: str | Path) -> Path:
+    """A model zip from a path: the file itself (``.zip`` optional), or a run folder's final or newest model."""
+    path = Path(path)
+    if path.is_dir():
+        if (path / FINAL_MODEL).is_file():
+            return path / FINAL_MODEL
+        checkpoint = latest_checkpoint(path)
+        if checkpoint is None:
+            raise FileNotFoundError(f"{path} holds no {FINAL_MODEL} and no checkpoint")
+        return checkpoint / "model.zip"
+    if not path.is_file() and path.suffix != ".zip" and path.with_name(path.name + ".zip").is_file():
+        path = path.with_name(path.name + ".zip")
+    if not path.is_file():
+        raise FileNotFoundError(f"no model at {path}")
+    return path
+
+
+def _channel_first(shape: tuple[int, ...]) -> tuple[int, ...]:
+    return shape if len(shape) == 3 and shape[0] == 3 else (shape[-1], *shape[:-1])
+
+
+def check_fits(model: Any, env: gym.Env, model_path: Path, env_id: str) -> None:
+    """A ValueError unless ``env``'s observations and actions have the shapes ``model`` was trained on."""
+    trained, given = tuple(model.observation_space.shape), _channel_first(tuple(env.observation_space.shape))
+    if trained != given:
+        raise ValueError(f"{model_path} was trained on {trained[1]}x{trained[2]} observations, but {env_id} gives "
+                         f"{given[1]}x{given[2]}; use the env (and frame size) it was trained on")  # fmt: skip
+    if tuple(model.action_space.shape) != tuple(env.action_space.shape):
+        raise ValueError(f"{model_path} acts with {model.action_space.shape} actions, but {env_id} takes "
+                         f"{env.action_space.shape}")  # fmt: skip
+
+
+def load_for_env(model_path: str | Path, env_id: str | None = None, device: str = "auto",
+                 render_mode: str | None = None, env_kwargs: dict[str, Any] | None = None,
+                 ) -> tuple[Any, gym.Env, str]:  # fmt: skip
+    """The model, a fitting env and the env id.
+
+    ``env_id`` defaults to the one in the run's config.yml, which must then be a registered id
+    (:func:`~vmbrl3_sb3.app.training.run_env`); ``env_kwargs`` to the run's ``--env-kwargs`` whenever the env is the
+    run's own.
+    """
+    from vmbrl3_sb3.agent.vmbrl3 import VMBRL3
+
+    resolve_device(device, "--device")
+    path = resolve_model(model_path)
+    run = find_run(path)
+    if env_id is None:
+        if run is None:
+            raise ValueError(f"pass --env: {path} has no run config.yml beside it to take the env id from")
+        env_id = run_env(run[0].get("env"), run[1], None)
+    if env_kwargs is None and run is not None and run[0].get("env") == env_id:
+        env_kwargs = run[0]["settings"].get("env_kwargs") or {}
+    env = EnvErrors(make_env(env_id, render_mode=render_mode, env_kwargs=env_kwargs), env_id)
+    try:
+        for _ in range(LOAD_TRIES - 1):
+            try:
+                model = VMBRL3.load(path, device=device)
+                break
+            except FileNotFoundError:  # a run folder whose training pruned this checkpoint meanwhile: its newest
+                newer = resolve_model(model_path) if Path(model_path).is_dir() else path
+                if newer == path:
+                    raise
+                path = newer
+        else:
+            model = VMBRL3.load(path, device=device)
+        check_fits(model, env, path, env_id)
+    except BaseException:
+        env.close()
+        raise
+    return model, env, env_id
+
+
+def video_frame(env: gym.Env, obs: np.ndarray, size: int = VIDEO_SIZE) -> np.ndarray:
+    """What the video shows now: ``env.render()`` when it renders RGB arrays, else ``obs`` scaled up to ``size``."""
+    if getattr(env, "render_mode", None) == "rgb_array":
+        frame = env.render()
+        if frame is not None:
+            return np.asarray(frame, dtype=np.uint8)
+    frame = np.asarray(obs, dtype=np.uint8)
+    if frame.shape[0] == 3 and frame.shape[-1] != 3:
+        frame = frame.transpose(1, 2, 0)
+    scale = max(1, math.ceil(size / frame.shape[0]))
+    return np.repeat(np.repeat(frame, scale, axis=0), scale, axis=1)
+
+
+def evaluate(model: Any, env: gym.Env, episodes: int = 10, deterministic: bool = True, seed: int = 0,
+             recorder: VideoRecorder | None = None, progress: bool = False) -> dict[str, Any]:  # fmt: skip
+    """Run ``episodes`` episodes; returns, lengths and (where the env reports ``success``) successes.
+
+    :param deterministic: act with the policy's mode (the default, as SB3's ``evaluate_policy``), else sample.
+    :param recorder: a video that gets every frame (the reset frame, then one per step).
+    :param progress: print a line per finished episode to stderr (return, length, video frames so far).
+    """
+    if episodes < 1:
+        raise ValueError(f"--episodes must be positive, got {episodes}")
+    torch.manual_seed(seed)
+    returns, lengths, successes = [], [], []
+    reports_success = False
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        state, total, length, success, done = None, 0.0, 0, False, False
+        if recorder is not None:
+            recorder.add(video_frame(env, obs))
+        while not done:
+            action, state = model.predict(obs, state, np.array([length == 0]), deterministic=deterministic)
+            obs, reward, terminated, truncated, info = env.step(action)
+            total, length, done = total + float(reward), length + 1, bool(terminated or truncated)
+            if "success" in info:
+                reports_success, success = True, success or bool(info["success"])
+            if recorder is not None:
+                recorder.add(video_frame(env, obs))
+        returns.append(total)
+        lengths.append(length)
+        successes.append(success)
+        if progress:
+            video = f", video {recorder.frames} frames" if recorder is not None else ""
+            print(f"episode {episode + 1}/{episodes}: return {total:.2f}, length {length}{video}", file=sys.stderr,
+                  flush=True)  # fmt: skip
+    return {
+        "episodes": episodes,
+        "deterministic": deterministic,
+        "seed": seed,
+        "mean_return": float(np.mean(returns)),
+        "std_return": float(np.std(returns)),
+        "returns": returns,
+        "mean_length": float(np.mean(lengths)),
+        "lengths": lengths,
+        "success_rate": float(np.mean(successes)) if reports_success else None,
+        "successes": successes if reports_success else None,
+    }
+
+
+def run_eval(model_path: str | Path, env_id: str | None = None, episodes: int = 10, deterministic: bool = True,
+             video: str | Path | None = None, json_path: str | Path | None = None, seed: int = 0,
+             device: str = "auto", env_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
+    """``vmbrl3 eval``: evaluate (deterministic by default), print a line per episode and a summary, and write the
+    video (H.264 mp4) and the JSON if asked."""
+    for path, flag in ((json_path, "--json"), (video, "--video")):
+        if path is not None:
+            check_writable(path, flag)  # before the episodes, not after them
+    render_mode = "rgb_array" if video is not None else None
+    model, env, env_id = load_for_env(model_path, env_id, device=device, render_mode=render_mode,
+                                      env_kwargs=env_kwargs)  # fmt: skip
+    try:
+        if video is None:
+            result = evaluate(model, env, episodes, deterministic, seed, progress=True)
+        else:
+            with VideoRecorder(video, float(env.metadata.get("render_fps") or 30)) as recorder:
+                result = evaluate(model, env, episodes, deterministic, seed, recorder, progress=True)
+    finally:
+        env.close()
+    result = {"env": env_id, "model": str(resolve_model(model_path)), **result,
+              "video": str(video) if video is not None else None}  # fmt: skip
+    line = (f"{env_id}: return {result['mean_return']:.2f} +- {result['std_return']:.2f} over {episodes} episode(s), "
+            f"length {result['mean_length']:.0f}")  # fmt: skip
+    if result["success_rate"] is not None:
+        line += f", success rate {100 * result['success_rate']:.0f}%"
+    print(line)
+    if video is not None:
+        print(f"video: {video} ({recorder.frames} frames, H.264)")
+    if json_path is not None:
+        atomic_write_bytes(json_path, (json.dumps(result, indent=2) + "\n").encode())
+        print(f"results: {json_path}")
+    return result
+
+
+__all__ = ["VideoRecorder", "check_fits", "evaluate", "load_for_env", "resolve_model", "run_eval", "video_frame"]
