@@ -41,9 +41,9 @@ import wrappers
 from benchmarks.common import StealMeter, command_line, git_commit, machine_info, write_json
 from benchmarks.transfer import collect, episodes, evaluate, fill
 from vmbrl3_sb3 import VMBRL3
-from vmbrl3_sb3.buffers import SequenceReplayBuffer
-from vmbrl3_sb3.collect import collect_dmc
-from vmbrl3_sb3.io import atomic_write_bytes
+from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer
+from vmbrl3_sb3.common.io import atomic_write_bytes
+from vmbrl3_sb3.pretraining.collect import collect_dmc
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = Path(__file__).resolve().parent / "results"

@@ -7,7 +7,7 @@ import pytest
 
 from benchmarks import probe
 from benchmarks.transfer import episodes, fill
-from vmbrl3_sb3.collect import collect_dmc
+from vmbrl3_sb3.pretraining.collect import collect_dmc
 
 TASK = "DMC-cheetah-run"
 
@@ -51,7 +51,7 @@ def test_replay_recovers_the_states_of_the_recorded_frames(cheetah):
 def test_one_run_per_setting(cheetah, tiny_checkpoint):
     import gymnasium as gym
 
-    from vmbrl3_sb3.buffers import SequenceReplayBuffer
+    from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer
 
     train, test = cheetah
     space = gym.spaces.Box(0, 255, (3, 64, 64), np.uint8)

@@ -5,9 +5,9 @@ import torch
 from envs import DotEnv
 
 from vmbrl3_sb3 import VMBRL3
-from vmbrl3_sb3.intrinsic import IntrinsicBonus
-from vmbrl3_sb3.presets import get_preset
-from vmbrl3_sb3.world_model import WorldModel
+from vmbrl3_sb3.agent.intrinsic import IntrinsicBonus
+from vmbrl3_sb3.agent.world_model import WorldModel
+from vmbrl3_sb3.common.presets import get_preset
 
 FAST = dict(size="tiny", learning_starts=100, batch_size=4, batch_length=16, pretrain_gradient_steps=2,
             buffer_size=5_000, mae_batch_size=32)
