@@ -61,7 +61,7 @@ from benchmarks.study_runner import (
     steps_done,
 )
 from vmbrl3_sb3.app.plotting import Curve, bootstrap_band, figure, group_curves, load_curve, on_common_grid
-from vmbrl3_sb3.app.training import read_config, run_name
+from vmbrl3_sb3.app.run_folder import read_config, run_name
 
 RESULTS = Path(__file__).resolve().parent / "results"
 RUNS = Path(__file__).resolve().parent / "runs" / "sample_efficiency"
@@ -100,7 +100,8 @@ def planned_runs(tasks: list[str], variants: list[str], seeds: list[int]) -> lis
 
 def train_command(task: str, variant: str, seed: int, args: argparse.Namespace) -> list[str]:
     """The ``vmbrl3 train --resume`` command of one run."""
-    cmd = [sys.executable, "-m", "vmbrl3_sb3.app.cli", "train", "--env", task, "--variant", variant, "--seed", str(seed),
+    cmd = [sys.executable, "-m", "vmbrl3_sb3.app.cli", "train", "--env", task, "--variant", variant,
+           "--seed", str(seed),
            "--size", args.size, "--steps", str(args.steps), "--log-dir", str(Path(args.runs_dir).resolve()),
            "--eval-freq", str(args.eval_freq), "--eval-episodes", str(args.eval_episodes),
            "--checkpoint-freq", str(args.eval_freq), "--device", "cpu", "--no-progress"]  # fmt: skip

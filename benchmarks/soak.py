@@ -318,7 +318,8 @@ class Soak:
     def resume_command(self) -> list[str]:
         # an import-path env (tests.envs:DotEnv) is named again: a run folder's is never imported on its own
         env = ["--env", self.args.env] if ":" in self.args.env else []
-        return [sys.executable, "-m", "vmbrl3_sb3.app.cli", "train", "--resume", str(self.run_dir), *env, "--no-progress"]
+        return [sys.executable, "-m", "vmbrl3_sb3.app.cli", "train", "--resume", str(self.run_dir), *env,
+                "--no-progress"]
 
     def environment(self) -> dict[str, str]:
         env = dict(os.environ)

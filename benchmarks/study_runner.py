@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from benchmarks.common import StealMeter, write_json
-from vmbrl3_sb3.app.training import FINAL_MODEL, latest_step
+from vmbrl3_sb3.app.resume import FINAL_MODEL, latest_step
 
 ROOT = Path(__file__).resolve().parent.parent
 LEDGER = "ledger.json"

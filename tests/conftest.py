@@ -23,7 +23,7 @@ def tiny_checkpoint(tmp_path_factory):
     from vmbrl3_sb3.agent.world_model import TaskAgnosticModel
     from vmbrl3_sb3.common.checkpoint import model_config, save_pretrained
     from vmbrl3_sb3.common.presets import get_preset
-    from vmbrl3_sb3.nets.encoders import make_encoder
+    from vmbrl3_sb3.nets import make_encoder
 
     torch.manual_seed(123)
     preset = get_preset("tiny")

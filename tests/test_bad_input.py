@@ -406,7 +406,7 @@ def test_read_only_output_folder_is_found_before_the_work(capsys, tmp_path, read
         raise AssertionError("the work ran before the output folder was checked")
 
     monkeypatch.setattr("vmbrl3_sb3.app.evaluation.evaluate", no_work)
-    monkeypatch.setattr("vmbrl3_sb3.agent.imagine.imagination_strip", no_work)
+    monkeypatch.setattr("vmbrl3_sb3.app.imagine.imagination_strip", no_work)
     monkeypatch.setattr("vmbrl3_sb3.pretraining.pretrain.Pretrainer._run_phase", no_work)
     monkeypatch.setattr("vmbrl3_sb3.pretraining.collect.collect_dmc", no_work)
     eval_ = ["eval", "--model", str(agent_zip), "--env", DOT]

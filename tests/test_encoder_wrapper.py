@@ -15,7 +15,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from vmbrl3_sb3.common.checkpoint import load_pretrained
 from vmbrl3_sb3.common.presets import get_preset
-from vmbrl3_sb3.nets.encoders import make_encoder
+from vmbrl3_sb3.nets import make_encoder
 from wrappers.encoder import MAEFeatures, VecMAEFeatures
 
 

@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from vmbrl3_sb3.common.presets import PRESETS
+from vmbrl3_sb3.nets import make_encoder
 from vmbrl3_sb3.nets.common import param_count
-from vmbrl3_sb3.nets.encoders import ENCODER_KINDS, Encoder, make_encoder
+from vmbrl3_sb3.nets.encoders import ENCODER_KINDS, Encoder
 from vmbrl3_sb3.nets.mae import MaskedAutoencoder, random_masking
 
 TINY = PRESETS["tiny"]

@@ -9,7 +9,7 @@ import yaml
 from vmbrl3_sb3.app.aggregate import BAND_LABEL, bootstrap_band, iqm_with_ci
 from vmbrl3_sb3.app.cli import main
 from vmbrl3_sb3.app.plotting import figure, find_runs, load_curve
-from vmbrl3_sb3.app.training import RUN_FORMAT
+from vmbrl3_sb3.app.run_folder import RUN_FORMAT
 from vmbrl3_sb3.common.io import atomic_save_npz
 
 

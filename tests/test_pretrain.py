@@ -17,7 +17,7 @@ from vmbrl3_sb3.agent.world_model import TaskAgnosticModel
 from vmbrl3_sb3.common.checkpoint import load_pretrained
 from vmbrl3_sb3.common.io import atomic_save_npz
 from vmbrl3_sb3.common.presets import get_preset
-from vmbrl3_sb3.nets.encoders import make_encoder
+from vmbrl3_sb3.nets import make_encoder
 from vmbrl3_sb3.pretraining.collect import collect_metaworld
 from vmbrl3_sb3.pretraining.pretrain import PretrainConfig, _param_hash, main, pretrain
 
@@ -143,7 +143,8 @@ def test_longer_rerun_continues(squares: Path, tmp_path: Path) -> None:
 def test_ctrl_c_saves_state(squares: Path, tmp_path: Path) -> None:
     """The first SIGINT stops after the current step with the training state saved; a rerun resumes."""
     out = tmp_path / "sig.safetensors"
-    cmd = [sys.executable, "-m", "vmbrl3_sb3.pretraining.pretrain", "--data", str(squares), "--out", str(out), "--stage", "1",
+    cmd = [sys.executable, "-m", "vmbrl3_sb3.pretraining.pretrain", "--data", str(squares), "--out", str(out),
+           "--stage", "1",
            "--steps", "100000", "--log-every", "5", "--log-dir", str(tmp_path / "logs"), *FAST]  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -220,7 +221,8 @@ def test_ddp_two_processes(metaworld_dir: Path, tmp_path: Path) -> None:
 
 
 def test_cli_help_and_errors(squares: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    result = subprocess.run([sys.executable, "-m", "vmbrl3_sb3.pretraining.pretrain", "--help"], capture_output=True, text=True)
+    result = subprocess.run([sys.executable, "-m", "vmbrl3_sb3.pretraining.pretrain", "--help"], capture_output=True,
+                            text=True)
     assert result.returncode == 0 and "--interleave" in result.stdout and "torchrun" in result.stdout
     out = str(tmp_path / "x.safetensors")
     for args, message in [

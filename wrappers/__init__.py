@@ -14,6 +14,7 @@ import importlib
 from typing import Any
 
 from wrappers.common import PixelEnv, UnknownEnvError
+from wrappers.episodes import AnySuccess, EnvError, EnvErrors, SeededEpisodes
 from wrappers.ids import DMC_IDS, METAWORLD_TASKS, MW_IDS
 from wrappers.registration import make, register_envs
 
@@ -41,6 +42,10 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = [
+    "AnySuccess",
+    "EnvError",
+    "EnvErrors",
+    "SeededEpisodes",
     "DMC_IDS",
     "GL_BACKEND",
     "METAWORLD_TASKS",

@@ -34,7 +34,7 @@ class FeatureEncoder:
         from vmbrl3_sb3.common.checkpoint import load_pretrained
         from vmbrl3_sb3.common.presets import get_preset
         from vmbrl3_sb3.common.zoo import resolve_pretrained
-        from vmbrl3_sb3.nets.encoders import make_encoder
+        from vmbrl3_sb3.nets import make_encoder
 
         if output not in OUTPUTS:
             raise ValueError(f"output must be one of {OUTPUTS}, got {output!r}")

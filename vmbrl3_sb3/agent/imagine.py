@@ -11,14 +11,13 @@ exact); frame indices above, a red line where imagination starts.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 
-from vmbrl3_sb3.common.images import labeled_grid, to_uint8, write_png
+from vmbrl3_sb3.common.images import labeled_grid, to_uint8
 from vmbrl3_sb3.nets.rssm import State
 
 
@@ -109,21 +108,4 @@ def imagination_strip(
         return make_strip(frames, imagine(model, frames, actions, context), context)
 
 
-def run_imagine(model_path: str | Path, env_id: str | None, out: str | Path, context: int = 5, horizon: int = 15,
-                seed: int = 0, device: str = "auto") -> Path:  # fmt: skip
-    """``vmbrl3 imagine``: write the strip of the model at ``model_path`` in ``env_id`` as a PNG."""
-    from vmbrl3_sb3.app.evaluation import load_for_env
-    from vmbrl3_sb3.common.io import check_writable
-
-    check_writable(out, "--out")
-    model, env, env_id = load_for_env(model_path, env_id, device=device)
-    try:
-        image = imagination_strip(model, env, context, horizon, seed=seed)
-    finally:
-        env.close()
-    path = write_png(out, image)
-    print(f"imagination strip ({context} observed + {horizon} imagined frames of {env_id}): {path}")
-    return path
-
-
-__all__ = ["error_frames", "imagination_strip", "imagine", "make_strip", "rollout", "run_imagine"]
+__all__ = ["error_frames", "imagination_strip", "imagine", "make_strip", "rollout"]

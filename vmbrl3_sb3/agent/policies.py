@@ -18,7 +18,7 @@ from stable_baselines3.common.type_aliases import Schedule
 from vmbrl3_sb3.agent.behavior import ActorCritic
 from vmbrl3_sb3.agent.world_model import WorldModel
 from vmbrl3_sb3.common.presets import get_preset
-from vmbrl3_sb3.nets.encoders import make_encoder
+from vmbrl3_sb3.nets import make_encoder
 from vmbrl3_sb3.nets.rssm import State
 
 #: The recurrent state handed back by :meth:`VMBRL3Policy.predict`, numpy arrays with a leading env dim:

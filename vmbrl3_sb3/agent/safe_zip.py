@@ -57,6 +57,8 @@ MAX_TEXT_BYTES = 16 << 20
 MAX_MEMBERS = 256
 #: Most episode statistics kept (SB3's window is 100).
 MAX_DEQUE_ITEMS = 100_000
+#: The policy's module as zips name it: now, and before the layers (a zip saved before them still loads).
+POLICY_MODULES = (VMBRL3Policy.__module__, "vmbrl3_sb3.policies")
 #: Attributes SB3 pickles that are reset rather than stored: the next ``learn`` resets the env.
 RESET_KEYS = ("_last_obs", "_last_original_obs", "_last_episode_starts")
 _ZIP_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, NotImplementedError, KeyError)
@@ -393,7 +395,7 @@ def _foreign_policy(data: dict[str, Any]) -> str | None:
     beside its pickle), or None for a VMBRL3 agent or when it cannot tell."""
     spec = data.get("policy_class")
     module = spec.get("__module__") if isinstance(spec, dict) else None
-    if not isinstance(module, str) or module == VMBRL3Policy.__module__:
+    if not isinstance(module, str) or module in POLICY_MODULES:
         return None
     found = re.search(r"<function (\w+)\.__init__", str(spec.get("__init__", "")))
     return f"{module}.{found.group(1)}" if found else module

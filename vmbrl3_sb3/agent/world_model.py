@@ -19,11 +19,9 @@ import torch.nn.functional as F
 from torch import nn
 from torch.profiler import record_function
 
-from vmbrl3_sb3.common.presets import SizePreset
+from vmbrl3_sb3.common.presets import VARIANTS, SizePreset
 from vmbrl3_sb3.nets.common import mlp, sincos_2d, transformer
 from vmbrl3_sb3.nets.rssm import RSSM, State, kl_balance_loss
-
-VARIANTS = ("vmbrl3", "scratch", "naive_finetune")
 
 
 def _grid(num_tokens: int) -> int:

@@ -158,7 +158,7 @@ def _add_imagine(p: argparse.ArgumentParser) -> None:
 
 
 def _run_imagine(args: argparse.Namespace) -> None:
-    from vmbrl3_sb3.agent.imagine import run_imagine
+    from vmbrl3_sb3.app.imagine import run_imagine
 
     run_imagine(args.model, args.env, args.out, args.context, args.horizon, args.seed, args.device)
 

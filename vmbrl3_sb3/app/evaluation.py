@@ -20,12 +20,13 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from vmbrl3_sb3.app.envs import EnvErrors, make_env
-from vmbrl3_sb3.app.resume import latest_checkpoint
-from vmbrl3_sb3.app.training import FINAL_MODEL, find_run, run_env
+from vmbrl3_sb3.app.envs import make_env
+from vmbrl3_sb3.app.resume import FINAL_MODEL, latest_checkpoint
+from vmbrl3_sb3.app.run_folder import find_run, run_env
 from vmbrl3_sb3.app.video import VideoRecorder
 from vmbrl3_sb3.common.io import atomic_write_bytes, check_writable
 from vmbrl3_sb3.common.validation import resolve_device
+from wrappers.episodes import EnvErrors
 
 VIDEO_SIZE = 256
 #: Loads of a run folder's newest model before giving up, when a training run prunes each one first.

@@ -22,10 +22,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from vmbrl3_sb3.agent.world_model import VARIANTS
 from vmbrl3_sb3.app.aggregate import BAND_LABEL, bootstrap_band, interquartile_mean, iqm_with_ci, performance_profile
-from vmbrl3_sb3.app.training import CONFIG, read_config
+from vmbrl3_sb3.app.run_folder import CONFIG, read_config
 from vmbrl3_sb3.common.io import atomic_write_bytes
+from vmbrl3_sb3.common.presets import VARIANTS
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

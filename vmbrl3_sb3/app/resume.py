@@ -12,7 +12,7 @@ Exact resume: a checkpoint is taken between rollouts (after the updates of the l
 boundary: the first rollout start at or after each multiple of ``--checkpoint-freq`` at which every env has
 just finished an episode (with one env: the first episode end after the multiple that is also a rollout end;
 fixed-length episodes whose length ``train_freq`` divides end exactly there). Every reset of training env
-``i`` is seeded from ``(seed, i, episode index)`` (:class:`~vmbrl3_sb3.app.envs.SeededEpisodes`), and a
+``i`` is seeded from ``(seed, i, episode index)`` (:class:`~wrappers.episodes.SeededEpisodes`), and a
 checkpoint keeps the networks, optimizers, replay buffer (with its RNG), step/update/episode counters, the
 numerical guard's counters, the logger's position and pending values, and the torch/numpy/python/action-space
 RNG states. So a run resumed from step N resets its envs into the same episodes and computes the same losses

@@ -29,8 +29,43 @@ from typing import Any
 
 import yaml
 
+RUN_FORMAT = "vmbrl3-run-1"
 CONFIG = "config.yml"
 LOCK = ".vmbrl3.lock"
+
+
+def read_config(run_dir: str | Path) -> dict[str, Any]:
+    """The ``config.yml`` of a run folder."""
+    path = Path(run_dir) / CONFIG
+    if not path.is_file():
+        raise FileNotFoundError(f"{run_dir} is not a vmbrl3 train run folder (no {CONFIG} in it)")
+    try:
+        with open(path) as f:
+            config = yaml.safe_load(f)
+    except (yaml.YAMLError, UnicodeDecodeError) as err:
+        detail = " ".join(str(err).split())
+        raise ValueError(f"{path} is not valid YAML ({detail}); restore it (every run writes it atomically, so "
+                         "someone edited it) or start another run") from err  # fmt: skip
+    if not isinstance(config, dict) or config.get("format") != RUN_FORMAT:
+        raise ValueError(f"{path} is not a vmbrl3 run config (format {RUN_FORMAT})")
+    resumed = config.setdefault("resumed", [])
+    if "env" not in config or not isinstance(config.get("settings"), dict) or not isinstance(resumed, list):
+        raise ValueError(f"{path} lacks its env, settings or resume list: restore it or start another run")
+    return config
+
+
+def find_run(model_path: str | Path) -> tuple[dict[str, Any], Path] | None:
+    """The config.yml and folder of the run a model file belongs to (its folder or up to two above), if any."""
+    for folder in list(Path(model_path).resolve().parents)[:3]:
+        if (folder / CONFIG).is_file():
+            return read_config(folder), folder
+    return None
+
+
+def find_config(model_path: str | Path) -> dict[str, Any] | None:
+    """The config.yml of the run a model file belongs to (its folder or up to two folders above), if any."""
+    found = find_run(model_path)
+    return found[0] if found is not None else None
 
 
 def run_name(env_id: str, variant: str, seed: int) -> str:
@@ -155,5 +190,5 @@ def holding(run_dir: Path, config_name: str = CONFIG) -> Iterator[RunLock]:
         lock.release()
 
 
-__all__ = ["LOCK", "RunFolderBusy", "RunLock", "holding", "next_run_dir", "resume_command", "run_env", "run_name",
-           "run_number"]
+__all__ = ["CONFIG", "LOCK", "RUN_FORMAT", "RunFolderBusy", "RunLock", "find_config", "find_run", "holding",
+           "next_run_dir", "read_config", "resume_command", "run_env", "run_name", "run_number"]

@@ -42,13 +42,11 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalC
 from stable_baselines3.common.logger import TensorBoardOutputFormat
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecTransposeImage
 
-from vmbrl3_sb3.app.envs import EnvError, action_repeat_of, make_env, make_vec_env, monitored_env
+from vmbrl3_sb3.app.envs import action_repeat_of, make_env, make_vec_env, monitored_env
 from vmbrl3_sb3.app.hyperparams import (
     NOT_HYPERPARAMS,
     agent_arguments,
     agent_parameters,
-    check_hyperparam,
-    parse_hyperparams,
     yaml_safe,
 )
 from vmbrl3_sb3.app.resume import (
@@ -58,7 +56,6 @@ from vmbrl3_sb3.app.resume import (
     checkpoint_candidates,
     clear_outputs,
     disk_full,
-    latest_checkpoint,
     latest_step,
     make_logger,
     remove_temp_files,
@@ -67,13 +64,11 @@ from vmbrl3_sb3.app.resume import (
     save_checkpoint,
     set_pending_logs,
 )
-from vmbrl3_sb3.app.run_folder import holding, next_run_dir, run_env, run_name
+from vmbrl3_sb3.app.run_folder import CONFIG, RUN_FORMAT, holding, next_run_dir, read_config, run_env, run_name
 from vmbrl3_sb3.common.io import atomic_save_npz, atomic_write, atomic_write_bytes
 from vmbrl3_sb3.common.stopping import StopRequest
 from vmbrl3_sb3.common.validation import resolve_device
-
-RUN_FORMAT = "vmbrl3-run-1"
-CONFIG = "config.yml"
+from wrappers.episodes import EnvError
 
 #: ``vmbrl3 train`` settings and their defaults (``hyperparams`` are the ``-p key=value`` overrides).
 DEFAULTS: dict[str, Any] = {
@@ -102,40 +97,6 @@ RESUMABLE_CHANGES = ("steps", "device", "log_dir", "tensorboard_log")
 # ------------------------------------------------------------------------------------------ run folder
 
 
-def read_config(run_dir: str | Path) -> dict[str, Any]:
-    """The ``config.yml`` of a run folder."""
-    path = Path(run_dir) / CONFIG
-    if not path.is_file():
-        raise FileNotFoundError(f"{run_dir} is not a vmbrl3 train run folder (no {CONFIG} in it)")
-    try:
-        with open(path) as f:
-            config = yaml.safe_load(f)
-    except (yaml.YAMLError, UnicodeDecodeError) as err:
-        detail = " ".join(str(err).split())
-        raise ValueError(f"{path} is not valid YAML ({detail}); restore it (every run writes it atomically, so "
-                         "someone edited it) or start another run") from err  # fmt: skip
-    if not isinstance(config, dict) or config.get("format") != RUN_FORMAT:
-        raise ValueError(f"{path} is not a vmbrl3 run config (format {RUN_FORMAT})")
-    resumed = config.setdefault("resumed", [])
-    if "env" not in config or not isinstance(config.get("settings"), dict) or not isinstance(resumed, list):
-        raise ValueError(f"{path} lacks its env, settings or resume list: restore it or start another run")
-    return config
-
-
-def find_run(model_path: str | Path) -> tuple[dict[str, Any], Path] | None:
-    """The config.yml and folder of the run a model file belongs to (its folder or up to two above), if any."""
-    for folder in list(Path(model_path).resolve().parents)[:3]:
-        if (folder / CONFIG).is_file():
-            return read_config(folder), folder
-    return None
-
-
-def find_config(model_path: str | Path) -> dict[str, Any] | None:
-    """The config.yml of the run a model file belongs to (its folder or up to two folders above), if any."""
-    found = find_run(model_path)
-    return found[0] if found is not None else None
-
-
 def _write_config(run_dir: Path, config: dict[str, Any]) -> None:
     text = yaml.safe_dump(yaml_safe(config), sort_keys=False, default_flow_style=False, width=120)
     atomic_write_bytes(run_dir / CONFIG, text.encode())
@@ -144,9 +105,9 @@ def _write_config(run_dir: Path, config: dict[str, Any]) -> None:
 def _versions() -> dict[str, str]:
     import stable_baselines3
 
-    import vmbrl3_sb3
+    from vmbrl3_sb3.common import __version__
 
-    return {"vmbrl3_sb3": vmbrl3_sb3.__version__, "stable_baselines3": stable_baselines3.__version__,
+    return {"vmbrl3_sb3": __version__, "stable_baselines3": stable_baselines3.__version__,
             "torch": torch.__version__, "gymnasium": gym.__version__, "numpy": np.__version__,
             "python": platform.python_version()}  # fmt: skip
 
@@ -502,8 +463,4 @@ def _learn(model: Any, run_dir: Path, steps: int, callback: BaseCallback, resume
                        f"{resume_hint(run_dir)}") from err
 
 
-__all__ = [
-    "DEFAULTS", "CheckpointEveryCallback", "ImaginationCallback", "RunEvalCallback", "agent_arguments",
-    "check_hyperparam", "find_config", "find_run", "latest_checkpoint", "latest_step", "make_logger",
-    "next_run_dir", "parse_hyperparams", "read_config", "run_name", "save_checkpoint", "train",
-]  # fmt: skip
+__all__ = ["DEFAULTS", "ImaginationCallback", "RunEvalCallback", "locate_run", "train"]

@@ -13,6 +13,10 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+#: The three models of the paper's comparison (section 5): pre-trained and stacked, from scratch, pre-trained and
+#: fine-tuned whole.
+VARIANTS = ("vmbrl3", "scratch", "naive_finetune")
+
 
 @dataclass(frozen=True)
 class SizePreset:

@@ -1,4 +1,5 @@
-"""The visual encoder interface (ConvMAE, plain-patch MAE, DreamerV2 CNN) and its factory.
+"""The visual encoder interface (ConvMAE, plain-patch MAE, DreamerV2 CNN); :func:`~vmbrl3_sb3.nets.make_encoder`
+builds one.
 
 The world model and the pre-training code only see :class:`Encoder`: images in, tokens out
 (``features``), plus a reconstruction loss for stage 1 (``loss``) and pictures for inspection
@@ -11,8 +12,6 @@ import abc
 
 import torch
 from torch import Tensor, nn
-
-from vmbrl3_sb3.common.presets import SizePreset
 
 # Pixels are scaled to [0, 1], then shifted and scaled by these fixed numbers so that inputs and
 # reconstruction targets are roughly zero-mean with unit-ish variance (a fixed std instead of
@@ -109,15 +108,4 @@ class Encoder(nn.Module, abc.ABC):
         m > 0, and the mask (N, L), True = masked."""
 
 
-def make_encoder(kind: str, preset: SizePreset, image_size: int = 64) -> Encoder:
-    """Build the encoder ``kind`` ("conv_mae", "mae" or "cnn") at the widths of ``preset``."""
-    from vmbrl3_sb3.nets.cnn import ConvAutoencoder
-    from vmbrl3_sb3.nets.mae import conv_mae, plain_mae
-
-    builders = {"conv_mae": conv_mae, "mae": plain_mae, "cnn": ConvAutoencoder}
-    if kind not in builders:
-        raise ValueError(f"Unknown encoder kind {kind!r}. Choose one of {list(ENCODER_KINDS)}.")
-    return builders[kind](preset, image_size=image_size)
-
-
-__all__ = ["Encoder", "make_encoder", "check_mask_ratio", "ENCODER_KINDS", "PIXEL_MEAN", "PIXEL_STD"]
+__all__ = ["Encoder", "check_mask_ratio", "ENCODER_KINDS", "PIXEL_MEAN", "PIXEL_STD"]

@@ -53,7 +53,8 @@ from vmbrl3_sb3.common.io import atomic_write, atomic_write_bytes, check_writabl
 from vmbrl3_sb3.common.presets import PRESETS, get_preset
 from vmbrl3_sb3.common.stopping import StopRequest, Terminated
 from vmbrl3_sb3.common.validation import resolve_device
-from vmbrl3_sb3.nets.encoders import ENCODER_KINDS, Encoder, make_encoder
+from vmbrl3_sb3.nets import make_encoder
+from vmbrl3_sb3.nets.encoders import ENCODER_KINDS, Encoder
 from vmbrl3_sb3.pretraining.data import FrameDataset, SequenceDataset, VideoFolder
 from vmbrl3_sb3.pretraining.pretrain_data import LossOf, StreamSampler, TokenWindows, setup_distributed
 
@@ -135,8 +136,9 @@ def _param_hash(*modules: nn.Module | None) -> str:
 
 
 def command_line(argv: Sequence[str] | None = None, given: str | None = None) -> str:
-    """The command line to type again: ``given`` (the ``vmbrl3`` CLI's), ``python -m vmbrl3_sb3.pretraining.pretrain ARGV``
-    or this process's, behind ``torchrun --nproc_per_node N`` when run under torchrun."""
+    """The command line to type again: ``given`` (the ``vmbrl3`` CLI's),
+    ``python -m vmbrl3_sb3.pretraining.pretrain ARGV`` or this process's, behind ``torchrun --nproc_per_node N``
+    when run under torchrun."""
     if given:
         base = shlex.split(given)
     elif argv is not None or Path(sys.argv[0]).name in ("pretrain.py", "__main__.py"):
