@@ -61,7 +61,8 @@ from benchmarks.study_runner import (
     steps_done,
 )
 from vmbrl3_sb3.app.plotting import Curve, bootstrap_band, figure, group_curves, load_curve, on_common_grid
-from vmbrl3_sb3.app.run_folder import read_config, run_name
+from vmbrl3_sb3.app.run import Run
+from vmbrl3_sb3.app.run_folder import run_name
 
 RESULTS = Path(__file__).resolve().parent / "results"
 RUNS = Path(__file__).resolve().parent / "runs" / "sample_efficiency"
@@ -160,7 +161,7 @@ def _run_statuses(runs_dir: Path, plan: list[tuple[str, str, int]], steps: int,
         for folder in sorted(runs_dir.iterdir()):
             if folder.is_dir() and (folder / "config.yml").is_file():
                 try:
-                    configs[folder.name] = read_config(folder)
+                    configs[folder.name] = Run(folder).config()
                 except (OSError, ValueError):
                     continue
                 found[folder.name] = folder
@@ -298,7 +299,7 @@ def summarize_tasks(curves: list[Curve], statuses: list[dict[str, Any]], variant
         complete = {(s["variant"], s["seed"]): s["complete"] for s in statuses if s["task"] == task}
         steps = {s["variant"]: s["steps_target"] for s in statuses if s["task"] == task}
         any_run = next(iter(variants.values()))[0]
-        action_repeat = int(read_config(any_run.run_dir).get("action_repeat", 1))
+        action_repeat = int(Run(any_run.run_dir).config().get("action_repeat", 1))
         tasks[task] = {"action_repeat": action_repeat,
                        **_task_summary(variants, complete, steps, variant_order, action_repeat)}  # fmt: skip
         if any_run.metric != "return" and task in returns:

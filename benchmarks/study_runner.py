@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from benchmarks.common import StealMeter, write_json
-from vmbrl3_sb3.app.resume import FINAL_MODEL, latest_step
+from vmbrl3_sb3.app.run import Run
 
 ROOT = Path(__file__).resolve().parent.parent
 LEDGER = "ledger.json"
@@ -61,14 +61,14 @@ class PlannedRun:
 def steps_done(run_dir: Path) -> int:
     """The step of the run's newest complete checkpoint (0 when there is none or it is unreadable)."""
     try:
-        return int(latest_step(run_dir) or 0)
+        return int(Run(run_dir).latest_step() or 0)
     except (OSError, ValueError, KeyError):
         return 0
 
 
 def run_finished(run_dir: Path, steps: int) -> bool:
     """Whether a run has its final model and a checkpoint at ``steps`` or more."""
-    return (run_dir / FINAL_MODEL).is_file() and steps_done(run_dir) >= steps
+    return Run(run_dir).final_model.is_file() and steps_done(run_dir) >= steps
 
 
 def _now() -> str:

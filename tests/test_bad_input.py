@@ -258,7 +258,7 @@ def test_disk_full_anywhere_else_is_one_line(capsys, tmp_path, monkeypatch):
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp_path / "runs" / RUN / "config.yml"))
 
-    monkeypatch.setattr("vmbrl3_sb3.app.training._write_config", full)
+    monkeypatch.setattr("vmbrl3_sb3.app.run.Run.write_config", full)
     _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", "10"),
            f"disk full while writing {tmp_path / 'runs' / RUN / 'config.yml'}", "free space, then start the run again")
 

@@ -133,7 +133,8 @@ class ToyWorld(nn.Module):
 
 
 def make_agent(**kwargs) -> ActorCritic:
-    config = dict(actor_lr=1e-3, critic_lr=1e-3, target_update_interval=20)
+    config = dict(actor_dist="trunc_normal", actor_lr=1e-3, critic_lr=1e-3, eps=1e-5, grad_clip=100.0, gamma=0.99,
+                  lambda_=0.95, entropy_coef=1e-4, target_update_interval=20, horizon=15)
     config.update(kwargs)
     return ActorCritic(1, 1, 32, 2, **config)
 

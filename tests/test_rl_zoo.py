@@ -10,12 +10,14 @@ from pathlib import Path
 import pytest
 import yaml
 
+from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.app.cli import main
 from vmbrl3_sb3.app.rl_zoo import rl_zoo_hyperparams, write_rl_zoo_hyperparams
 from vmbrl3_sb3.common.zoo import hyperparams, zoo_arguments
 
 pytest.importorskip("rl_zoo3")
 TESTS = Path(__file__).resolve().parent
+DEFAULTS = VMBRL3.defaults()
 
 
 def _rl_zoo_reads(config: Path, env_id: str, tmp_path: Path) -> tuple[dict, int]:
@@ -39,13 +41,14 @@ def test_rl_zoo_reads_the_generated_file(tmp_path):
     assert "dmc" not in table and "metaworld" not in table  # rl-zoo has no groups
     for env_id in ("DMC-cheetah-run", "MW-drawer-open"):
         entry, steps = _rl_zoo_reads(out, env_id, tmp_path)
-        assert entry == {"n_timesteps": 100000, "policy": "VMBRL3Policy", **zoo_arguments(env_id, {})}
+        assert entry == {"n_timesteps": 100000, "policy": "VMBRL3Policy", **zoo_arguments(env_id, {}, DEFAULTS)}
         assert steps == 100000
     assert _rl_zoo_reads(out, "DMC-cheetah-run", tmp_path)[0]["pretrained"] == "metaworld-small"
-    assert _rl_zoo_reads(out, "DMC-cheetah-run", tmp_path)[0]["concat_embed"] is True
+    assert _rl_zoo_reads(out, "DMC-cheetah-run", tmp_path)[0].get("concat_embed", DEFAULTS["concat_embed"]) is True
     assert _rl_zoo_reads(out, "MW-drawer-open", tmp_path)[0]["concat_embed"] is False
     other, _ = _rl_zoo_reads(out, "Pendulum-v1", tmp_path)  # an id it does not list: rl-zoo's `default`
-    assert other["size"] == hyperparams("Pendulum-v1")["size"] and "concat_embed" not in other
+    assert other == {"n_timesteps": 100000, "policy": "VMBRL3Policy", **zoo_arguments("Pendulum-v1", {}, DEFAULTS)}
+    assert "concat_embed" not in other and hyperparams("Pendulum-v1") == {}
 
 
 def test_the_generator_follows_the_zoo_and_refuses_groups(tmp_path, monkeypatch, capsys):
@@ -63,8 +66,8 @@ def test_the_generator_follows_the_zoo_and_refuses_groups(tmp_path, monkeypatch,
     monkeypatch.delenv("VMBRL3_ZOO")
     presets = {size: rl_zoo_hyperparams(["DMC-cheetah-run"], size=size)["DMC-cheetah-run"]
                for size in ("tiny", "small")}  # fmt: skip
-    assert presets["small"]["pretrained"] == zoo_arguments("DMC-cheetah-run", {"size": "small"})["pretrained"]
-    assert presets["tiny"]["pretrained"] == zoo_arguments("DMC-cheetah-run", {"size": "tiny"})["pretrained"]
+    assert presets["small"]["pretrained"] == zoo_arguments("DMC-cheetah-run", {"size": "small"}, DEFAULTS)["pretrained"]
+    assert presets["tiny"]["pretrained"] == zoo_arguments("DMC-cheetah-run", {"size": "tiny"}, DEFAULTS)["pretrained"]
     assert presets["tiny"]["size"] == "tiny" and presets["tiny"]["pretrained"] != presets["small"]["pretrained"]
     assert main(["zoo", "rl-zoo", "--out", str(tmp_path / "x.yml"), "--env", "dmc"]) == 2
     assert "'dmc' is a group of vmbrl3.yml, not an env id" in capsys.readouterr().err

@@ -11,6 +11,8 @@ from vmbrl3_sb3.nets.rssm import RSSM, State, categorical_kl, kl_balance_loss
 
 TINY = get_preset("tiny")
 L, D, A = 64, TINY.mae_width, 2
+#: The stacked model as VMBRL3 builds it by default.
+STACKED = dict(variant="vmbrl3", concat_embed=True, use_continuation=False)
 
 
 def _structured_batch(batch=4, steps=8, seed=0):
@@ -106,7 +108,7 @@ def test_task_agnostic_loss_falls_and_reaches_every_parameter():
 @pytest.mark.parametrize("variant", ["vmbrl3", "naive_finetune"])
 def test_world_model_loss_falls_and_gradients(variant):
     torch.manual_seed(0)
-    wm = WorldModel(L, D, A, TINY, variant=variant, use_continuation=True)
+    wm = WorldModel(L, D, A, TINY, variant=variant, concat_embed=True, use_continuation=True)
     tokens, actions, rewards, term = _structured_batch()
     term[:, -1] = True
     frozen = variant == "vmbrl3"
@@ -145,7 +147,7 @@ def test_world_model_loss_falls_and_gradients(variant):
 
 def test_unfrozen_stack_trains_the_task_agnostic_model_too():
     torch.manual_seed(0)
-    wm = WorldModel(L, D, A, TINY)
+    wm = WorldModel(L, D, A, TINY, **STACKED)
     tokens, actions, rewards, term = _structured_batch()
     loss, metrics, _ = wm.loss(tokens, actions, rewards, term, frozen=False, beta_pre=1.0)
     loss.backward()
@@ -156,14 +158,14 @@ def test_unfrozen_stack_trains_the_task_agnostic_model_too():
 def test_load_task_agnostic_stacks_or_initialises_the_naive_model():
     torch.manual_seed(0)
     pretrained = TaskAgnosticModel(L, D, TINY)
-    stacked = WorldModel(L, D, A, TINY)
+    stacked = WorldModel(L, D, A, TINY, **STACKED)
     stacked.load_task_agnostic(pretrained)
     for (name, a), b in zip(pretrained.state_dict().items(), stacked.task_agnostic.state_dict().values(), strict=True):
         assert torch.equal(a, b), name
     rep_src = pretrained.representation.state_dict()
     for key, value in stacked.task_conditional.representation.state_dict().items():
         assert torch.equal(value, rep_src[key])
-    naive = WorldModel(L, D, A, TINY, variant="naive_finetune")
+    naive = WorldModel(L, D, A, TINY, **{**STACKED, "variant": "naive_finetune"})
     naive.load_task_agnostic(pretrained)
     w_src = pretrained.rssm.img_in[0].weight
     w_dst = naive.task_conditional.rssm.img_in[0].weight
@@ -180,7 +182,7 @@ def test_load_task_agnostic_stacks_or_initialises_the_naive_model():
 
 def test_unknown_variant_is_a_clear_error():
     with pytest.raises(ValueError, match="naive_finetune"):
-        WorldModel(L, D, A, TINY, variant="stacked")
+        WorldModel(L, D, A, TINY, **{**STACKED, "variant": "stacked"})
 
 
 def test_state_helpers():

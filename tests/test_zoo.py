@@ -1,6 +1,7 @@
 """Zoo resolution of pre-trained checkpoints (every branch) and hyperparameters per env id."""
 
 import shutil
+import warnings
 
 import pytest
 import yaml
@@ -8,7 +9,15 @@ from envs import DotEnv
 
 from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.common.checkpoint import load_pretrained
-from vmbrl3_sb3.common.zoo import hyperparams, locate, registry, resolve_pretrained, sha256_of
+from vmbrl3_sb3.common.zoo import (
+    hyperparams,
+    hyperparams_table,
+    locate,
+    registry,
+    resolve_pretrained,
+    sha256_of,
+    zoo_arguments,
+)
 
 
 @pytest.fixture
@@ -70,10 +79,43 @@ def test_agent_loads_by_name_and_checks_the_config(zoo):
         VMBRL3(DotEnv(), size="tiny", encoder="mae", pretrained="tiny-shipped")
 
 
-def test_hyperparams_merge_default_group_and_env():
-    dmc, mw = hyperparams("DMC-cheetah-run"), hyperparams("MW-drawer-open")
-    assert dmc["batch_size"] == 16 and dmc["concat_embed"] is True and mw["concat_embed"] is False
-    assert hyperparams("tests.envs:DotEnv")["size"] == "small"
+#: What the zoo resolved to before its ``default`` block (18 repeats of the signature's defaults) went (5e8683c).
+ZOO_BEFORE = {
+    "default": {"size": "small", "variant": "vmbrl3", "encoder": "conv_mae", "learning_rate": 3e-4, "actor_lr": 8e-5,
+                "critic_lr": 8e-5, "buffer_size": 1_000_000, "learning_starts": 1000, "batch_size": 16,
+                "batch_length": 50, "train_freq": 5, "gradient_steps": 1, "gamma": 0.99, "lambda_": 0.95,
+                "imagination_horizon": 15, "kl_balance": 0.8, "free_nats": 1.0, "freeze_pretrained": True},
+    "dmc": {"pretrained": {"tiny": "metaworld-tiny", "small": "metaworld-small"}, "concat_embed": True,
+            "use_continuation": False, "actor_dist": "trunc_normal"},
+    "metaworld": {"pretrained": {"tiny": "metaworld-tiny", "small": "metaworld-small"}, "concat_embed": False,
+                  "use_continuation": False, "actor_dist": "trunc_normal"},
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("env_id, group", [("DMC-cheetah-run", "dmc"), ("MW-drawer-open", "metaworld"),
+                                           ("tests.envs:DotEnv", None)])  # fmt: skip
+@pytest.mark.parametrize("size", [None, "tiny"])
+def test_the_zoo_resolves_the_values_it_did(env_id, group, size):
+    explicit = {} if size is None else {"size": size}
+    before = {**ZOO_BEFORE["default"], **ZOO_BEFORE.get(group, {}), **explicit}
+    if isinstance(before.get("pretrained"), dict):
+        before["pretrained"] = before["pretrained"][before["size"]]
+    before.setdefault("pretrained", None)
+    if before["pretrained"] is None:
+        before["variant"] = "scratch"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        now = {**VMBRL3.defaults(), **zoo_arguments(env_id, explicit, VMBRL3.defaults())}
+    assert {key: now[key] for key in before} == before
+
+
+def test_the_zoo_holds_only_what_differs_from_the_signature():
+    defaults = VMBRL3.defaults()
+    for key, entry in hyperparams_table().items():
+        same = {k: v for k, v in entry.items() if k in defaults and defaults[k] == v}
+        assert same == {}, f"zoo_configs/vmbrl3.yml {key}: {same} repeat VMBRL3's defaults"
+    assert hyperparams("MW-drawer-open")["concat_embed"] is False
+    assert "concat_embed" not in hyperparams("DMC-walker-walk")
 
 
 def test_from_zoo_applies_overrides(zoo):
@@ -145,14 +187,13 @@ def test_explicit_none_and_envs_without_an_id_train_from_scratch_and_say_so():
 
 
 def test_the_zoo_picks_the_checkpoint_of_the_size_preset():
-    from vmbrl3_sb3.common.zoo import zoo_arguments
-
-    assert zoo_arguments("DMC-cheetah-run", {})["pretrained"] == "metaworld-small"
-    assert zoo_arguments("DMC-cheetah-run", {"size": "tiny"})["pretrained"] == "metaworld-tiny"
+    assert zoo_arguments("DMC-cheetah-run", {}, VMBRL3.defaults())["pretrained"] == "metaworld-small"
+    assert zoo_arguments("DMC-cheetah-run", {"size": "tiny"}, VMBRL3.defaults())["pretrained"] == "metaworld-tiny"
     with pytest.warns(UserWarning, match="size 'paper'"):
-        paper = zoo_arguments("DMC-cheetah-run", {"size": "paper"})
+        paper = zoo_arguments("DMC-cheetah-run", {"size": "paper"}, VMBRL3.defaults())
     assert paper["pretrained"] is None and paper["variant"] == "scratch"
-    assert zoo_arguments("DMC-cheetah-run", {"pretrained": "x.safetensors"})["pretrained"] == "x.safetensors"
+    given = zoo_arguments("DMC-cheetah-run", {"pretrained": "x.safetensors"}, VMBRL3.defaults())
+    assert given["pretrained"] == "x.safetensors"
 
 
 def test_the_tiny_checkpoint_is_shipped_and_is_the_tiny_default():

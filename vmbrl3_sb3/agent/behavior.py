@@ -49,6 +49,8 @@ def lambda_return(reward: Tensor, value: Tensor, discount: Tensor, bootstrap: Te
 class ActorCritic(nn.Module):
     """DreamerV2's actor-critic, trained on imagined rollouts of a world model.
 
+    Its settings have no defaults here: :class:`~vmbrl3_sb3.agent.vmbrl3.VMBRL3`'s signature holds them.
+
     :param feat_dim: F, width of the model state features.
     :param action_dim: A, continuous actions in [-1, 1].
     :param units: width of the actor and critic MLPs.
@@ -73,16 +75,16 @@ class ActorCritic(nn.Module):
         units: int,
         layers: int,
         *,
-        actor_dist: str = "trunc_normal",
-        actor_lr: float = 8e-5,
-        critic_lr: float = 8e-5,
-        eps: float = 1e-5,
-        grad_clip: float = 100.0,
-        gamma: float = 0.99,
-        lambda_: float = 0.95,
-        entropy_coef: float = 1e-4,
-        target_update_interval: int = 100,
-        horizon: int = 15,
+        actor_dist: str,
+        actor_lr: float,
+        critic_lr: float,
+        eps: float,
+        grad_clip: float,
+        gamma: float,
+        lambda_: float,
+        entropy_coef: float,
+        target_update_interval: int,
+        horizon: int,
         norm: bool = True,
     ):
         super().__init__()

@@ -41,6 +41,8 @@ def check_finite_observation(observation: Any) -> None:
 class VMBRL3Policy(BasePolicy):
     """Encoder (stage 1), stacked world model (stages 2-3) and actor-critic.
 
+    Built by :class:`~vmbrl3_sb3.agent.vmbrl3.VMBRL3`, whose signature holds the defaults of these settings.
+
     :param observation_space: channel-first uint8 image space (3, H, W).
     :param action_space: continuous Box action space.
     :param lr_schedule: world-model learning rate schedule (SB3's ``learning_rate``).
@@ -62,24 +64,25 @@ class VMBRL3Policy(BasePolicy):
         observation_space: spaces.Box,
         action_space: spaces.Box,
         lr_schedule: Schedule,
-        size: str = "small",
-        encoder: str = "conv_mae",
-        variant: str = "vmbrl3",
-        concat_embed: bool = True,
-        use_continuation: bool = False,
-        freeze_task_agnostic: bool = False,
-        encoder_lr: float = 3e-4,
-        actor_lr: float = 8e-5,
-        critic_lr: float = 8e-5,
-        adam_eps: float = 1e-5,
-        behavior_kwargs: dict[str, Any] | None = None,
+        *,
+        size: str,
+        encoder: str,
+        variant: str,
+        concat_embed: bool,
+        use_continuation: bool,
+        freeze_task_agnostic: bool,
+        encoder_lr: float,
+        actor_lr: float,
+        critic_lr: float,
+        adam_eps: float,
+        behavior_kwargs: dict[str, Any],
     ) -> None:
         super().__init__(observation_space, action_space, squash_output=True, normalize_images=False)
         self.size, self.encoder_kind, self.variant = size, encoder, variant
         self.concat_embed, self.use_continuation = concat_embed, use_continuation
         self.freeze_task_agnostic = freeze_task_agnostic
         self.encoder_lr, self.actor_lr, self.critic_lr, self.adam_eps = encoder_lr, actor_lr, critic_lr, adam_eps
-        self.behavior_kwargs = dict(behavior_kwargs or {})
+        self.behavior_kwargs = dict(behavior_kwargs)
         preset = get_preset(size)
         action_dim = int(np.prod(action_space.shape))
         self.encoder = make_encoder(encoder, preset, image_size=observation_space.shape[-1])

@@ -58,7 +58,7 @@ class _ZooForIds(ABCMeta):
         arguments = inspect.signature(cls.__init__).bind(None, *args, **kwargs).arguments
         arguments.pop(next(iter(arguments)))  # self
         if isinstance(arguments.get("env"), str) and arguments.get("_init_setup_model", True):
-            arguments = zoo_arguments(arguments["env"], arguments)
+            arguments = zoo_arguments(arguments["env"], arguments, cls.defaults())
         return super().__call__(**arguments)
 
 
@@ -68,7 +68,8 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
     Given a registered id, the agent takes the zoo's checkpoint and hyperparameters for it
     (``zoo_configs/vmbrl3.yml``), and the arguments passed win; given a ``gym.Env`` or VecEnv it takes
     only what is passed. A ``vmbrl3`` agent left without pre-trained weights warns and is recorded as
-    ``scratch``.
+    ``scratch``. The signature holds every default, and is the one place they are written
+    (:meth:`defaults`); the zoo holds only what differs per env.
 
     :param env: a registered id (``"DMC-cheetah-run"``), a ``gym.Env`` or a VecEnv with uint8 image
         observations and continuous actions.
@@ -78,39 +79,39 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
         unless ``None`` is passed).
     :param variant: ``"vmbrl3"`` (stacked, pre-trained), ``"scratch"`` (stacked, no pre-trained weights)
         or ``"naive_finetune"`` (one model initialised from the task-agnostic one, no stack).
-    :param encoder: ``"conv_mae"`` (default), ``"mae"`` or ``"cnn"``.
-    :param learning_rate: world-model learning rate (3e-4).
-    :param encoder_lr: learning rate of the MAE fine-tuning on replay (3e-4).
-    :param actor_lr: actor learning rate (8e-5).
-    :param critic_lr: critic learning rate (8e-5).
-    :param adam_eps: Adam epsilon (1e-5).
-    :param grad_clip: gradient-norm clip of every optimizer (100).
-    :param buffer_size: replay capacity in frames (1e6; 12.3 kB per 64x64 frame, allocated lazily).
-    :param learning_starts: random-action prefill steps before training (1000).
-    :param batch_size: sequences per update (16).
-    :param batch_length: frames per sequence (50).
-    :param train_freq: env steps between updates (5).
-    :param gradient_steps: updates per ``train_freq`` steps (1).
-    :param pretrain_gradient_steps: updates done at once when training first starts (100, DreamerV2).
-    :param gamma: discount (0.99).
-    :param lambda_: lambda of the lambda-returns (0.95).
-    :param imagination_horizon: imagined steps (15).
-    :param kl_balance: KL balancing, weight of training the prior (0.8).
-    :param free_nats: free nats of the KL (1.0).
-    :param kl_scale: beta, weight of the task-conditional KL (1.0).
-    :param beta_pre: weight of the task-agnostic loss when that model is trained (1.0; 0 while frozen).
-    :param freeze_pretrained: keep the pre-trained task-agnostic model frozen (True, the paper);
+    :param encoder: ``"conv_mae"``, ``"mae"`` or ``"cnn"``.
+    :param learning_rate: world-model learning rate.
+    :param encoder_lr: learning rate of the MAE fine-tuning on replay.
+    :param actor_lr: actor learning rate.
+    :param critic_lr: critic learning rate.
+    :param adam_eps: Adam epsilon.
+    :param grad_clip: gradient-norm clip of every optimizer.
+    :param buffer_size: replay capacity in frames (12.3 kB per 64x64 frame, allocated lazily).
+    :param learning_starts: random-action prefill steps before training.
+    :param batch_size: sequences per update.
+    :param batch_length: frames per sequence.
+    :param train_freq: env steps between updates.
+    :param gradient_steps: updates per ``train_freq`` steps.
+    :param pretrain_gradient_steps: updates done at once when training first starts (DreamerV2).
+    :param gamma: discount.
+    :param lambda_: lambda of the lambda-returns.
+    :param imagination_horizon: imagined steps.
+    :param kl_balance: KL balancing, weight of training the prior.
+    :param free_nats: free nats of the KL.
+    :param kl_scale: beta, weight of the task-conditional KL.
+    :param beta_pre: weight of the task-agnostic loss when that model is trained (0 while frozen).
+    :param freeze_pretrained: keep the pre-trained task-agnostic model frozen (the paper);
         False fine-tunes it (the public TensorFlow code). Without pre-trained weights it always trains.
-    :param concat_embed: the task-conditional posterior also sees the embedding (True for DMC).
-    :param use_continuation: learn a continuation head, for tasks that terminate (False).
-    :param entropy_coef: actor entropy bonus (1e-4).
-    :param target_update_interval: updates between copies of the critic into its slow target (100).
+    :param concat_embed: the task-conditional posterior also sees the embedding (the zoo turns it off for
+        Meta-world).
+    :param use_continuation: learn a continuation head, for tasks that terminate.
+    :param entropy_coef: actor entropy bonus.
+    :param target_update_interval: updates between copies of the critic into its slow target.
     :param actor_dist: ``"trunc_normal"`` (DreamerV2 DMC) or ``"tanh_normal"``.
-    :param mask_ratio: mask ratio of the MAE fine-tuning on replay (0.75; 0 for the ``cnn`` encoder).
-    :param mae_batch_size: frames of each batch used for the MAE fine-tuning step (256).
+    :param mask_ratio: mask ratio of the MAE fine-tuning on replay (0 for the ``cnn`` encoder).
+    :param mae_batch_size: frames of each batch used for the MAE fine-tuning step.
     :param autocast: ``"auto"`` runs the updates' forward passes in bfloat16 autocast on CUDA and in float32
-        on the CPU; ``"bf16"`` forces autocast (also on the CPU: ~1.09x faster ``small`` updates on an AMX
-        CPU), ``"off"`` never.
+        on the CPU; ``"bf16"`` forces autocast (also on the CPU; README, Benchmarks: its speed), ``"off"`` never.
     :param policy_kwargs: extra arguments of :class:`~vmbrl3_sb3.agent.policies.VMBRL3Policy`.
     :param tensorboard_log: tensorboard log folder.
     :param verbose: 0 silent, 1 info, 2 debug.
@@ -180,7 +181,7 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
         if variant == "vmbrl3" and pretrained is None and _init_setup_model:
             warnings.warn(no_pretrained_warning(f"this {type(env).__name__}"), stacklevel=3)
             variant = "scratch"
-        check_settings(batch_size=batch_size, batch_length=batch_length, train_freq=train_freq,
+        check_settings(VMBRL3.defaults(), batch_size=batch_size, batch_length=batch_length, train_freq=train_freq,
                        gradient_steps=gradient_steps, pretrain_gradient_steps=pretrain_gradient_steps,
                        learning_starts=learning_starts, imagination_horizon=imagination_horizon,
                        mae_batch_size=mae_batch_size, target_update_interval=target_update_interval, gamma=gamma,
@@ -262,6 +263,12 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
             keep_freed_memory()  # updates reuse their activations' pages (vmbrl3_sb3.agent.allocator)
 
     @classmethod
+    def defaults(cls) -> dict[str, Any]:
+        """Each argument's default, by name: the one place the agent's defaults are written (its signature)."""
+        return {name: p.default for name, p in inspect.signature(cls.__init__).parameters.items()
+                if p.default is not inspect.Parameter.empty}  # fmt: skip
+
+    @classmethod
     def from_zoo(cls: type[SelfVMBRL3], env_id: str, env: GymEnv | None = None, **overrides: Any) -> SelfVMBRL3:
         """An agent for ``env_id`` with the zoo's checkpoint and hyperparameters (``overrides`` win), on ``env``.
 
@@ -270,7 +277,7 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
         """
         if env is None:
             return cls(env_id, **overrides)  # an id: the metaclass makes the one merge
-        return cls(env, **zoo_arguments(env_id, overrides))
+        return cls(env, **zoo_arguments(env_id, overrides, cls.defaults()))
 
     # -- set-up ---------------------------------------------------------------------------------------
     def load_pretrained(self, path: str | Path) -> None:

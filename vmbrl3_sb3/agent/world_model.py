@@ -188,9 +188,10 @@ class WorldModel(nn.Module):
         token_dim: int,
         action_dim: int,
         preset: SizePreset,
-        variant: str = "vmbrl3",
-        concat_embed: bool = True,
-        use_continuation: bool = False,
+        *,
+        variant: str,
+        concat_embed: bool,
+        use_continuation: bool,
     ) -> None:
         super().__init__()
         if variant not in VARIANTS:

@@ -53,6 +53,8 @@ def _parser(name: str, subparsers: argparse._SubParsersAction, help_: str, *exam
 
 
 def _add_train(p: argparse.ArgumentParser) -> None:
+    from vmbrl3_sb3.app.train_config import TrainConfig as D  # the defaults the help names
+
     from_cfg = argparse.SUPPRESS  # only the flags given are set: a resumed run compares them with its config
     a = p.add_argument
     a("--env", default=from_cfg, help=f"the task: {ENV_HELP}")
@@ -63,22 +65,23 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     a("--variant", default=from_cfg, choices=("vmbrl3", "scratch", "naive_finetune"), help="default: the zoo's")
     a("--size", default=from_cfg, choices=("tiny", "small", "paper"), help="size preset (default: the zoo's)")
     a("--encoder", default=from_cfg, choices=("conv_mae", "mae", "cnn"), help="encoder (default: the zoo's)")
-    a("--steps", type=int, default=from_cfg, help="total env steps (default 250000)")
-    a("--seed", type=int, default=from_cfg, help="default 0")
-    a("--n-envs", type=int, default=from_cfg, help="parallel envs, one process each when > 1 (default 1)")
+    a("--steps", type=int, default=from_cfg, help=f"total env steps (default {D.steps})")
+    a("--seed", type=int, default=from_cfg, help=f"default {D.seed}")
+    a("--n-envs", type=int, default=from_cfg, help=f"parallel envs, one process each when > 1 (default {D.n_envs})")
     a("--log-dir", default=from_cfg,
       help="runs go to LOG_DIR/<env>_<variant>_s<seed>/, another run of the same flags to ..._2/, ..._3/ "
-      "(default runs)")
+      f"(default {D.log_dir})")
     a("--tensorboard-log", default=from_cfg, metavar="DIR",
       help="write the tensorboard events to DIR/<run folder name>/ (default: the run folder)")
-    a("--eval-freq", type=int, default=from_cfg, help="evaluate every F env steps, 0: never (default 10000)")
-    a("--eval-episodes", type=int, default=from_cfg, help="episodes per evaluation (default 5)")
+    a("--eval-freq", type=int, default=from_cfg, help=f"evaluate every F env steps, 0: never (default {D.eval_freq})")
+    a("--eval-episodes", type=int, default=from_cfg, help=f"episodes per evaluation (default {D.eval_episodes})")
     a("--checkpoint-freq", type=int, default=from_cfg,
-      help="write a resumable checkpoint every C env steps, 0: never (default 25000); Ctrl-C / SIGTERM then "
+      help=f"write a resumable checkpoint every C env steps, 0: never (default {D.checkpoint_freq}); Ctrl-C / "
+      "SIGTERM then "
       "train on to the episode end and checkpoint there (a second one stops at once)")
     a("--resume", nargs="?", const=True, default=None, metavar="RUN_DIR",
       help="continue RUN_DIR, or the run the other flags name (a new one if none), from its newest checkpoint")
-    a("--device", default=from_cfg, help="auto (CUDA when present), cpu, cuda, ... (default auto)")
+    a("--device", default=from_cfg, help=f"auto (CUDA when present), cpu, cuda, ... (default {D.device})")
     a("-p", "--hyperparam", dest="hyperparams", action="append", default=from_cfg, metavar="KEY=VALUE",
       help="override an agent hyperparameter (YAML value), e.g. -p batch_size=32 -p learning_rate=1e-4")
     a("--progress", action=argparse.BooleanOptionalAction, default=None,
@@ -88,9 +91,10 @@ def _add_train(p: argparse.ArgumentParser) -> None:
 def _run_train(args: argparse.Namespace) -> None:
     from vmbrl3_sb3.app.envs import parse_env_kwargs
     from vmbrl3_sb3.app.hyperparams import parse_hyperparams
-    from vmbrl3_sb3.app.training import DEFAULTS, train
+    from vmbrl3_sb3.app.train_config import TrainConfig
+    from vmbrl3_sb3.app.training import train
 
-    options = {key: value for key, value in vars(args).items() if key in DEFAULTS}
+    options = {key: value for key, value in vars(args).items() if key in TrainConfig.keys()}
     if "env_kwargs" in options:
         options["env_kwargs"] = parse_env_kwargs(options["env_kwargs"])
     if "hyperparams" in options:
@@ -208,9 +212,14 @@ def _run_zoo(args: argparse.Namespace) -> None:
             if args.env_id not in gym.registry:
                 wrappers.make(args.env_id)  # the error names the nearest ids
         explicit = {"size": args.size} if args.size else {}
-        print(f"# {args.env_id}: zoo_configs/vmbrl3.yml default + group + own entry"
+        from vmbrl3_sb3.app.hyperparams import NOT_HYPERPARAMS, agent_defaults
+
+        print(f"# {args.env_id}: VMBRL3's defaults, then zoo_configs/vmbrl3.yml's group and own entry"
               + (f", size {args.size}" if args.size else ""))  # fmt: skip
-        print(yaml.safe_dump(zoo.zoo_arguments(args.env_id, explicit), sort_keys=False), end="")
+        defaults = agent_defaults()
+        merged = {k: v for k, v in defaults.items() if k not in NOT_HYPERPARAMS and k != "policy_kwargs"}
+        merged.update(zoo.zoo_arguments(args.env_id, explicit, defaults))
+        print(yaml.safe_dump(merged, sort_keys=False), end="")
         return
     if args.zoo_command == "show":
         entry = _entry(args.name)

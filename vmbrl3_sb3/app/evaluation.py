@@ -21,8 +21,7 @@ import numpy as np
 import torch
 
 from vmbrl3_sb3.app.envs import make_env
-from vmbrl3_sb3.app.resume import FINAL_MODEL, latest_checkpoint
-from vmbrl3_sb3.app.run_folder import find_run, run_env
+from vmbrl3_sb3.app.run import Run
 from vmbrl3_sb3.app.video import VideoRecorder
 from vmbrl3_sb3.common.io import atomic_write_bytes, check_writable
 from vmbrl3_sb3.common.validation import resolve_device
@@ -37,12 +36,7 @@ def resolve_model(path: str | Path) -> Path:
     """A model zip from a path: the file itself (``.zip`` optional), or a run folder's final or newest model."""
     path = Path(path)
     if path.is_dir():
-        if (path / FINAL_MODEL).is_file():
-            return path / FINAL_MODEL
-        checkpoint = latest_checkpoint(path)
-        if checkpoint is None:
-            raise FileNotFoundError(f"{path} holds no {FINAL_MODEL} and no checkpoint")
-        return checkpoint / "model.zip"
+        return Run(path).newest_model()
     if not path.is_file() and path.suffix != ".zip" and path.with_name(path.name + ".zip").is_file():
         path = path.with_name(path.name + ".zip")
     if not path.is_file():
@@ -71,20 +65,21 @@ def load_for_env(model_path: str | Path, env_id: str | None = None, device: str 
     """The model, a fitting env and the env id.
 
     ``env_id`` defaults to the one in the run's config.yml, which must then be a registered id
-    (:func:`~vmbrl3_sb3.app.training.run_env`); ``env_kwargs`` to the run's ``--env-kwargs`` whenever the env is the
+    (:meth:`~vmbrl3_sb3.app.run.Run.env`); ``env_kwargs`` to the run's ``--env-kwargs`` whenever the env is the
     run's own.
     """
     from vmbrl3_sb3.agent.vmbrl3 import VMBRL3
 
     resolve_device(device, "--device")
     path = resolve_model(model_path)
-    run = find_run(path)
+    run = Run.of_model(path)
+    config = run.config() if run is not None else None
     if env_id is None:
         if run is None:
             raise ValueError(f"pass --env: {path} has no run config.yml beside it to take the env id from")
-        env_id = run_env(run[0].get("env"), run[1], None)
-    if env_kwargs is None and run is not None and run[0].get("env") == env_id:
-        env_kwargs = run[0]["settings"].get("env_kwargs") or {}
+        env_id = run.env()
+    if env_kwargs is None and config is not None and config.get("env") == env_id:
+        env_kwargs = config["settings"].get("env_kwargs") or {}
     env = EnvErrors(make_env(env_id, render_mode=render_mode, env_kwargs=env_kwargs), env_id)
     try:
         for _ in range(LOAD_TRIES - 1):

@@ -12,10 +12,12 @@ import types
 import typing
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
 import yaml
+
+if TYPE_CHECKING:
+    from vmbrl3_sb3.app.train_config import TrainConfig
 
 #: Agent arguments that flags set, not ``-p``.
 NOT_HYPERPARAMS = {"env": "--env", "seed": "--seed", "device": "--device", "tensorboard_log": "--tensorboard-log",
@@ -30,6 +32,13 @@ def agent_parameters() -> dict[str, inspect.Parameter]:
     params = dict(inspect.signature(VMBRL3.__init__).parameters)
     params.pop("self")
     return params
+
+
+def agent_defaults() -> dict[str, Any]:
+    """``VMBRL3``'s defaults by name (:meth:`~vmbrl3_sb3.agent.vmbrl3.VMBRL3.defaults`, imported lazily)."""
+    from vmbrl3_sb3.agent.vmbrl3 import VMBRL3
+
+    return VMBRL3.defaults()
 
 
 def _allowed_types(annotation: Any) -> tuple[type, ...]:
@@ -99,7 +108,7 @@ def parse_hyperparams(items: Sequence[str]) -> dict[str, Any]:
     return out
 
 
-def agent_arguments(env_id: str, settings: dict[str, Any]) -> dict[str, Any]:
+def agent_arguments(env_id: str, settings: TrainConfig) -> dict[str, Any]:
     """The agent's arguments: the zoo's, then ``-p`` overrides, then the shortcut flags (``--size`` etc.).
 
     The merge is :func:`vmbrl3_sb3.common.zoo.zoo_arguments`, as ``VMBRL3(env_id)``'s; the zoo's values are checked
@@ -107,9 +116,9 @@ def agent_arguments(env_id: str, settings: dict[str, Any]) -> dict[str, Any]:
     """
     from vmbrl3_sb3.common.zoo import zoo_arguments
 
-    overrides = dict(settings["hyperparams"])
+    overrides = dict(settings.hyperparams)
     for key in SHORTCUT_FLAGS:
-        value = settings.get(key)
+        value = getattr(settings, key)
         if value is None:
             continue
         if key in overrides and overrides[key] != value:
@@ -117,26 +126,10 @@ def agent_arguments(env_id: str, settings: dict[str, Any]) -> dict[str, Any]:
         overrides[key] = value
     if overrides.get("variant") == "scratch":  # as before: --variant scratch trains without any checkpoint
         overrides.pop("pretrained", None)
-    merged = zoo_arguments(env_id, overrides)
+    merged = zoo_arguments(env_id, overrides, agent_defaults())
     return {key: value if key in overrides else
             check_hyperparam(key, value, source=f"zoo_configs/vmbrl3.yml ({env_id}):")
             for key, value in merged.items()}  # fmt: skip
 
 
-def yaml_safe(value: Any) -> Any:
-    """A YAML-safe copy (tuples to lists, subclasses of plain types to them, anything else to its string)."""
-    if isinstance(value, dict):
-        return {str(k): yaml_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [yaml_safe(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if value is None:
-        return None
-    for kind in (bool, int, float, str):
-        if isinstance(value, kind):
-            return kind(value)
-    return str(value)
-
-
-__all__ = ["agent_arguments", "agent_parameters", "check_hyperparam", "parse_hyperparams", "yaml_safe"]
+__all__ = ["agent_arguments", "agent_defaults", "agent_parameters", "check_hyperparam", "parse_hyperparams"]

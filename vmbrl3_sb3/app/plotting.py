@@ -23,7 +23,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from vmbrl3_sb3.app.aggregate import BAND_LABEL, bootstrap_band, interquartile_mean, iqm_with_ci, performance_profile
-from vmbrl3_sb3.app.run_folder import CONFIG, read_config
+from vmbrl3_sb3.app.run import Run
+from vmbrl3_sb3.app.run_folder import CONFIG
 from vmbrl3_sb3.common.io import atomic_write_bytes
 from vmbrl3_sb3.common.presets import VARIANTS
 
@@ -56,9 +57,8 @@ class Curve:
 def load_curve(run_dir: str | Path, metric: str | None = None) -> Curve:
     """The curve of a ``vmbrl3 train`` run folder: its success rate where the env reports successes (Meta-world),
     else its return; ``metric="return"`` or ``"success rate"`` picks one."""
-    run_dir = Path(run_dir)
-    config = read_config(run_dir)
-    path = run_dir / "evaluations.npz"
+    run = Run(Path(run_dir))
+    config, path, run_dir = run.config(), run.evaluations, run.path
     if not path.is_file():
         raise FileNotFoundError(f"{run_dir} has no evaluations.npz yet (it is written at each --eval-freq)")
     if metric not in (None, "return", "success rate"):
@@ -192,11 +192,11 @@ def find_runs(paths: Sequence[str | Path]) -> list[Path]:
     inside it (the folder ``--log-dir`` fills), in name order."""
     runs: list[Path] = []
     for path in map(Path, paths):
-        if (path / CONFIG).is_file() or not path.is_dir():
+        if Run(path).exists() or not path.is_dir():
             runs.append(path)
             continue
         inside = sorted(c.parent for c in path.rglob(CONFIG) if "checkpoints" not in c.relative_to(path).parts)
-        found = [run for run in inside if (run / "evaluations.npz").is_file()]
+        found = [run for run in inside if Run(run).evaluations.is_file()]
         if len(found) < len(inside):
             skipped = ", ".join(str(r) for r in inside if r not in found)
             print(f"vmbrl3 plot: skipped run folders without evaluations.npz yet: {skipped}", file=sys.stderr)

@@ -47,9 +47,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import CSVOutputFormat, Logger, make_output_format
 from stable_baselines3.common.vec_env import VecEnv
 
-from vmbrl3_sb3.app.hyperparams import yaml_safe
 from vmbrl3_sb3.app.run_folder import resume_command
-from vmbrl3_sb3.common.io import atomic_write, atomic_write_bytes
+from vmbrl3_sb3.common.io import atomic_write, atomic_write_bytes, yaml_safe
 from vmbrl3_sb3.common.stopping import StopRequest
 
 CHECKPOINT_FORMAT = "vmbrl3-train-checkpoint-1"

@@ -16,6 +16,7 @@ from typing import Any
 
 import yaml
 
+from vmbrl3_sb3.app.hyperparams import agent_defaults
 from vmbrl3_sb3.common.io import atomic_write_bytes
 from vmbrl3_sb3.common.zoo import hyperparams_table, zoo_arguments
 
@@ -32,7 +33,7 @@ def _entry(env_id: str | None, n_timesteps: int, size: str | None) -> dict[str, 
     of the size preset, ``none`` / ``scratch`` resolved), with rl-zoo's ``n_timesteps`` and ``policy``."""
     with warnings.catch_warnings():  # an id without a checkpoint for this preset is written as `scratch`
         warnings.filterwarnings("ignore", message="no pre-trained checkpoint")
-        params = zoo_arguments(env_id or "", {} if size is None else {"size": size})
+        params = zoo_arguments(env_id or "", {} if size is None else {"size": size}, agent_defaults())
     return {"n_timesteps": int(n_timesteps), "policy": POLICY, **params}
 
 

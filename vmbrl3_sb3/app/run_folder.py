@@ -54,20 +54,6 @@ def read_config(run_dir: str | Path) -> dict[str, Any]:
     return config
 
 
-def find_run(model_path: str | Path) -> tuple[dict[str, Any], Path] | None:
-    """The config.yml and folder of the run a model file belongs to (its folder or up to two above), if any."""
-    for folder in list(Path(model_path).resolve().parents)[:3]:
-        if (folder / CONFIG).is_file():
-            return read_config(folder), folder
-    return None
-
-
-def find_config(model_path: str | Path) -> dict[str, Any] | None:
-    """The config.yml of the run a model file belongs to (its folder or up to two folders above), if any."""
-    found = find_run(model_path)
-    return found[0] if found is not None else None
-
-
 def run_name(env_id: str, variant: str, seed: int) -> str:
     """``<env>_<variant>_s<seed>``, the env made file-name safe (``tests.envs:DotEnv`` -> ``tests.envs-DotEnv``)."""
     return f"{re.sub(r'[^A-Za-z0-9._-]+', '-', env_id)}_{variant}_s{seed}"
@@ -190,5 +176,5 @@ def holding(run_dir: Path, config_name: str = CONFIG) -> Iterator[RunLock]:
         lock.release()
 
 
-__all__ = ["CONFIG", "LOCK", "RUN_FORMAT", "RunFolderBusy", "RunLock", "find_config", "find_run", "holding",
+__all__ = ["CONFIG", "LOCK", "RUN_FORMAT", "RunFolderBusy", "RunLock", "holding",
            "next_run_dir", "read_config", "resume_command", "run_env", "run_name", "run_number"]

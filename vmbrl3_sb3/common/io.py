@@ -1,4 +1,5 @@
-"""Atomic file writing: a reader sees the old file or the complete new one, never a partial write."""
+"""Atomic file writing (a reader sees the old file or the complete new one, never a partial write), and YAML-safe
+copies of what a run records."""
 
 from __future__ import annotations
 
@@ -8,11 +9,11 @@ import secrets
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 import numpy as np
 
-__all__ = ["NOT_WRITABLE", "atomic_save_npz", "atomic_write", "atomic_write_bytes", "check_writable"]
+__all__ = ["NOT_WRITABLE", "atomic_save_npz", "atomic_write", "atomic_write_bytes", "check_writable", "yaml_safe"]
 
 #: errnos of a place that cannot be written: a read-only file system, permissions, an immutable folder.
 NOT_WRITABLE = (errno.EROFS, errno.EACCES, errno.EPERM)
@@ -100,3 +101,19 @@ def atomic_save_npz(path: str | os.PathLike[str], *, compress: bool = False, **a
             raise TypeError(f"array {name!r} has dtype object; it would need pickle to load")
     save = np.savez_compressed if compress else np.savez
     return atomic_write(path, lambda f: save(f, **arrays))
+
+
+def yaml_safe(value: Any) -> Any:
+    """A YAML-safe copy (tuples to lists, subclasses of plain types to them, anything else to its string)."""
+    if isinstance(value, dict):
+        return {str(k): yaml_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [yaml_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if value is None:
+        return None
+    for kind in (bool, int, float, str):
+        if isinstance(value, kind):
+            return kind(value)
+    return str(value)

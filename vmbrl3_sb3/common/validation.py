@@ -7,6 +7,7 @@ allocated, or by training silently on another device.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -14,18 +15,17 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-#: Integer settings: key -> (smallest value allowed, a good value to suggest).
-INT_SETTINGS: dict[str, tuple[int, int]] = {
-    "batch_size": (1, 16), "batch_length": (1, 50), "train_freq": (1, 5), "imagination_horizon": (1, 15),
-    "mae_batch_size": (1, 256), "target_update_interval": (1, 100), "learning_starts": (0, 1000),
-    "pretrain_gradient_steps": (0, 100), "gradient_steps": (-1, 1),
+#: Integer settings: key -> the smallest value allowed.
+INT_SETTINGS: dict[str, int] = {
+    "batch_size": 1, "batch_length": 1, "train_freq": 1, "imagination_horizon": 1, "mae_batch_size": 1,
+    "target_update_interval": 1, "learning_starts": 0, "pretrain_gradient_steps": 0, "gradient_steps": -1,
 }  # fmt: skip
-#: Float settings: key -> (low, high, whether low itself is allowed, a good value to suggest); high is allowed.
-FLOAT_SETTINGS: dict[str, tuple[float, float, bool, float]] = {
-    "gamma": (0.0, 1.0, False, 0.99), "lambda_": (0.0, 1.0, True, 0.95), "kl_balance": (0.0, 1.0, True, 0.8),
-    "mask_ratio": (0.0, 0.99, True, 0.75), "free_nats": (0.0, float("inf"), True, 1.0),
-    "grad_clip": (0.0, float("inf"), False, 100.0), "encoder_lr": (0.0, float("inf"), False, 3e-4),
-    "actor_lr": (0.0, float("inf"), False, 8e-5), "critic_lr": (0.0, float("inf"), False, 8e-5),
+#: Float settings: key -> (low, high, whether low itself is allowed); high is allowed.
+FLOAT_SETTINGS: dict[str, tuple[float, float, bool]] = {
+    "gamma": (0.0, 1.0, False), "lambda_": (0.0, 1.0, True), "kl_balance": (0.0, 1.0, True),
+    "mask_ratio": (0.0, 0.99, True), "free_nats": (0.0, float("inf"), True), "grad_clip": (0.0, float("inf"), False),
+    "encoder_lr": (0.0, float("inf"), False), "actor_lr": (0.0, float("inf"), False),
+    "critic_lr": (0.0, float("inf"), False),
 }  # fmt: skip
 
 
@@ -64,22 +64,24 @@ def _is_int(value: Any) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
 
 
-def check_settings(**settings: Any) -> None:
+def check_settings(defaults: Mapping[str, Any], **settings: Any) -> None:
     """Refuse settings no update can run with (``train_freq=0``, ``batch_size=0``, ``gamma=2``, ...) up front.
 
-    ``train_freq`` may also be SB3's ``(n, "step")`` / ``(n, "episode")``; a float setting given a schedule
-    (a callable) is not checked.
+    :param defaults: the agent's defaults by name, suggested in the message.
+    :param settings: the values to check; ``train_freq`` may also be SB3's ``(n, "step")`` / ``(n, "episode")``, and
+        a float setting given a schedule (a callable) is not checked.
     """
     for key, value in settings.items():
         if key == "train_freq" and isinstance(value, (tuple, list)) and len(value) == 2:
             value = value[0]
+        good = defaults.get(key)
         if key in INT_SETTINGS:
-            low, good = INT_SETTINGS[key]
+            low = INT_SETTINGS[key]
             if not _is_int(value) or value < low or (key == "gradient_steps" and value == 0):
                 rule = "-1 (as many as env steps) or at least 1" if key == "gradient_steps" else f"an integer >= {low}"
                 raise ValueError(f"{key}={value!r}: must be {rule}, e.g. {key}={good} (-p {key}={good})")
         elif key in FLOAT_SETTINGS and not callable(value):
-            low, high, low_ok, good = FLOAT_SETTINGS[key]
+            low, high, low_ok = FLOAT_SETTINGS[key]
             numeric = isinstance(value, (int, float, np.number)) and not isinstance(value, (bool, np.bool_))
             number = float(value) if numeric else None
             if number is None or not (low < number <= high or (low_ok and number == low)):

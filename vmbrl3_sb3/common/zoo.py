@@ -79,8 +79,11 @@ def is_none(value: Any) -> bool:
     return value is None or (isinstance(value, str) and value.strip().lower() == "none")
 
 
-def zoo_arguments(env_id: str, explicit: Mapping[str, Any]) -> dict[str, Any]:
+def zoo_arguments(env_id: str, explicit: Mapping[str, Any], defaults: Mapping[str, Any]) -> dict[str, Any]:
     """The agent's arguments for ``env_id``: the zoo's (:func:`hyperparams`), then ``explicit``, which win.
+
+    ``defaults`` are the agent's own (:meth:`VMBRL3.defaults <vmbrl3_sb3.agent.vmbrl3.VMBRL3.defaults>`), for the
+    ``size`` and ``variant`` neither the zoo nor ``explicit`` give; they are not merged in.
 
     The one merge of the zoo with a user's arguments (``VMBRL3(env_id, ...)``, ``VMBRL3.from_zoo`` and
     ``vmbrl3 train`` all come here). The zoo's ``pretrained`` is taken for the final ``size`` when it maps
@@ -93,12 +96,12 @@ def zoo_arguments(env_id: str, explicit: Mapping[str, Any]) -> dict[str, Any]:
     pretrained = merged.get("pretrained")
     if "pretrained" not in explicit:
         if isinstance(pretrained, Mapping):
-            pretrained = pretrained.get(merged.get("size", "small"))
+            pretrained = pretrained.get(merged.get("size", defaults["size"]))
         if merged.get("variant") == "scratch":
             pretrained = None
     merged["pretrained"] = None if is_none(pretrained) else pretrained
-    if merged.get("variant", "vmbrl3") == "vmbrl3" and merged["pretrained"] is None:
-        warnings.warn(no_pretrained_warning(f"{env_id} (size {merged.get('size', 'small')!r})"), stacklevel=3)
+    if merged.get("variant", defaults["variant"]) == "vmbrl3" and merged["pretrained"] is None:
+        warnings.warn(no_pretrained_warning(f"{env_id} (size {merged.get('size', defaults['size'])!r})"), stacklevel=3)
         merged["variant"] = "scratch"
     return merged
 
