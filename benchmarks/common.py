@@ -12,6 +12,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+import psutil
+
 from vmbrl3_sb3.common.io import atomic_write
 
 ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "MUJOCO_GL", "PYOPENGL_PLATFORM", "LP_NUM_THREADS")
@@ -31,11 +33,9 @@ def _cpu_model() -> str:
 def machine_info(packages: tuple[str, ...] = ("torch", "numpy", "mujoco", "gymnasium")) -> dict[str, Any]:
     """The machine and software a benchmark ran on.
 
-    Args:
-        packages: distributions whose installed versions to record (missing ones are ``None``).
+    :param packages: distributions whose installed versions to record (missing ones are ``None``).
 
-    Returns:
-        CPU model, logical cores (all and usable by this process), memory, Python, OS, the package
+    :return: CPU model, logical cores (all and usable by this process), memory, Python, OS, the package
         versions, the set :data:`ENV_VARS` and the time.
     """
     versions = {}
@@ -44,11 +44,7 @@ def machine_info(packages: tuple[str, ...] = ("torch", "numpy", "mujoco", "gymna
             versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             versions[name] = None
-    try:
-        meminfo = Path("/proc/meminfo").read_text().split()
-        memory_gib = round(int(meminfo[meminfo.index("MemTotal:") + 1]) / 2**20, 1)
-    except (OSError, ValueError):
-        memory_gib = None
+    memory_gib = round(psutil.virtual_memory().total / 2**30, 1)
     return {
         "cpu_model": _cpu_model(),
         "cpu_count": os.cpu_count(),
@@ -71,13 +67,12 @@ def command_line() -> str:
     return " ".join(part for part in (env, "python", shlex.join(args)) if part)
 
 
-def _cpu_times() -> list[int] | None:
-    """The aggregate ``cpu`` line of /proc/stat (clock ticks), or ``None`` where there is none."""
-    try:
-        with open("/proc/stat") as f:
-            return [int(x) for x in f.readline().split()[1:9]]  # user nice system idle iowait irq softirq steal
-    except (OSError, ValueError):
-        return None
+def _cpu_times() -> list[float] | None:
+    """All CPUs' seconds of user, nice, system, idle, iowait, irq, softirq and steal time (psutil), or ``None``
+    where the system does not count steal time (it is Linux's)."""
+    times = psutil.cpu_times()
+    fields = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
+    return [float(getattr(times, f)) for f in fields] if all(hasattr(times, f) for f in fields) else None
 
 
 def _own_cpu_seconds() -> float:
@@ -93,7 +88,7 @@ class StealMeter:
     the host ran something else; it slows timings without showing in ``ps``), 0..1 (0.5 on 2 cores
     is one core's worth). ``seconds``: the stolen CPU-seconds. ``others_fraction``: share of all
     CPUs' time that other processes of this machine used (not this one, nor its children that ended and
-    were waited for inside the block). All are ``None`` without /proc/stat.
+    were waited for inside the block). All are ``None`` where the system counts no steal time.
 
     Example::
 
@@ -118,11 +113,11 @@ class StealMeter:
         if self._start is None or end is None:
             return
         user, nice, system, idle, iowait, irq, softirq, steal = (b - a for a, b in zip(self._start, end, strict=True))
-        total, tick = user + nice + system + idle + iowait + irq + softirq + steal, os.sysconf("SC_CLK_TCK")
+        total = user + nice + system + idle + iowait + irq + softirq + steal
         busy = user + nice + system + irq + softirq
-        self.seconds = steal / tick
+        self.seconds = steal
         self.fraction = steal / total if total else 0.0
-        self.others_fraction = max(0.0, busy - own * tick) / total if total else 0.0
+        self.others_fraction = max(0.0, busy - own) / total if total else 0.0
 
     def as_dict(self) -> dict[str, float | None]:
         """``steal_fraction``, ``steal_cpu_seconds`` and ``others_cpu_fraction`` for a JSON report."""
@@ -141,12 +136,10 @@ def _to_json(value: Any) -> Any:
 def write_json(path: str | os.PathLike, data: Any) -> Path:
     """Write ``data`` as indented JSON to ``path`` atomically (a reader sees the old or the new file).
 
-    Args:
-        path: the output file; missing parent folders are created.
-        data: JSON-able data; numpy values and paths are converted.
+    :param path: the output file; missing parent folders are created.
+    :param data: JSON-able data; numpy values and paths are converted.
 
-    Returns:
-        The path written.
+    :return: The path written.
     """
     text = json.dumps(data, indent=2, default=_to_json) + "\n"  # fails before any file is touched
     return atomic_write(path, lambda f: f.write(text.encode()))

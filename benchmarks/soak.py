@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import psutil
 import yaml
 
 from benchmarks.common import StealMeter, command_line, machine_info, write_json
@@ -49,46 +50,38 @@ TOTAL_STEPS = 100_000_000  # never reached: the soak ends the run itself
 # ------------------------------------------------------------------------------------------ process memory
 
 
-def _status(pid: int) -> dict[str, int]:
-    """``VmRSS`` and ``VmHWM`` (KiB) of ``pid``; empty when it is gone."""
-    out = {}
+def _rss(process: psutil.Process) -> int:
+    """Resident bytes of ``process``; 0 when it is gone."""
+    try:
+        return process.memory_info().rss
+    except (psutil.NoSuchProcess, psutil.AccessDenied):
+        return 0
+
+
+def _peak_rss(pid: int) -> int:
+    """High-water mark of ``pid``'s resident memory (bytes, ``VmHWM``: psutil has no peak RSS); 0 if unknown."""
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key in ("VmRSS", "VmHWM"):
-                out[key] = int(value.split()[0])
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
     except (OSError, ValueError, IndexError):
-        return {}
-    return out
-
-
-def _descendants(pid: int) -> list[int]:
-    """``pid``'s children, grandchildren, ... (from ``/proc/<pid>/task/*/children``)."""
-    found, todo = [], [pid]
-    while todo:
-        parent = todo.pop()
-        try:
-            tasks = list(Path(f"/proc/{parent}/task").iterdir())
-        except OSError:
-            continue
-        for task in tasks:
-            try:
-                kids = [int(k) for k in (task / "children").read_text().split()]
-            except (OSError, ValueError):
-                continue
-            found += kids
-            todo += kids
-    return found
+        pass
+    return 0
 
 
 def tree_memory(pid: int) -> dict[str, Any] | None:
     """RSS of ``pid`` and of all its descendants (MiB), its own RSS and high-water mark; None when it is gone."""
-    main = _status(pid)
-    if main.get("VmRSS", 0) < 10 * 1024:  # gone, a zombie, or not yet exec'd (the interpreter alone is more)
+    try:
+        main = psutil.Process(pid)
+        children = main.children(recursive=True)
+    except psutil.NoSuchProcess:
         return None
-    children = [_status(c).get("VmRSS", 0) for c in _descendants(pid)]
-    return {"rss_mib": round((main["VmRSS"] + sum(children)) / 1024, 2), "rss_main_mib": round(main["VmRSS"] / 1024, 2),
-            "hwm_main_mib": round(main.get("VmHWM", 0) / 1024, 2), "n_processes": 1 + len(children)}  # fmt: skip
+    rss = _rss(main)
+    if rss < 10 * 2**20:  # gone, a zombie, or not yet exec'd (the interpreter alone is more)
+        return None
+    total = rss + sum(_rss(c) for c in children)
+    return {"rss_mib": round(total / 2**20, 2), "rss_main_mib": round(rss / 2**20, 2),
+            "hwm_main_mib": round(_peak_rss(pid) / 2**20, 2), "n_processes": 1 + len(children)}  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------------ the run folder

@@ -31,6 +31,8 @@ import sys
 import time
 from pathlib import Path
 
+import psutil
+
 os.environ.setdefault("OMP_NUM_THREADS", "2")
 
 import gymnasium as gym  # noqa: E402
@@ -313,11 +315,10 @@ def memory_probe(size: str, frames: int) -> dict:
     stored = sum(a.nbytes for a in arrays)
     raw = int(np.prod(buffer.obs_shape))
     time_updates(model, 3)
-    status = dict(line.split(":", 1) for line in Path("/proc/self/status").read_text().splitlines() if ":" in line)
     return {"preset": size, "buffer_frames": frames, "replay_bytes": stored, "raw_frame_bytes": raw,
             "replay_bytes_per_frame": stored / frames, "replay_overhead": stored / frames / raw - 1,
-            "peak_rss_mib": int(status["VmHWM"].split()[0]) / 1024,
-            "rss_mib_after_updates": int(status["VmRSS"].split()[0]) / 1024}  # fmt: skip
+            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "rss_mib_after_updates": psutil.Process().memory_info().rss / 2**20}  # fmt: skip
 
 
 def plot(results: list[dict], path: Path) -> None:

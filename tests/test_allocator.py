@@ -35,6 +35,7 @@ def probe(value: str) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow  # a subprocess
 def test_freed_big_tensors_are_reused_without_page_faults() -> None:
     kept, system = probe("1"), probe("0")
     assert kept["applied"] is True and system["applied"] is False
@@ -45,6 +46,7 @@ def test_freed_big_tensors_are_reused_without_page_faults() -> None:
     assert sum(kept["faults"][10:]) <= 16_400, kept
 
 
+@pytest.mark.slow  # a subprocess
 def test_agent_turns_it_on_on_the_cpu() -> None:
     code = (
         "import json\nfrom vmbrl3_sb3 import VMBRL3, allocator\nfrom tests.envs import DotEnv\n"

@@ -259,6 +259,7 @@ def test_reset_clears_everything():
     assert buf.num_frames == 4 and buf.is_first[0, 0]
 
 
+@pytest.mark.slow  # a subprocess
 def test_bytes_per_frame_and_lazy_allocation():
     obs = spaces.Box(0, 255, (3, 64, 64), np.uint8)
     buf = SequenceReplayBuffer(1000, obs, spaces.Box(-1, 1, (6,), np.float32), device="cpu")

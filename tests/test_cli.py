@@ -193,6 +193,7 @@ def test_env_kwargs_and_tensorboard_log(zoo, tmp_path, capsys):
     assert sorted(p.name for p in log_dir.iterdir()) == [RUN]  # the refused runs left no folder
 
 
+@pytest.mark.slow  # a subprocess
 def test_several_envs_run_in_subprocesses(tmp_path, capsys, monkeypatch):
     from vmbrl3_sb3 import VMBRL3
 
@@ -303,6 +304,7 @@ def test_zoo_list_show_and_hyperparams(zoo, capsys):
     _error(capsys, ["zoo", "show", "tiny-tset"], "no pre-trained checkpoint 'tiny-tset' in the zoo; nearest: tiny-test")
 
 
+@pytest.mark.slow  # a subprocess
 def test_vmbrl3_help_in_a_subprocess():
     command = shutil.which("vmbrl3") or str(Path(sys.executable).with_name("vmbrl3"))  # the venv's, unactivated
     done = subprocess.run([command, "--help"], capture_output=True, text=True, timeout=60)
@@ -401,6 +403,7 @@ def test_a_variant_has_one_color_in_every_panel():
     assert colors["scratch"] and len(colors["scratch"]) == 1 and colors["scratch"] != colors["vmbrl3"]
 
 
+@pytest.mark.slow  # a subprocess
 def test_a_run_without_pre_trained_weights_warns_once_in_one_line(tmp_path):
     """What a user sees: one ``vmbrl3: warning: ...`` line, not a Python warning with a file path, nor two."""
     code = ("import sys\nfrom vmbrl3_sb3.app.cli import main\n"

@@ -58,6 +58,7 @@ def test_wrong_frames_are_a_clear_error(tiny_checkpoint):
 README = Path(__file__).resolve().parent.parent / "README.md"
 
 
+@pytest.mark.slow  # a subprocess
 def test_wrappers_exports_the_encoder_wrappers_lazily():
     code = ("import sys, wrappers\n"
             "heavy = [m for m in ('torch', 'vmbrl3_sb3', 'stable_baselines3') if m in sys.modules]\n"

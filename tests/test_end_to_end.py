@@ -10,7 +10,8 @@ from vmbrl3_sb3.common.zoo import ZOO_DIR, resolve_pretrained, sha256_of
 from vmbrl3_sb3.pretraining.collect import collect_metaworld
 from vmbrl3_sb3.pretraining.pretrain import main as pretrain_main
 
-pytestmark = pytest.mark.filterwarnings("ignore:Constant.*may be too high")
+#: slow: all three stages
+pytestmark = [pytest.mark.slow, pytest.mark.filterwarnings("ignore:Constant.*may be too high")]
 
 
 def test_collect_pretrain_load_by_name_learn(tmp_path, monkeypatch):

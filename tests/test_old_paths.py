@@ -31,6 +31,7 @@ def test_an_old_module_path_is_the_new_module(old):
     assert importlib.import_module(old) is importlib.import_module(OLD_PATHS[old])
 
 
+@pytest.mark.slow  # a subprocess
 def test_python_m_of_an_old_path_runs_the_new_module():
     for old in ("vmbrl3_sb3.cli", "vmbrl3_sb3.pretrain"):
         result = subprocess.run([sys.executable, "-m", old, "--help"], capture_output=True, text=True, cwd=ROOT,

@@ -140,6 +140,7 @@ def test_longer_rerun_continues(squares: Path, tmp_path: Path) -> None:
     assert load_pretrained(twice).info["stages"]["1"]["steps"] == 2
 
 
+@pytest.mark.slow  # a subprocess
 def test_ctrl_c_saves_state(squares: Path, tmp_path: Path) -> None:
     """The first SIGINT stops after the current step with the training state saved; a rerun resumes."""
     out = tmp_path / "sig.safetensors"
@@ -197,6 +198,7 @@ def test_encoders_and_interleave(squares: Path, tmp_path: Path, encoder: str, in
     assert "val_tf_loss" in ckpt.info["val"]
 
 
+@pytest.mark.slow  # a subprocess
 def test_ddp_two_processes(metaworld_dir: Path, tmp_path: Path) -> None:
     """torchrun with 2 CPU processes (gloo): both ranks end with the same parameters, only rank 0 writes."""
     out, dump = tmp_path / "ddp.safetensors", tmp_path / "dump"
@@ -220,6 +222,7 @@ def test_ddp_two_processes(metaworld_dir: Path, tmp_path: Path) -> None:
     assert result.stdout.count("wrote ") == 1  # rank 0 alone writes and logs
 
 
+@pytest.mark.slow  # a subprocess
 def test_cli_help_and_errors(squares: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     result = subprocess.run([sys.executable, "-m", "vmbrl3_sb3.pretraining.pretrain", "--help"], capture_output=True,
                             text=True)

@@ -11,6 +11,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.slow  # the README's blocks, in a fresh interpreter
 README = Path(__file__).resolve().parent.parent / "README.md"
 SKIP = re.compile(r"<!--.*readme-test: skip \((.+)\) -->\s*$")
 #: What the test shortens, each to be found in the README (a README that changed fails here, not slowly).

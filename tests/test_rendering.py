@@ -25,6 +25,7 @@ def never(name):
     return probe
 
 
+@pytest.mark.slow  # a subprocess
 def test_unset_mujoco_gl_picks_a_working_backend_and_renders():
     result = run_python(
         "import os, wrappers\n"
@@ -39,6 +40,7 @@ def test_unset_mujoco_gl_picks_a_working_backend_and_renders():
     assert "Exception ignored" not in result.stderr and "EGLError" not in result.stderr  # clean exit, no close()
 
 
+@pytest.mark.slow  # a subprocess
 def test_mujoco_imported_first_still_renders_headless():
     result = run_python(
         "import dm_control.suite, mujoco, wrappers\n"
@@ -48,6 +50,7 @@ def test_mujoco_imported_first_still_renders_headless():
     assert result.returncode == 0, result.stderr
 
 
+@pytest.mark.slow  # a subprocess
 def test_render_then_torch_adam_step_does_not_crash():
     # With PyPI's CUDA torch, triton imported after a Mesa context exists segfaults (exit 139).
     result = run_python(
@@ -76,6 +79,7 @@ def test_no_working_backend_names_the_packages():
     assert "libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1" in message and "libosmesa6" in message
 
 
+@pytest.mark.slow  # a subprocess
 def test_without_any_backend_import_works_and_making_an_env_says_what_to_install():
     # glvnd with no vendor file loads no EGL driver; libosmesa6 is not installed on this image (else skip).
     if probe_osmesa():

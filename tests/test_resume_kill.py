@@ -21,6 +21,8 @@ from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer
 from vmbrl3_sb3.app.cli import main
 from vmbrl3_sb3.app.run_folder import LOCK
 
+pytestmark = pytest.mark.slow  # subprocesses killed and resumed
+
 ROOT = Path(__file__).resolve().parent.parent
 RUN = "tests.envs-DotEnv_scratch_s0"  # --pretrained none: a scratch run
 DOT = "tests.envs:DotEnv"  # an import path: a resume names it with --env (a run folder's is never imported alone)

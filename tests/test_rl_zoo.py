@@ -15,6 +15,8 @@ from vmbrl3_sb3.app.cli import main
 from vmbrl3_sb3.app.rl_zoo import rl_zoo_hyperparams, write_rl_zoo_hyperparams
 from vmbrl3_sb3.common.zoo import hyperparams, zoo_arguments
 
+pytestmark = pytest.mark.slow  # rl-zoo's training
+
 pytest.importorskip("rl_zoo3")
 TESTS = Path(__file__).resolve().parent
 DEFAULTS = VMBRL3.defaults()

@@ -132,6 +132,7 @@ def test_a_run_folder_env_import_path_is_never_imported_alone(run, tmp_path, mon
 # -- item 4: one writer at a time ---------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # a subprocess
 def test_a_second_writer_is_refused_naming_the_holder_and_the_lock_goes_with_it(run, capsys):
     holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom vmbrl3_sb3.app.run_folder import RunLock\n"
                                f"RunLock({str(run)!r}).acquire()\nprint('held', flush=True)\ntime.sleep(120)"],

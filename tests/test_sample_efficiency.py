@@ -20,6 +20,8 @@ import benchmarks.sample_efficiency as se
 import benchmarks.study_runner as study_runner
 from benchmarks.sample_efficiency import StudyLock, StudyLocked, main, pace, planned_runs
 
+pytestmark = pytest.mark.slow  # a benchmark
+
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["--size", "tiny", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
         "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32", "-p", "buffer_size=5000"]  # fmt: skip

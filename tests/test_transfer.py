@@ -9,6 +9,8 @@ import pytest
 from benchmarks import transfer
 from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer
 
+pytestmark = pytest.mark.slow  # a benchmark
+
 TASK = "DMC-cartpole-balance"  # 1-dim actions
 
 

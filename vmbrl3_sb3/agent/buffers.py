@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+import psutil
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import BaseBuffer
@@ -27,11 +28,6 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from vmbrl3_sb3.common.bounded_zip import SmallArrays, read_array_into
 from vmbrl3_sb3.common.io import atomic_save_npz
-
-try:
-    import psutil
-except ImportError:  # pragma: no cover
-    psutil = None
 
 __all__ = ["SequenceBatch", "SequenceReplayBuffer"]
 
@@ -122,14 +118,14 @@ class SequenceReplayBuffer(BaseBuffer):
             seed = int(np.random.randint(0, 2**63 - 1, dtype=np.int64))
         self.rng = np.random.default_rng(seed)
         per_frame = int(np.prod(self.obs_shape)) + 4 * self.action_dim + 4 + 1 + 1 + 8
-        memory = psutil.virtual_memory().total + psutil.swap_memory().total if psutil is not None else None
-        if memory is not None and self.n_envs * self.buffer_size * per_frame > memory:
+        memory = psutil.virtual_memory().total + psutil.swap_memory().total
+        if self.n_envs * self.buffer_size * per_frame > memory:
             raise self._too_big(per_frame, memory)
         try:
             self._allocate()
         except MemoryError as err:
-            raise self._too_big(per_frame, psutil.virtual_memory().available if psutil is not None else None) from err
-        if psutil is not None and self.nbytes > psutil.virtual_memory().available:
+            raise self._too_big(per_frame, psutil.virtual_memory().available) from err
+        if self.nbytes > psutil.virtual_memory().available:
             warnings.warn(
                 f"the replay buffer can grow to {self.nbytes / 1e9:.2f} GB, more than the "
                 f"{psutil.virtual_memory().available / 1e9:.2f} GB available now",
