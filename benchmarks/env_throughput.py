@@ -38,8 +38,7 @@ class BareLoop:
     It runs on its own copy of the toolkit env's MuJoCo model (same cameras, same fast render
     settings) and starts each round from the toolkit env's state, so both render the same scenes.
 
-    Args:
-        env: the toolkit env (unwrapped) whose model to copy.
+    :param env: the toolkit env (unwrapped) whose model to copy.
     """
 
     _MODEL_FIELDS = ("body_pos", "body_quat", "geom_pos", "geom_quat", "site_pos", "site_quat", "cam_pos", "cam_quat")
@@ -99,8 +98,7 @@ class LibraryLoop(BareLoop):
     dm_control's ``control.Environment.step`` or Meta-world's ``SawyerXYZEnv.step``, on a second
     instance of the task: the toolkit minus the toolkit, to tell its own overhead from theirs.
 
-    Args:
-        env: the toolkit env (unwrapped) whose task to load again.
+    :param env: the toolkit env (unwrapped) whose task to load again.
     """
 
     def __init__(self, env: wrappers.PixelEnv) -> None:

@@ -196,17 +196,16 @@ class Study:
     """Trains the plan's unfinished runs, up to ``workers`` subprocesses at a time, stopping at ``time_limit``
     minutes, Ctrl-C or SIGTERM.
 
-    Args:
-        plan: the runs, in the order they start.
-        runs_dir: where the ledger and the logs go (the runs' folders are their own ``run_dir``).
-        steps: agent steps of a finished run (one with its final model and a checkpoint at ``steps``).
-        workers: runs training at the same time.
-        threads: ``OMP_NUM_THREADS`` of each run.
-        time_limit: minutes after which the running runs are stopped and no new one starts (None: no limit).
-        command: this study's command line, for the ledger and the lock.
-        machine: :func:`benchmarks.common.machine_info` of this machine, for the ledger.
-        report: called with the ledger after every run that ends (``final=False``) and by :meth:`write`.
-        lock: the held :class:`StudyLock` of ``runs_dir``, which the runs inherit.
+    :param plan: the runs, in the order they start.
+    :param runs_dir: where the ledger and the logs go (the runs' folders are their own ``run_dir``).
+    :param steps: agent steps of a finished run (one with its final model and a checkpoint at ``steps``).
+    :param workers: runs training at the same time.
+    :param threads: ``OMP_NUM_THREADS`` of each run.
+    :param time_limit: minutes after which the running runs are stopped and no new one starts (None: no limit).
+    :param command: this study's command line, for the ledger and the lock.
+    :param machine: :func:`benchmarks.common.machine_info` of this machine, for the ledger.
+    :param report: called with the ledger after every run that ends (``final=False``) and by :meth:`write`.
+    :param lock: the held :class:`StudyLock` of ``runs_dir``, which the runs inherit.
     """
 
     def __init__(self, plan: list[PlannedRun], runs_dir: Path, steps: int, workers: int, threads: int,

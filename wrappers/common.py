@@ -44,11 +44,10 @@ class UnknownEnvError(gym.error.NameNotFound, ValueError):
 def unknown(what: str, name: str, valid: Iterable[str], hint: str = "") -> UnknownEnvError:
     """The error for an unknown name, naming the nearest valid ones (``difflib``).
 
-    Args:
-        what: what the name is, e.g. ``"env id"``.
-        name: the unknown name.
-        valid: the valid names.
-        hint: text appended to the message.
+    :param what: what the name is, e.g. ``"env id"``.
+    :param name: the unknown name.
+    :param valid: the valid names.
+    :param hint: text appended to the message.
     """
     valid = list(valid)
     nearest = difflib.get_close_matches(name, valid, n=5, cutoff=0.4)
@@ -66,16 +65,15 @@ class PixelEnv(gym.Env[np.ndarray, np.ndarray]):
     Subclasses set ``self.model``/``self.data`` (MuJoCo) and implement :meth:`_reset_sim`,
     :meth:`_step_sim` and :meth:`_state` (and :meth:`_sim_action` when actions need rescaling).
 
-    Args:
-        action_dim: number of action dimensions.
-        camera: camera id or name to render.
-        size: frame height and width of the observation.
-        action_repeat: simulator frames per agent step.
-        time_limit: simulator frames per episode.
-        fast_render: render the observation without shadows, reflections and anti-aliasing.
-        render_mode: ``"rgb_array"`` makes :meth:`render` return a ``render_size`` frame for people.
-        render_size: frame size of :meth:`render`.
-        frame_rate: simulator frames per simulated second (sets ``metadata["render_fps"]``).
+    :param action_dim: number of action dimensions.
+    :param camera: camera id or name to render.
+    :param size: frame height and width of the observation.
+    :param action_repeat: simulator frames per agent step.
+    :param time_limit: simulator frames per episode.
+    :param fast_render: render the observation without shadows, reflections and anti-aliasing.
+    :param render_mode: ``"rgb_array"`` makes :meth:`render` return a ``render_size`` frame for people.
+    :param render_size: frame size of :meth:`render`.
+    :param frame_rate: simulator frames per simulated second (sets ``metadata["render_fps"]``).
     """
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 50}
@@ -132,9 +130,8 @@ class PixelEnv(gym.Env[np.ndarray, np.ndarray]):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         """Start an episode; ``reset(seed=s)`` makes it, frames included, reproducible.
 
-        Args:
-            seed: seeds the episode and the ones after it (until the next seed).
-            options: unused.
+        :param seed: seeds the episode and the ones after it (until the next seed).
+        :param options: unused.
         """
         super().reset(seed=seed)
         self._frames = 0
@@ -144,8 +141,7 @@ class PixelEnv(gym.Env[np.ndarray, np.ndarray]):
     def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict]:
         """Repeat ``action`` for ``action_repeat`` frames (or up to the frame limit), render once.
 
-        Args:
-            action: in [-1, 1] (clipped), shape ``action_space.shape``.
+        :param action: in [-1, 1] (clipped), shape ``action_space.shape``.
         """
         action = self._sim_action(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0))
         reward, terminated, infos = 0.0, False, []

@@ -45,16 +45,15 @@ class DMCPixelEnv(PixelEnv):
     ``truncated`` is set after ``time_limit`` frames (dm_control control steps). ``info["state"]``
     is dm_control's flattened observation (float64) and ``info["frames"]`` the frames so far.
 
-    Args:
-        domain: suite domain, e.g. ``"cheetah"``.
-        task: task of the domain, e.g. ``"run"``.
-        size: observation height and width.
-        camera: camera id; ``None`` is the domain's default (2 for quadruped, else 0).
-        action_repeat: frames per agent step.
-        time_limit: frames per episode (1000 frames = 500 agent steps at repeat 2).
-        fast_render: render observations without shadows, reflections and anti-aliasing.
-        render_mode: ``"rgb_array"`` to get ``render_size`` frames from :meth:`render`.
-        render_size: frame size of :meth:`render`.
+    :param domain: suite domain, e.g. ``"cheetah"``.
+    :param task: task of the domain, e.g. ``"run"``.
+    :param size: observation height and width.
+    :param camera: camera id; ``None`` is the domain's default (2 for quadruped, else 0).
+    :param action_repeat: frames per agent step.
+    :param time_limit: frames per episode (1000 frames = 500 agent steps at repeat 2).
+    :param fast_render: render observations without shadows, reflections and anti-aliasing.
+    :param render_mode: ``"rgb_array"`` to get ``render_size`` frames from :meth:`render`.
+    :param render_size: frame size of :meth:`render`.
     """
 
     def __init__(

@@ -24,12 +24,10 @@ def make_cameras_upright(model: Any, data: Any) -> list[str]:
     come out rotated by 180 degrees. Rolling the camera gives exactly the frame rotated back, at no
     cost per frame, for every renderer of ``model``. Cameras looking straight down keep their roll.
 
-    Args:
-        model: a ``mujoco.MjModel`` (changed in place).
-        data: its ``mujoco.MjData`` with current camera poses (after ``mj_forward``).
+    :param model: a ``mujoco.MjModel`` (changed in place).
+    :param data: its ``mujoco.MjData`` with current camera poses (after ``mj_forward``).
 
-    Returns:
-        The names of the cameras that were rolled.
+    :return: The names of the cameras that were rolled.
     """
     rolled = []
     half_turn = np.array([0.0, 0.0, 0.0, 1.0])  # 180 degrees about the camera's z (optical) axis
@@ -52,15 +50,14 @@ class MetaWorldPixelEnv(PixelEnv):
     Every reset draws a new goal position; ``reset(seed=s)`` makes that draw reproducible.
     ``sim`` is the Meta-world env underneath (``sim.model``, ``sim.data``: MuJoCo).
 
-    Args:
-        task: Meta-world task without ``-v3``, e.g. ``"drawer-open"`` (see :data:`METAWORLD_TASKS`).
-        size: observation height and width.
-        camera: camera name: corner, corner2, corner3, corner4, topview, behindGripper, gripperPOV.
-        action_repeat: frames per agent step.
-        time_limit: frames per episode.
-        fast_render: render observations without shadows, reflections and anti-aliasing.
-        render_mode: ``"rgb_array"`` to get ``render_size`` frames from :meth:`render`.
-        render_size: frame size of :meth:`render`.
+    :param task: Meta-world task without ``-v3``, e.g. ``"drawer-open"`` (see :data:`METAWORLD_TASKS`).
+    :param size: observation height and width.
+    :param camera: camera name: corner, corner2, corner3, corner4, topview, behindGripper, gripperPOV.
+    :param action_repeat: frames per agent step.
+    :param time_limit: frames per episode.
+    :param fast_render: render observations without shadows, reflections and anti-aliasing.
+    :param render_mode: ``"rgb_array"`` to get ``render_size`` frames from :meth:`render`.
+    :param render_size: frame size of :meth:`render`.
     """
 
     def __init__(

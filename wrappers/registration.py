@@ -30,12 +30,10 @@ def register_envs() -> None:
 def make(env_id: str, **kwargs: Any) -> gym.Env:
     """``gym.make(env_id, **kwargs)``, with an error naming the nearest ids for an unknown one.
 
-    Args:
-        env_id: a registered id, e.g. ``"DMC-cheetah-run"`` or ``"MW-drawer-open"``.
-        **kwargs: passed to the env, e.g. ``size=84, camera=..., action_repeat=4, render_mode=...``.
+    :param env_id: a registered id, e.g. ``"DMC-cheetah-run"`` or ``"MW-drawer-open"``.
+    :param kwargs: passed to the env, e.g. ``size=84, camera=..., action_repeat=4, render_mode=...``.
 
-    Raises:
-        UnknownEnvError: (a ``ValueError`` and ``gymnasium.error.NameNotFound``) for an unknown id.
+    :raises UnknownEnvError: (a ``ValueError`` and ``gymnasium.error.NameNotFound``) for an unknown id.
     """
     if env_id not in gym.registry:
         raise unknown("env id", env_id, list(gym.registry), " (see wrappers.DMC_IDS and wrappers.MW_IDS)")

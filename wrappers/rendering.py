@@ -109,8 +109,7 @@ class HeadlessGLError(RuntimeError):
 def no_backend_message(tried: list[str]) -> str:
     """The error text when no backend works: the packages to install, and ``MUJOCO_GL``.
 
-    Args:
-        tried: the backends that were probed, e.g. ``["egl", "osmesa"]``.
+    :param tried: the backends that were probed, e.g. ``["egl", "osmesa"]``.
     """
     hints = "\n".join(f"  {name}: apt-get install {DEBIAN_PACKAGES.get(name, '...')}" for name in tried)
     return (
@@ -129,16 +128,13 @@ def select_gl_backend(
     is chosen (EGL, then OSMesa; a ``PYOPENGL_PLATFORM`` already set is tried first), and ``glfw``
     when neither works but a display exists.
 
-    Args:
-        environ: the environment to read and update (default ``os.environ``).
-        probes: backend name -> callable returning whether it works, in order of preference
-            (default :data:`DEFAULT_PROBES`).
+    :param environ: the environment to read and update (default ``os.environ``).
+    :param probes: backend name -> callable returning whether it works, in order of preference
+        (default :data:`DEFAULT_PROBES`).
 
-    Returns:
-        The backend name, e.g. ``"egl"``.
+    :return: The backend name, e.g. ``"egl"``.
 
-    Raises:
-        HeadlessGLError: no backend works; the message names the Debian packages to install.
+    :raises HeadlessGLError: no backend works; the message names the Debian packages to install.
     """
     environ = os.environ if environ is None else environ
     probes = DEFAULT_PROBES if probes is None else probes
@@ -171,8 +167,7 @@ def configure_gl() -> str | None:
     backend works the error is kept and raised by the first :class:`FrameRenderer`, so code that
     never renders (loading a checkpoint, say) still imports.
 
-    Returns:
-        The chosen backend, or ``None`` when none works.
+    :return: The chosen backend, or ``None`` when none works.
     """
     global GL_BACKEND, _GL_ERROR, _CONFIGURED
     _CONFIGURED = True
@@ -225,8 +220,7 @@ def prepare_simulator() -> str | None:
 
     Idempotent and cheap after the first call (the env modules call it at import).
 
-    Returns:
-        The GL backend (:data:`GL_BACKEND`), or ``None`` when none works.
+    :return: The GL backend (:data:`GL_BACKEND`), or ``None`` when none works.
     """
     preimport_triton()
     return configure_gl() if not _CONFIGURED else GL_BACKEND
@@ -264,12 +258,11 @@ def _close_all() -> None:
 class FrameRenderer:
     """One reused ``mujoco.Renderer`` that renders one camera of a model at one size.
 
-    Args:
-        model: the ``mujoco.MjModel`` to render.
-        size: frame height and width in pixels.
-        camera: camera id or name; -1 is MuJoCo's free camera.
-        fast: turn off shadows, reflections and multi-sample anti-aliasing (6-10x faster on
-            software rendering); the model itself is left as it was.
+    :param model: the ``mujoco.MjModel`` to render.
+    :param size: frame height and width in pixels.
+    :param camera: camera id or name; -1 is MuJoCo's free camera.
+    :param fast: turn off shadows, reflections and multi-sample anti-aliasing (much faster with
+        software rendering); the model itself is left as it was.
     """
 
     def __init__(self, model: Any, size: int, camera: int | str = -1, fast: bool = True) -> None:

@@ -5,7 +5,7 @@
 # env's group (`dmc` for DMC-*, `metaworld` for MW-*), then the env id's own entry; the arguments of
 # `VMBRL3(env_id, ...)`, `VMBRL3.from_zoo(env_id, **overrides)` and `vmbrl3 train --env ID -p key=value`
 # apply last. `pretrained` maps each size preset to its checkpoint (zoo_configs/pretrained.yml); a preset it
-# does not name trains from scratch.
+# does not name trains from scratch. The signature's defaults follow DreamerV2's dmc_vision, APV and MWM.
 
 dmc:
   pretrained: {tiny: metaworld-tiny, small: metaworld-small}

@@ -2,12 +2,10 @@
 
 A training update frees its activations and allocates them again at the next update. glibc serves every block
 over its mmap threshold (32 MiB at most) with a fresh ``mmap`` that is unmapped on ``free``, so each update
-page-faults, and the kernel zeroes, all of its big activations again. For the ``paper`` preset (50-200 MB
-activations) on this project's 2-core VM that was 3.2-4.1 M minor faults and 18-20 s of system time in a 46 s
-update at one thread; with mmap off and no trimming the heap keeps those pages: 27-29 s per update, under 2 s of
-system time (2 threads: 24.7 -> 14.8 s; ``python -m benchmarks.train_throughput --malloc-compare paper``). The
-cost: the process does not hand memory back to the OS between updates, and fragmentation of the heap can raise
-the peak RSS (``paper``: 9.4 vs 7.4 GiB; ``small``: the same).
+page-faults, and the kernel zeroes, all of its big activations again (the ``paper`` preset's are 50-200 MB).
+With mmap off and no trimming the heap keeps those pages. The cost: the process does not hand memory back to the
+OS between updates, and fragmentation of the heap can raise the peak RSS. What it saves and costs on a machine:
+``python -m benchmarks.train_throughput --malloc-compare paper`` (the README's Benchmarks).
 
 ``VMBRL3_KEEP_FREED_MEMORY=0`` in the environment leaves malloc as it is.
 """

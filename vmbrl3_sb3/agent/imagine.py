@@ -63,14 +63,15 @@ def imagine(model: Any, frames: np.ndarray, actions: np.ndarray, context: int) -
     prev = torch.zeros(1, steps, actions.shape[-1], device=device)
     prev[0, 1:] = torch.as_tensor(actions[:-1], device=device)
     wm = policy.world_model
-    tc = wm.task_conditional
+    task_conditional = wm.task_conditional
     posterior = wm.observe(tokens[:, :context], prev[:, :context], frozen=True).states
     state = State(posterior.deter[:, -1], posterior.stoch[:, -1])
     feats = []
     for t in range(context, steps):
-        state = tc.rssm.imagine_step(state, prev[:, t])
+        state = task_conditional.rssm.imagine_step(state, prev[:, t])
         feats.append(state.feat())
-    predicted = torch.cat([tc.representation(posterior.feat()), tc.representation(torch.stack(feats, 1))], 1)
+    predict = task_conditional.representation
+    predicted = torch.cat([predict(posterior.feat()), predict(torch.stack(feats, 1))], 1)
     images = policy.encoder.decode(predicted[0])
     return to_uint8(images)
 

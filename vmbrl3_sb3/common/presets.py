@@ -1,8 +1,8 @@
 """Size presets: one name selects the widths of every part of the agent.
 
-``tiny`` keeps tests fast (< 1 M parameters), ``small`` is for CPU work (one update at
-batch 16x50 in about a second on 2 cores: 16x16 patches, i.e. 16 tokens per frame, and 16x16
-latents cut an update from 265 to ~105 GFLOP against 64 tokens and 32x32 latents), ``paper``
+``tiny`` keeps tests fast (< 1 M parameters), ``small`` is for CPU work (16x16 patches, i.e. 16
+tokens per frame, and 16x16 latents cut an update at batch 16x50 from 265 to ~105 GFLOP against
+64 tokens and 32x32 latents; its time per update: the README's Benchmarks), ``paper``
 follows Table 1 of the paper (about 36 M parameters in all; for GPUs): MAE width 256, GRU state
 1024 as APV, 32x32 latents, 4x400 heads; the MAE decoder (width 128, as MAE's light decoders)
 and the RSSM's layers (768) are sized so that the total lands at the paper's 36 M.
