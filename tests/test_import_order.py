@@ -11,12 +11,12 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.slow  # a fresh interpreter each
+
 SIMULATORS = ("mujoco", "dm_control", "metaworld", "OpenGL")
 
 STEP_AND_ADAM = """
 import gymnasium as gym
-
-pytestmark = pytest.mark.slow  # a fresh interpreter each
 env = gym.make("DMC-cartpole-swingup")
 obs, _ = env.reset(seed=0)
 obs, *_ = env.step(env.action_space.sample())

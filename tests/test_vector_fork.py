@@ -11,6 +11,8 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.slow  # env worker processes
+
 
 def run_python(code: str, timeout: float = 180) -> subprocess.CompletedProcess:
     """Run ``code`` in a fresh interpreter; a hang past ``timeout`` kills its process group and fails."""
@@ -28,8 +30,6 @@ def run_python(code: str, timeout: float = 180) -> subprocess.CompletedProcess:
 
 ASYNC = """
 import gymnasium as gym, numpy as np, wrappers
-
-pytestmark = pytest.mark.slow  # env worker processes
 for env_id in {ids!r}:
     venv = gym.make_vec(env_id, 2, vectorization_mode="async", vector_kwargs={{"context": {context!r}}})
     obs, _ = venv.reset(seed=0)
