@@ -122,7 +122,7 @@ class StealMeter:
     def as_dict(self) -> dict[str, float | None]:
         """``steal_fraction``, ``steal_cpu_seconds`` and ``others_cpu_fraction`` for a JSON report."""
         return {"steal_fraction": self.fraction, "steal_cpu_seconds": self.seconds,
-                "others_cpu_fraction": self.others_fraction}  # fmt: skip
+                "others_cpu_fraction": self.others_fraction}
 
 
 def _to_json(value: Any) -> Any:

@@ -205,13 +205,13 @@ def plot(results: dict, path: Path) -> None:
         rounds = [results[i]["rounds"][f"{name}_steps_per_s"] for i in ids]
         medians = [results[i][f"{name}_steps_per_s"] for i in ids]
         errors = [[m - min(r) for m, r in zip(medians, rounds, strict=True)],
-                  [max(r) - m for m, r in zip(medians, rounds, strict=True)]]  # fmt: skip
+                  [max(r) - m for m, r in zip(medians, rounds, strict=True)]]
         ax.bar(x + offset, medians, 0.27, yerr=errors, label=label[name], color=color, capsize=3)
     for i, env_id in enumerate(ids):
         top = max(max(results[env_id]["rounds"][f"{n}_steps_per_s"]) for n in ("toolkit", "library", "bare"))
         r = results[env_id]
         ax.text(i, top * 1.03, f"toolkit/bare {r['ratio']:.2f}\ntoolkit/library {r['ratio_to_library']:.2f}",
-                ha="center", fontsize=8)  # fmt: skip
+                ha="center", fontsize=8)
     ax.set_xticks(x, ids)
     ax.set_ylabel("agent steps / s (64x64, repeat 2)")
     ax.set_ylim(0, ax.get_ylim()[1] * 1.15)

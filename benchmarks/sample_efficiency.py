@@ -77,7 +77,7 @@ PACKAGES = ("torch", "numpy", "mujoco", "dm-control", "metaworld", "gymnasium", 
 # over seeds, in the JSON's ``final_train``): the reward loss is comparable between variants; ``rep_loss`` is not
 # (each variant predicts its own encoder's tokens), so it is left out.
 TRAIN_KEYS = ("train/reward_loss", "train/kl", "train/actor_entropy", "train/value_mean", "train/imagined_reward_mean",
-              "train/n_updates")  # fmt: skip
+              "train/n_updates")
 BUDGET_WHY = (
     "a budget a 2-core CPU finishes: the small preset takes ~1.0 s per update at batch 16x50 with 2 threads, "
     "~1.8 s with one (benchmarks/results/train_throughput.json); with the zoo's 1,000 prefill steps, 100 updates "
@@ -105,7 +105,7 @@ def train_command(task: str, variant: str, seed: int, args: argparse.Namespace) 
            "--seed", str(seed),
            "--size", args.size, "--steps", str(args.steps), "--log-dir", str(Path(args.runs_dir).resolve()),
            "--eval-freq", str(args.eval_freq), "--eval-episodes", str(args.eval_episodes),
-           "--checkpoint-freq", str(args.eval_freq), "--device", "cpu", "--no-progress"]  # fmt: skip
+           "--checkpoint-freq", str(args.eval_freq), "--device", "cpu", "--no-progress"]
     if args.pretrained is not None:
         cmd += ["--pretrained", args.pretrained]
     for item in args.hyperparams:
@@ -118,7 +118,7 @@ def study_plan(args: argparse.Namespace) -> list[PlannedRun]:
     runs_dir = Path(args.runs_dir)
     return [PlannedRun(task, variant, seed, runs_dir / run_name(task, variant, seed),
                        train_command(task, variant, seed, args))
-            for task, variant, seed in planned_runs(args.tasks, args.variants, args.seeds)]  # fmt: skip
+            for task, variant, seed in planned_runs(args.tasks, args.variants, args.seeds)]
 
 
 # ------------------------------------------------------------------------------------------ aggregation
@@ -148,12 +148,12 @@ def pace(invocations: list[dict[str, Any]], steps: int) -> list[dict[str, Any]]:
         per_step = wall / done if done > 0 else None
         rows.append({"threads": threads, "invocations": int(count), "steps": int(done), "wall_seconds": round(wall, 1),
                      "seconds_per_1000_steps": None if per_step is None else round(1000 * per_step, 1),
-                     "run_seconds_at_this_pace": None if per_step is None else round(per_step * steps)})  # fmt: skip
+                     "run_seconds_at_this_pace": None if per_step is None else round(per_step * steps)})
     return rows
 
 
 def _run_statuses(runs_dir: Path, plan: list[tuple[str, str, int]], steps: int,
-                  ledger: dict[str, Any]) -> tuple[list[dict[str, Any]], dict[str, Path]]:  # fmt: skip
+                  ledger: dict[str, Any]) -> tuple[list[dict[str, Any]], dict[str, Path]]:
     """Per-run status of the plan and of every other run folder found; also the folders that have a config."""
     found: dict[str, Path] = {}
     configs: dict[str, dict[str, Any]] = {}
@@ -170,7 +170,7 @@ def _run_statuses(runs_dir: Path, plan: list[tuple[str, str, int]], steps: int,
     for name, config in configs.items():
         if name not in names:
             rows.append((str(config["env"]), str(config["variant"]), int(config["seed"]),
-                         int(config.get("settings", {}).get("steps", 0))))  # fmt: skip
+                         int(config.get("settings", {}).get("steps", 0))))
     statuses = []
     for task, variant, seed, target in rows:
         name = run_name(task, variant, seed)
@@ -196,7 +196,7 @@ def _run_statuses(runs_dir: Path, plan: list[tuple[str, str, int]], steps: int,
             "pace": pace(invocations, target),
             "invocations": len(invocations), "last_exit_code": code, "stopped_by": last.get("stopped_by"),
             "error_tail": last.get("error_tail") if failed else None, "train_command": last.get("command"),
-        })  # fmt: skip
+        })
     return statuses, found
 
 
@@ -228,7 +228,7 @@ def _variant_summary(runs: list[Curve], complete: dict[tuple[str, int], bool], f
     mean = values.mean(0)
     curve = {"frames": grid.tolist(), "mean": mean.tolist(), "ci95_low": low.tolist(), "ci95_high": high.tolist()}
     per_seed = [{"seed": c.seed, "frames": float(c.frames[-1]), "final_score": c.final,
-                 "complete": complete.get((c.variant, c.seed), False)} for c in runs]  # fmt: skip
+                 "complete": complete.get((c.variant, c.seed), False)} for c in runs]
     return {
         "metric": runs[0].metric,
         "seeds": [c.seed for c in runs],
@@ -258,22 +258,22 @@ def separate_from(curve: dict[str, list[float]], other: dict[str, list[float]]) 
 
 
 def _task_summary(variants: dict[str, list[Curve]], complete: dict[tuple[str, int], bool], steps: dict[str, int],
-                  variant_order: list[str], action_repeat: int) -> dict[str, Any]:  # fmt: skip
+                  variant_order: list[str], action_repeat: int) -> dict[str, Any]:
     """One task's curves of one metric: each variant's summary, the scratch target, frames to it, the ratios."""
     order = {v: i for i, v in enumerate(variant_order)}
     ordered = sorted(variants.items(), key=lambda kv: (order.get(kv[0], len(order)), kv[0]))
     summaries = {v: _variant_summary(sorted(runs, key=lambda c: c.seed), complete, steps.get(v, 0) * action_repeat)
-                 for v, runs in ordered}  # fmt: skip
+                 for v, runs in ordered}
     scratch = summaries.get(TARGET_VARIANT)
     target = None
     if scratch is not None:
         seeds = len(scratch["seeds"])
         target = {"variant": TARGET_VARIANT, "score": scratch["final_score_mean"], "frames": scratch["final_frames"],
-                  "seeds": seeds, "complete": scratch["seeds_complete"] == seeds}  # fmt: skip
+                  "seeds": seeds, "complete": scratch["seeds_complete"] == seeds}
         for summary in summaries.values():
             curve = summary["curve"]
             summary["frames_to_target"] = frames_to_target(np.asarray(curve["frames"]), np.asarray(curve["mean"]),
-                                                           target["score"])  # fmt: skip
+                                                           target["score"])
         base = scratch["frames_to_target"]
         for summary in summaries.values():
             own = summary["frames_to_target"]
@@ -289,7 +289,7 @@ def _task_summary(variants: dict[str, list[Curve]], complete: dict[tuple[str, in
 
 
 def summarize_tasks(curves: list[Curve], statuses: list[dict[str, Any]], variant_order: list[str],
-                    return_curves: Sequence[Curve] = ()) -> dict[str, dict[str, Any]]:  # fmt: skip
+                    return_curves: Sequence[Curve] = ()) -> dict[str, dict[str, Any]]:
     """Per task: each variant's mean curve and final scores, the scratch target, frames to it and the ratios, of
     ``curves``' metric; where that is the success rate, the same of the return (``return_curves``) under
     ``"return"``, since a success rate that stays 0 for every variant says nothing about which learns faster."""
@@ -301,7 +301,7 @@ def summarize_tasks(curves: list[Curve], statuses: list[dict[str, Any]], variant
         any_run = next(iter(variants.values()))[0]
         action_repeat = int(Run(any_run.run_dir).config().get("action_repeat", 1))
         tasks[task] = {"action_repeat": action_repeat,
-                       **_task_summary(variants, complete, steps, variant_order, action_repeat)}  # fmt: skip
+                       **_task_summary(variants, complete, steps, variant_order, action_repeat)}
         if any_run.metric != "return" and task in returns:
             tasks[task]["return"] = _task_summary(returns[task], complete, steps, variant_order, action_repeat)
     return tasks
@@ -327,7 +327,7 @@ def _return_panels(returns: list[Curve]) -> list[Curve]:
 
 
 def write_png(curves: list[Curve], tasks: dict[str, dict[str, Any]], path: Path,
-              returns: Sequence[Curve] = ()) -> Path | None:  # fmt: skip
+              returns: Sequence[Curve] = ()) -> Path | None:
     """The curves (plotting.figure), then the ``returns`` in panels of their own, with each panel's target as a
     dashed line; None without curves."""
     from vmbrl3_sb3.common.io import atomic_write_bytes
@@ -351,7 +351,7 @@ def summary_line(report: dict[str, Any]) -> str:
     """One line: runs complete, and per task the target and each variant's frames to it (ratio)."""
     status = report["status"]
     parts = [f"sample_efficiency: {status['complete']}/{status['total']} runs complete "
-             f"({report['budget']['steps']} steps, {report['budget']['size']})"]  # fmt: skip
+             f"({report['budget']['steps']} steps, {report['budget']['size']})"]
     for task, summary in report["tasks"].items():
         parts.append(_metric_line(task, summary))
         if "return" in summary:
@@ -375,7 +375,7 @@ def _metric_line(task: str, summary: dict[str, Any]) -> str:
 
 
 def aggregate(args: argparse.Namespace,
-              ledger: dict[str, Any]) -> tuple[dict[str, Any], list[Curve], list[Curve]]:  # fmt: skip
+              ledger: dict[str, Any]) -> tuple[dict[str, Any], list[Curve], list[Curve]]:
     """Status of every run, the per-task summaries of the run folders' evaluations, and their curves (the main
     metric's, and the return's where that is another)."""
     runs_dir = Path(args.runs_dir)
@@ -387,12 +387,12 @@ def aggregate(args: argparse.Namespace,
     counts["not_started"] = sum(s["status"] == "not started" for s in statuses)
     walls = [s["wall_seconds"] for s in statuses if s["wall_seconds"] is not None]
     status = {"total": len(statuses), **counts, "study_complete": counts["complete"] == len(statuses),
-              "wall_hours_measured": round(sum(walls) / 3600, 3)}  # fmt: skip
+              "wall_hours_measured": round(sum(walls) / 3600, 3)}
     return {"status": status, "tasks": tasks, "runs": statuses}, curves, returns
 
 
 def write_report(args: argparse.Namespace, command: str, machine: dict[str, Any], ledger: dict[str, Any],
-                 final: bool = True) -> dict[str, Any]:  # fmt: skip
+                 final: bool = True) -> dict[str, Any]:
     """Aggregate and write ``args.out`` (JSON) and the PNG beside it; returns the report."""
     out = Path(args.out)
     parts, curves, returns = aggregate(args, ledger)
@@ -411,7 +411,7 @@ def write_report(args: argparse.Namespace, command: str, machine: dict[str, Any]
         "budget": {"steps": args.steps, "frames": frames, "eval_freq_steps": args.eval_freq,
                    "eval_every_frames": {t: args.eval_freq * s["action_repeat"] for t, s in parts["tasks"].items()},
                    "eval_episodes": args.eval_episodes, "checkpoint_freq_steps": args.eval_freq, "size": args.size,
-                   "device": "cpu", "threads": args.threads, "why": BUDGET_WHY, "note": BUDGET_NOTE},  # fmt: skip
+                   "device": "cpu", "threads": args.threads, "why": BUDGET_WHY, "note": BUDGET_NOTE},
         "settings": {"tasks": args.tasks, "variants": args.variants, "seeds": args.seeds,
                      "pretrained": args.pretrained or "the zoo's default (zoo_configs/vmbrl3.yml)",
                      "hyperparams": args.hyperparams, "runs_dir": str(args.runs_dir),
@@ -419,7 +419,7 @@ def write_report(args: argparse.Namespace, command: str, machine: dict[str, Any]
         "final": final,
         **parts,
         "sessions": ledger["sessions"],
-    }  # fmt: skip
+    }
     report["summary"] = summary_line(report)
     write_json(out, report)
     write_png(curves, parts["tasks"], out.with_suffix(".png"), returns)
@@ -441,7 +441,7 @@ def _check_tasks(parser: argparse.ArgumentParser, tasks: list[str]) -> None:
             nearest = difflib.get_close_matches(task, sorted(valid), n=3, cutoff=0.4)
             hint = f"; nearest: {', '.join(nearest)}" if nearest else ""
             parser.error(f"--tasks: unknown task {task!r} (DMC-<domain>-<task>, MW-<task> or "
-                         f"package.module:EnvClass){hint}")  # fmt: skip
+                         f"package.module:EnvClass){hint}")
 
 
 def _check_hyperparams(parser: argparse.ArgumentParser, items: list[str]) -> None:
@@ -461,37 +461,37 @@ def _check_hyperparams(parser: argparse.ArgumentParser, items: list[str]) -> Non
 def build_parser() -> argparse.ArgumentParser:
     """The script's argument parser."""
     parser = argparse.ArgumentParser(prog="python -m benchmarks.sample_efficiency", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     a = parser.add_argument
     a("--tasks", nargs="+", default=list(DEFAULT_TASKS), metavar="ENV_ID",
       help=f"env ids of vmbrl3 train (default: {' '.join(DEFAULT_TASKS)}; drawer-open is held out of "
-      "pre-training)")  # fmt: skip
+      "pre-training)")
     a("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS, metavar="VARIANT",
-      help=f"from {', '.join(VARIANTS)}; scratch is needed (its final score is the target) (default: all)")  # fmt: skip
+      help=f"from {', '.join(VARIANTS)}; scratch is needed (its final score is the target) (default: all)")
     a("--seeds", nargs="+", type=int, default=[0, 1, 2], help="default: 0 1 2")
     a("--steps", type=int, default=DEFAULT_STEPS,
       help=f"agent steps per run (default {DEFAULT_STEPS}: 2x that in frames at action repeat 2; ~2 h a run of "
-      "the small preset on 2 cores)")  # fmt: skip
+      "the small preset on 2 cores)")
     a("--eval-freq", type=int, default=DEFAULT_EVAL_FREQ,
-      help=f"evaluate (and checkpoint) every E agent steps (default {DEFAULT_EVAL_FREQ})")  # fmt: skip
+      help=f"evaluate (and checkpoint) every E agent steps (default {DEFAULT_EVAL_FREQ})")
     a("--eval-episodes", type=int, default=DEFAULT_EVAL_EPISODES,
-      help=f"episodes per evaluation (default {DEFAULT_EVAL_EPISODES})")  # fmt: skip
+      help=f"episodes per evaluation (default {DEFAULT_EVAL_EPISODES})")
     a("--size", default="small", choices=("tiny", "small", "paper"), help="size preset (default small)")
     a("--pretrained", default=None, metavar="NAME|PATH",
-      help="checkpoint of vmbrl3 and naive_finetune (default: the zoo's, zoo_configs/vmbrl3.yml)")  # fmt: skip
+      help="checkpoint of vmbrl3 and naive_finetune (default: the zoo's, zoo_configs/vmbrl3.yml)")
     a("-p", dest="hyperparams", action="append", default=[], metavar="KEY=VALUE", help="more -p for vmbrl3 train")
     a("--threads", type=int, default=1, help="OMP_NUM_THREADS of each run (default 1: on 2 busy cores 1 is faster)")
     a("--workers", type=int, default=1, metavar="N",
       help="train up to N runs at the same time, in plan order, each with --threads (default 1). With --workers 2 "
       "--threads 1 two runs share a 2-core machine; each run's wall time then includes the contention; the "
-      "ledger's session records workers and threads")  # fmt: skip
+      "ledger's session records workers and threads")
     a("--time-limit", type=float, default=None, metavar="MINUTES",
       help="stop the running runs (each keeps its newest checkpoint) after MINUTES and start no new one; "
-      "the same command again goes on")  # fmt: skip
+      "the same command again goes on")
     a("--runs-dir", default=str(RUNS),
-      help="where the run folders, logs and ledger go (default %(default)s)")  # fmt: skip
+      help="where the run folders, logs and ledger go (default %(default)s)")
     a("--out", default=str(RESULTS / "sample_efficiency.json"),
-      help="the JSON report; the PNG goes beside it (default %(default)s)")  # fmt: skip
+      help="the JSON report; the PNG goes beside it (default %(default)s)")
     a("--aggregate-only", action="store_true", help="train nothing: rebuild the JSON and PNG from --runs-dir")
     return parser
 
@@ -556,7 +556,7 @@ def main(argv: list[str] | None = None) -> int:
     with lock:  # the ledger is read and written under it
         study = Study(study_plan(args), Path(args.runs_dir), args.steps, args.workers, args.threads, args.time_limit,
                       command, machine, lambda ledger, final: write_report(args, command, machine, ledger, final),
-                      lock)  # fmt: skip
+                      lock)
         try:
             study.run()
         finally:
@@ -564,7 +564,7 @@ def main(argv: list[str] | None = None) -> int:
     print(report["summary"] + f"; {args.out}")
     if study.stop_reason == "time limit":
         print(f"time limit reached; run the same command again to go on ({report['status']['complete']}/"
-              f"{report['status']['total']} runs complete)")  # fmt: skip
+              f"{report['status']['total']} runs complete)")
     if study.signal_code:
         return study.signal_code
     return 1 if study.failed_now else 0

@@ -81,7 +81,7 @@ def tree_memory(pid: int) -> dict[str, Any] | None:
         return None
     total = rss + sum(_rss(c) for c in children)
     return {"rss_mib": round(total / 2**20, 2), "rss_main_mib": round(rss / 2**20, 2),
-            "hwm_main_mib": round(_peak_rss(pid) / 2**20, 2), "n_processes": 1 + len(children)}  # fmt: skip
+            "hwm_main_mib": round(_peak_rss(pid) / 2**20, 2), "n_processes": 1 + len(children)}
 
 
 # ------------------------------------------------------------------------------------------ the run folder
@@ -253,7 +253,7 @@ def minute_extremes(group: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for s in group:
         buckets.setdefault(int(s["t_s"] // 60), []).append(s)
     return [{"t_s": float(np.mean([s["t_s"] for s in b])), "rss_min": min(s["rss_mib"] for s in b),
-             "rss_max": max(s["rss_mib"] for s in b)} for b in buckets.values() if len(b) >= 2]  # fmt: skip
+             "rss_max": max(s["rss_mib"] for s in b)} for b in buckets.values() if len(b) >= 2]
 
 
 def _default_sigint() -> None:
@@ -298,10 +298,10 @@ class Soak:
     def train_command(self) -> list[str]:
         a = self.args
         hyper = {"buffer_size": a.buffer_size, "learning_starts": a.learning_starts, "train_freq": a.train_freq,
-                 "pretrain_gradient_steps": a.pretrain_gradient_steps}  # fmt: skip
+                 "pretrain_gradient_steps": a.pretrain_gradient_steps}
         cmd = [sys.executable, "-m", "vmbrl3_sb3.app.cli", "train", "--env", a.env, "--size", a.size, "--pretrained",
                "none", "--eval-freq", "0", "--steps", str(TOTAL_STEPS), "--checkpoint-freq", str(a.checkpoint_freq),
-               "--seed", str(a.seed), "--device", "cpu", "--log-dir", str(self.log_dir), "--no-progress"]  # fmt: skip
+               "--seed", str(a.seed), "--device", "cpu", "--log-dir", str(self.log_dir), "--no-progress"]
         for key, value in hyper.items():
             cmd += ["-p", f"{key}={value}"]
         for item in a.hyperparams:
@@ -326,10 +326,10 @@ class Soak:
         with open(log, "wb") as out:
             self.proc = subprocess.Popen(cmd, cwd=ROOT, env=self.environment(), stdout=out, stderr=subprocess.STDOUT,
                                          stdin=subprocess.DEVNULL, start_new_session=True,
-                                         preexec_fn=_default_sigint)  # fmt: skip
+                                         preexec_fn=_default_sigint)
         self.segments.append({"index": index, "pid": self.proc.pid, "start_s": self.now(), "end_s": None,
                               "resume_from": resume_from, "ready_s": None if resume_from is not None else self.now(),
-                              "full_s": None, "log": str(log), "command": " ".join(cmd[1:])})  # fmt: skip
+                              "full_s": None, "log": str(log), "command": " ".join(cmd[1:])})
 
     # -------------------------------------------------------------- helpers
 
@@ -362,7 +362,7 @@ class Soak:
             segment["full_s"] = self.now()
         self.samples.append({"t_s": round(self.now(), 1), "segment": segment["index"], **memory, "step": step,
                              "csv_step": csv_step, "checkpoint_step": ckpt, "replay_fill": fill,
-                             "replay_full": fill >= self.capacity, "minute": minute})  # fmt: skip
+                             "replay_full": fill >= self.capacity, "minute": minute})
 
     def stop_process(self, sig: int) -> int | None:
         """Send ``sig`` to the training process group; wait for it (escalating to SIGKILL); its exit code."""
@@ -464,12 +464,12 @@ class Soak:
         before = resumed_list(self.run_dir)
         kill = {"index": len(self.kills), "t_s": t, "target_s": round(self.kill_targets[len(self.kills)], 1),
                 "segment": segment["index"], "step_known_at_kill": step_before, "checkpoint_step": expected,
-                "files_after_kill": files, "resumed_entries_before": len(before or [])}  # fmt: skip
+                "files_after_kill": files, "resumed_entries_before": len(before or [])}
         kill["resume"] = {"started": None, "from": None, "from_matches": None, "resumed_list_grew": None,
-                          "temp_files_removed": None, "progressed": None}  # fmt: skip
+                          "temp_files_removed": None, "progressed": None}
         self.kills.append(kill)
         print(f"soak: kill {kill['index']} at {t:.0f} s (checkpoint step {expected}, files ok: {files['ok']}); "
-              "resuming", file=sys.stderr)  # fmt: skip
+              "resuming", file=sys.stderr)
         self.launch(self.resume_command(), expected)
         return kill
 
@@ -489,7 +489,7 @@ class Soak:
         left = set(kill["files_after_kill"]["temp_files"])
         resume["temp_files_removed"] = not any((self.run_dir / p).exists() for p in left)
         print(f"soak: resume {kill['index']} started in {resume['seconds_to_start']} s from step {resume['from']}",
-              file=sys.stderr)  # fmt: skip
+              file=sys.stderr)
         return True
 
     def finish(self) -> dict[str, Any]:
@@ -509,7 +509,7 @@ class Soak:
             r = kill["resume"]
             kill["passed"] = bool(kill["files_after_kill"]["ok"] and r["started"] and r["from_matches"]
                                   and r["resumed_list_grew"] and r["temp_files_removed"] and r["progressed"]
-                                  and r.get("csv_steps_monotonic"))  # fmt: skip
+                                  and r.get("csv_steps_monotonic"))
         files = check_files(self.run_dir, partial_csv_ok=exit_code not in (0, 130)) if self.run_dir else None
         return {
             "exit_code": exit_code,
@@ -527,7 +527,7 @@ class Soak:
         for segment in self.segments:
             own = [s for s in self.samples if s["segment"] == segment["index"]]
             start = None if segment["full_s"] is None or segment["ready_s"] is None else \
-                max(segment["full_s"], segment["ready_s"]) + settle  # fmt: skip
+                max(segment["full_s"], segment["ready_s"]) + settle
             full = [s for s in own if start is not None and s["t_s"] >= start]
             used.append(full)
             slope = slope_mib_per_h(full)
@@ -538,7 +538,7 @@ class Soak:
                 "rss_last_mib": full[-1]["rss_mib"] if full else None,
                 "rss_max_mib": max((s["rss_mib"] for s in own), default=None),
                 "slope_mib_per_h": None if slope is None else round(slope, 2),
-            })  # fmt: skip
+            })
         pooled, se = pooled_slope(used)
         steady = [x for x in used[0] if x["t_s"] <= self.steady] if used else []
         steady_slope, steady_se = pooled_slope([steady])
@@ -604,7 +604,7 @@ def plot(report: dict[str, Any], path: Path) -> None:
             ax.axvspan(seg["from_s"] / 60, seg["to_s"] / 60, color=c, alpha=0.08, lw=0)
             if seg["slope_mib_per_h"] is not None:
                 ax.text(seg["from_s"] / 60, seg["rss_max_mib"], f"{seg['slope_mib_per_h']:+.0f}", color=c,
-                        fontsize=7, va="bottom")  # fmt: skip
+                        fontsize=7, va="bottom")
     for kill in report["kills"]:
         for a in (ax, ax2):
             a.axvline(kill["t_s"] / 60, color="tab:red", ls="--", lw=0.9)
@@ -616,7 +616,7 @@ def plot(report: dict[str, Any], path: Path) -> None:
     slope = memory["steady_slope_mib_per_h"]
     ax.set_title(f"{report['settings']['env']} {report['settings']['size']}: RSS, buffer-full slope "
                  f"{'n/a' if slope is None else f'{slope:+.1f} MiB/h'}; shaded: buffer full (slope per segment)",
-                 fontsize=8)  # fmt: skip
+                 fontsize=8)
     ax.legend(frameon=False, fontsize=7, ncol=3)
     fig.tight_layout()
     fig.savefig(path)
@@ -673,11 +673,11 @@ def main() -> int:
     memory = soak.memory_report()
     kills_ok = len(soak.kills) == args.kills and all(k["passed"] for k in soak.kills)
     final_ok = bool(final["files"] and final["files"]["ok"] and final["exit_code"] == 130
-                    and final["csv_steps_monotonic"])  # fmt: skip
+                    and final["csv_steps_monotonic"])
     checks = {"no_failure": soak.failure is None, "kills_done": len(soak.kills) == args.kills,
               "kills_and_resumes_passed": kills_ok, "final_stop_and_files": final_ok,
               "rss_measured_after_full": memory["steady_slope_mib_per_h"] is not None,
-              "rss_flat": bool(memory["flat"])}  # fmt: skip
+              "rss_flat": bool(memory["flat"])}
     settings = {
         "env": args.env, "size": args.size, "minutes": args.minutes, "kills": args.kills, "seed": args.seed,
         "sample_every_s": args.sample_every, "fine_every_s": args.fine_every, "settle_s": args.settle,
@@ -696,7 +696,7 @@ def main() -> int:
         "equal slices of the rest, delayed until a new checkpoint exists since the last resume (then by a "
         "random 0-3 fine sample intervals); the step of a sample is the newest of progress.csv's (a row per 4 "
         "episodes) and latest.json's, so the buffer counts as full from the first sample that proves it",
-    }  # fmt: skip
+    }
     report = {
         "benchmark": "soak",
         "command": command_line(),
@@ -708,7 +708,7 @@ def main() -> int:
         "every file of the run folder parses after each kill and at the end); RSS slope once the buffer is full",
         "machine": machine_info(
             packages=("torch", "numpy", "mujoco", "dm-control", "gymnasium", "stable-baselines3")
-        ),  # fmt: skip
+        ),
         **steal.as_dict(),
         "training_cpu_seconds": round(child_cpu, 1),  # others_cpu_fraction leaves the (waited-for) training out
         "seconds": round(wall, 1),

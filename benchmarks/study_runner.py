@@ -140,7 +140,7 @@ class StudyLock:
         except BlockingIOError:
             os.close(fd)
             raise StudyLocked(f"--runs-dir {self.runs_dir} is in use by another study ({self._holder()}; lock "
-                              f"{self.path}): wait for it, stop it, or use another --runs-dir") from None  # fmt: skip
+                              f"{self.path}): wait for it, stop it, or use another --runs-dir") from None
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n{self.command}\n".encode())
         self.fd = fd
@@ -211,7 +211,7 @@ class Study:
     def __init__(self, plan: list[PlannedRun], runs_dir: Path, steps: int, workers: int, threads: int,
                  time_limit: float | None, command: str, machine: dict[str, Any],
                  report: Callable[[dict[str, Any], bool], dict[str, Any]],
-                 lock: StudyLock | None = None) -> None:  # fmt: skip
+                 lock: StudyLock | None = None) -> None:
         self.plan, self.runs_dir, self.steps = plan, Path(runs_dir), steps
         self.workers, self.threads, self.command, self.report = workers, threads, command, report
         self.ledger = read_ledger(self.runs_dir)
@@ -227,7 +227,7 @@ class Study:
                                         "cpu_count": machine["cpu_count"],
                                         "torch": machine["packages"].get("torch"), "threads": threads,
                                         "workers": workers, "seconds": None, "stopped_by": None,
-                                        "runs_started": 0}  # fmt: skip
+                                        "runs_started": 0}
         self._libc = _libc()
 
     def _on_signal(self, signum: int, frame: Any) -> None:
@@ -304,7 +304,7 @@ class Study:
             out.write(f"\n=== {_now()} {shown}\n".encode())
             out.flush()
             process = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                       preexec_fn=self._child_setup, pass_fds=inherit)  # fmt: skip
+                                       preexec_fn=self._child_setup, pass_fds=inherit)
         except BaseException:
             out.close()
             raise
@@ -322,7 +322,7 @@ class Study:
         failed = failed_exit(code, stopped_by)
         record = {"started": run.started, "command": run.shown, "wall_seconds": round(wall, 1), "exit_code": code,
                   "stopped_by": stopped_by, "steps_before": run.steps_before, "steps_after": done,
-                  "error_tail": _log_tail(run.log, run.offset) if failed else None}  # fmt: skip
+                  "error_tail": _log_tail(run.log, run.offset) if failed else None}
         entry = self.ledger["runs"].setdefault(name, {"task": planned.task, "variant": planned.variant,
                                                          "seed": planned.seed})
         entry.setdefault("invocations", [])

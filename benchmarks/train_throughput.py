@@ -222,7 +222,7 @@ def compare(sizes: tuple[str, ...], reps: int) -> dict:
     return {"presets": list(sizes), "seconds_per_update": medians, "seconds_all": times,
             "speedup_of_first": {size: medians[size] / medians[first] for size in sizes},
             "presets_compared": {size: presets.PRESETS[size].to_dict() for size in sizes},
-            **steal.as_dict()}  # fmt: skip
+            **steal.as_dict()}
 
 
 def autocast_compare(size: str, reps: int) -> dict:
@@ -250,7 +250,7 @@ def autocast_compare(size: str, reps: int) -> dict:
             "speedup_bf16": medians["off"] / medians["bf16"], "seconds_all": times,
             "matmul_peak_flops_per_s": matmul_peak(), "matmul_peak_bf16_flops_per_s": matmul_peak(dtype=torch.bfloat16),
             "cpu_flags": sorted(_cpu_flags() & {"amx_bf16", "amx_tile", "avx512_bf16", "avx512f", "avx2"}),
-            **steal.as_dict()}  # fmt: skip
+            **steal.as_dict()}
 
 
 def _cpu_flags() -> set[str]:
@@ -283,7 +283,7 @@ def env_compare(name: str, size: str, reps: int, rounds: int = 2) -> dict:
                 env = {**os.environ, variable: value}
                 probe = [sys.executable, "-m", "benchmarks.train_throughput", "--time-probe", size, str(reps)]
                 child = subprocess.run(probe, capture_output=True, text=True, check=True, env=env,
-                                       cwd=Path(__file__).parent.parent)  # fmt: skip
+                                       cwd=Path(__file__).parent.parent)
                 probes[value].append(json.loads(child.stdout.strip().splitlines()[-1]))
 
     def median(value: str, key: str) -> float:
@@ -296,7 +296,7 @@ def env_compare(name: str, size: str, reps: int, rounds: int = 2) -> dict:
             "minor_faults_per_update": {value: median(value, "minor_faults") for value in probes},
             "system_seconds_per_update": {value: median(value, "system_seconds") for value in probes},
             "peak_rss_mib": {value: max(p["peak_rss_mib"] for p in probes[value]) for value in probes},
-            "probes": probes, **steal.as_dict()}  # fmt: skip
+            "probes": probes, **steal.as_dict()}
 
 
 def time_probe(size: str, reps: int) -> dict:
@@ -318,7 +318,7 @@ def memory_probe(size: str, frames: int) -> dict:
     return {"preset": size, "buffer_frames": frames, "replay_bytes": stored, "raw_frame_bytes": raw,
             "replay_bytes_per_frame": stored / frames, "replay_overhead": stored / frames / raw - 1,
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-            "rss_mib_after_updates": psutil.Process().memory_info().rss / 2**20}  # fmt: skip
+            "rss_mib_after_updates": psutil.Process().memory_info().rss / 2**20}
 
 
 def plot(results: list[dict], path: Path) -> None:
@@ -364,7 +364,7 @@ def main() -> None:
     report: dict = {"command": command_line(), "machine": machine_info(), "batch": [16, 50]}
     if args.autocast_compare is not None:
         report["autocast_compare"] = {size: autocast_compare(size, min(args.reps, 3) if size == "paper" else args.reps)
-                                      for size in args.autocast_compare or ["small"]}  # fmt: skip
+                                      for size in args.autocast_compare or ["small"]}
         print(f"autocast_compare: {({k: v['seconds_per_update'] for k, v in report['autocast_compare'].items()})}",
               flush=True)
     if args.compare:
@@ -376,7 +376,7 @@ def main() -> None:
             reps = {size: min(args.reps, 3) if size == "paper" else args.reps for size in sizes or ["small"]}
             report[f"{name}_compare"] = {size: env_compare(name, size, n) for size, n in reps.items()}
             summary = {size: (round(r["seconds_per_update_off"], 3), round(r["seconds_per_update_on"], 3))
-                       for size, r in report[f"{name}_compare"].items()}  # fmt: skip
+                       for size, r in report[f"{name}_compare"].items()}
             print(f"{name}_compare (off, on): {summary}", flush=True)
     if args.memory:
         probe = [sys.executable, "-m", "benchmarks.train_throughput", "--memory-probe", "small", "100000"]

@@ -71,13 +71,13 @@ def collect(task: str, root: Path, seed: int = 0) -> list[Path]:
         for name, noise, episodes in MW_SETS:
             folder = root / task / name
             collect_metaworld(folder, tasks=[task[3:]], cameras=["corner2"], episodes_per_task=episodes,
-                              noise=noise, seed=seed, progress=False)  # fmt: skip
+                              noise=noise, seed=seed, progress=False)
             folders.append(folder)
     elif task.startswith("DMC-"):
         for name, policy, episodes in DMC_SETS:
             folder = root / task / name
             collect_dmc(folder, tasks=[task[4:]], episodes_per_task=episodes, policy=policy, seed=seed,
-                        progress=False)  # fmt: skip
+                        progress=False)
             folders.append(folder)
     else:
         raise ValueError(f"transfer tasks are DMC-* or MW-* ids, got {task!r}")
@@ -107,7 +107,7 @@ def fill(buffer: SequenceReplayBuffer, data: list[dict[str, np.ndarray]]) -> Non
             last = t == steps - 1
             reward, done = np.array([episode["rewards"][t]]), np.array([last])
             buffer.add(frames[t][None], frames[t + 1][None], episode["actions"][t][None], reward, done,
-                       [{"TimeLimit.truncated": last}])  # fmt: skip
+                       [{"TimeLimit.truncated": last}])
 
 
 # ----------------------------------------------------------------------------------------------- one run
@@ -151,7 +151,7 @@ def run(
     frames = sum(len(e["actions"]) + 1 for e in train)
     agent = VMBRL3(task, size=args.size, encoder=encoder, variant=variant, pretrained=pretrained, seed=seed,
                    buffer_size=frames, batch_size=args.batch_size, batch_length=args.batch_length,
-                   autocast=args.autocast, device="cpu")  # fmt: skip
+                   autocast=args.autocast, device="cpu")
     fill(agent.replay_buffer, train)
     mean_reward = float(np.mean(np.concatenate([e["rewards"] for e in train])))
     context = args.context
@@ -167,10 +167,10 @@ def run(
             result.update(train_rep_loss=metrics["rep_loss"], train_reward_loss=metrics["reward_loss"])
         evals.append(result)
         print(f"  {task} {encoder} {variant} s{seed} K={k}: "
-              + " ".join(f"{m} {result[m]:.4g}" for m in METRICS), flush=True)  # fmt: skip
+              + " ".join(f"{m} {result[m]:.4g}" for m in METRICS), flush=True)
     agent.env.close()
     return {"task": task, "encoder": encoder, "variant": variant, "seed": seed, "pretrained": pretrained,
-            "autocast": args.autocast, "evals": evals, "update_seconds": seconds / max(1, done)}  # fmt: skip
+            "autocast": args.autocast, "evals": evals, "update_seconds": seconds / max(1, done)}
 
 
 # ------------------------------------------------------------------------------------------------ report
@@ -196,7 +196,7 @@ def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:
         out.setdefault(task, {}).setdefault(encoder, {})[variant] = {
             "seeds": sorted(r["seed"] for r in group), "curve": rows,
             "update_seconds": statistics.fmean(r["update_seconds"] for r in group),
-        }  # fmt: skip
+        }
     return out
 
 
@@ -209,7 +209,7 @@ def plot(summary: dict[str, Any], path: Path) -> None:
 
     tasks = list(summary)
     fig, axes = plt.subplots(len(METRICS), len(tasks), figsize=(4.2 * len(tasks), 2.8 * len(METRICS)), dpi=110,
-                             squeeze=False)  # fmt: skip
+                             squeeze=False)
     for col, task in enumerate(tasks):
         for row, metric in enumerate(METRICS):
             ax = axes[row][col]
@@ -257,7 +257,7 @@ def main() -> None:
     a("--encoders", nargs="+", default=["conv_mae"], choices=("conv_mae", "mae", "cnn"))
     a("--pretrained", nargs="+", default=[],
       help="checkpoint (zoo name or path) of conv_mae, or ENCODER=CHECKPOINT items, over the zoo's "
-           f"{' '.join(DEFAULT_PRETRAINED)}")  # fmt: skip
+           f"{' '.join(DEFAULT_PRETRAINED)}")
     a("--seeds", nargs="+", type=int, default=[0, 1, 2])
     a("--evals", nargs="+", type=int, default=[0, 25, 50, 100], help="K: updates at which to evaluate")
     a("--size", default="small", choices=("tiny", "small", "paper"))
@@ -294,7 +294,7 @@ def main() -> None:
             env = wrappers.make(task)
             obs_space = gym.spaces.Box(0, 255, env.observation_space.shape[::-1], np.uint8)  # channel-first
             buffer = SequenceReplayBuffer(sum(len(e["actions"]) + 1 for e in test), obs_space, env.action_space,
-                                          device="cpu", seed=0)  # fmt: skip
+                                          device="cpu", seed=0)
             env.close()
             fill(buffer, test)
             held_out = buffer.sample(args.windows, args.context + args.horizon)
@@ -329,7 +329,7 @@ def main() -> None:
             for variant, result in variants.items():
                 last = result["curve"][-1]
                 print(f"{task} {encoder} {variant}: K={last['updates']} "
-                      + " ".join(f"{m} {last[m]:.4g}" for m in METRICS))  # fmt: skip
+                      + " ".join(f"{m} {last[m]:.4g}" for m in METRICS))
 
 
 if __name__ == "__main__":

@@ -39,7 +39,7 @@ class FakeHub:
         if match := re.fullmatch(r"/api/models/(.+)/preupload/([^/]+)", path):
             files = json.loads(body)["files"]
             return self._json(request, {"files": [{"path": f["path"], "uploadMode": "regular", "shouldIgnore": False}
-                                                  for f in files]})  # fmt: skip
+                                                  for f in files]})
         if match := re.fullmatch(r"/api/models/(.+)/commit/([^/]+)", path):
             repo = match.group(1)
             for line in body.splitlines():
@@ -47,7 +47,7 @@ class FakeHub:
                 if item["key"] == "file":
                     self.files[(repo, item["value"]["path"])] = base64.b64decode(item["value"]["content"])
             return self._json(request, {"commitUrl": f"{self.url}/{repo}/commit/{COMMIT}", "commitOid": COMMIT,
-                                        "pullRequestUrl": None})  # fmt: skip
+                                        "pullRequestUrl": None})
         if match := re.fullmatch(r"/(.+)/resolve/([^/]+)/(.+)", path):
             repo, _, name = match.groups()
             if repo not in self.repos:

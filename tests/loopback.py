@@ -53,7 +53,7 @@ def refused_url(path: str = "/file") -> str:
 
 
 def send(request: BaseHTTPRequestHandler, body: bytes, status: int = 200, length: int | None = None,
-         headers: dict[str, str] | None = None) -> None:  # fmt: skip
+         headers: dict[str, str] | None = None) -> None:
     """Answer with ``body`` (HEAD: headers only); ``length`` declares another Content-Length (a truncated body)."""
     request.send_response(status)
     request.send_header("Content-Length", str(len(body) if length is None else length))

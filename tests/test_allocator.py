@@ -54,5 +54,5 @@ def test_agent_turns_it_on_on_the_cpu() -> None:
         "print(json.dumps(allocator._state))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
+                         env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert json.loads(out.stdout.strip().splitlines()[-1]) is True

@@ -24,7 +24,7 @@ DOT = "tests.envs:DotEnv"
 RUN = "tests.envs-DotEnv_scratch_s0"  # --pretrained none: a scratch run
 TINY = ["--size", "tiny", "--no-progress", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
         "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32", "-p", "buffer_size=5000",
-        "--eval-freq", "0"]  # fmt: skip
+        "--eval-freq", "0"]
 
 
 class BigDot(DotEnv):
@@ -101,7 +101,7 @@ def _train(tmp_path, *args):
 
 def test_unknown_env_id(capsys, tmp_path):
     _error(capsys, _train(tmp_path, "--env", "DMC-chetah-run"), "Unknown env id 'DMC-chetah-run'",
-           "Did you mean: DMC-cheetah-run")  # fmt: skip
+           "Did you mean: DMC-cheetah-run")
     _error(capsys, _train(tmp_path, "--env", "tests.envs:NoSuchEnv"), "has no 'NoSuchEnv'", "tests.envs")
     assert not any((tmp_path / "runs").glob("*"))  # no run folder left behind
 
@@ -114,15 +114,15 @@ def test_image_env_of_another_size_than_the_checkpoint(capsys, tmp_path, tiny_ch
 
 def test_discrete_action_space(capsys, tmp_path):
     _error(capsys, _train(tmp_path, "--env", "test_bad_input:DiscreteDot", "--pretrained", "none"),
-           "needs a continuous (Box) action space, got Discrete(3)", "an algorithm for discrete actions")  # fmt: skip
+           "needs a continuous (Box) action space, got Discrete(3)", "an algorithm for discrete actions")
 
 
 def test_non_image_observation_space(capsys, tmp_path):
     _error(capsys, _train(tmp_path, "--env", "test_bad_input:StateEnv", "--pretrained", "none"),
            "it needs uint8 RGB image observations (H, W, 3), got Box(-1.0, 1.0, (4,), float32)",
-           "wrap yours, e.g. gymnasium.wrappers.AddRenderObservation")  # fmt: skip
+           "wrap yours, e.g. gymnasium.wrappers.AddRenderObservation")
     _error(capsys, _train(tmp_path, "--env", "tests.envs:DotEnv", "--pretrained", "none", "-p", "buffer_size=1"),
-           "buffer_size=1 leaves fewer than 2 frames", "buffer_size")  # fmt: skip
+           "buffer_size=1 leaves fewer than 2 frames", "buffer_size")
 
 
 def test_total_timesteps_not_positive(capsys, tmp_path):
@@ -130,7 +130,7 @@ def test_total_timesteps_not_positive(capsys, tmp_path):
 
     for steps in ("0", "-5"):
         _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", steps),
-               f"--steps must be a positive number, got {steps}", "pass e.g. --steps 100000")  # fmt: skip
+               f"--steps must be a positive number, got {steps}", "pass e.g. --steps 100000")
     model = VMBRL3(DotEnv(), size="tiny", buffer_size=1000)
     for bad in (0, -1, 2.5):
         with pytest.raises(ValueError, match=r"total_timesteps must be a positive integer, got"):
@@ -140,21 +140,21 @@ def test_total_timesteps_not_positive(capsys, tmp_path):
 def test_pretrained_unknown_missing_sha_mismatch_preset_mismatch(capsys, tmp_path, zoo):
     base = _train(tmp_path, "--env", DOT)
     _error(capsys, [*base, "--pretrained", "tiny-okk"], "unknown pre-trained checkpoint 'tiny-okk'",
-           "Pass a registry name or a path to a .safetensors file")  # fmt: skip
+           "Pass a registry name or a path to a .safetensors file")
     _error(capsys, [*base, "--pretrained", str(tmp_path / "gone.safetensors")], "gone.safetensors does not exist",
-           "give an existing .safetensors file, a zoo name (vmbrl3 zoo list) or --pretrained none")  # fmt: skip
+           "give an existing .safetensors file, a zoo name (vmbrl3 zoo list) or --pretrained none")
     _error(capsys, [*base, "--pretrained", "tiny-missing"], "pre-trained checkpoint 'tiny-missing'",
-           "vmbrl3 pretrain --data data/mw --out tiny.safetensors", first_line=False)  # fmt: skip
+           "vmbrl3 pretrain --data data/mw --out tiny.safetensors", first_line=False)
     _error(capsys, [*base, "--pretrained", "tiny-bad-sha"], "but the registry says 0000",
-           "Delete the file and rebuild it with", )  # fmt: skip
+           "Delete the file and rebuild it with", )
     _error(capsys, [*base, "--size", "small", "--pretrained", "tiny-ok"], "size: checkpoint 'tiny' vs agent 'small'",
-           "Create the agent with the checkpoint's settings")  # fmt: skip
+           "Create the agent with the checkpoint's settings")
     assert not any((tmp_path / "runs").glob("*"))  # no run folder left behind
 
 
 def _pretrain(data, tmp_path, *args):
     return ["pretrain", "--data", str(data), "--out", str(tmp_path / "out.safetensors"), "--size", "tiny",
-            "--steps", "1", "--log-dir", str(tmp_path / "logs"), *args]  # fmt: skip
+            "--steps", "1", "--log-dir", str(tmp_path / "logs"), *args]
 
 
 def test_empty_missing_or_unreadable_video_folder(capsys, tmp_path):
@@ -168,7 +168,7 @@ def test_empty_missing_or_unreadable_video_folder(capsys, tmp_path):
     (broken / "b.npz").write_bytes(b"PK\x03\x04 truncated")
     with pytest.warns(UserWarning, match="a.mp4"):
         _error(capsys, _pretrain(broken, tmp_path), f"no usable videos (.npz, .mp4, .avi, .webm) in {broken}",
-               "make some with: vmbrl3 collect")  # fmt: skip
+               "make some with: vmbrl3 collect")
     assert not (tmp_path / "out.safetensors").exists()
 
 
@@ -182,7 +182,7 @@ def test_video_shorter_than_the_sequence_length(capsys, tmp_path):
 def test_hyperparameter_override_unknown_key_or_wrong_type(capsys, tmp_path):
     base = _train(tmp_path, "--env", DOT)
     _error(capsys, [*base, "-p", "lerning_rate=1e-3"], "-p lerning_rate: unknown hyperparameter",
-           "nearest valid keys: learning_rate")  # fmt: skip
+           "nearest valid keys: learning_rate")
     _error(capsys, [*base, "-p", "batch_size=abc"], "-p batch_size: expected int, got str 'abc'", "expected int")
     _error(capsys, [*base, "-p", "batch_size"], "-p 'batch_size': expected key=value", "e.g. -p learning_rate=1e-4")
     _error(capsys, [*base, "-p", "seed=3"], "-p seed: set by --seed", "--seed")
@@ -191,9 +191,9 @@ def test_hyperparameter_override_unknown_key_or_wrong_type(capsys, tmp_path):
 def test_env_kwargs_not_key_value_or_not_taken(capsys, tmp_path):
     base = _train(tmp_path, "--env", DOT, "--pretrained", "none")
     _error(capsys, [*base, "--env-kwargs", "episode_length"], "--env-kwargs 'episode_length': expected KEY:VALUE",
-           "e.g. --env-kwargs size:84")  # fmt: skip
+           "e.g. --env-kwargs size:84")
     _error(capsys, [*base, "--env-kwargs", "colour:red"], f"--env-kwargs {{'colour': 'red'}}: {DOT} does not take them",
-           "pass only arguments of the env")  # fmt: skip
+           "pass only arguments of the env")
     assert not (tmp_path / "runs").exists()
 
 
@@ -203,15 +203,15 @@ def test_several_envs_with_a_non_vectorisable_env(capsys, tmp_path, monkeypatch)
 
     monkeypatch.setattr("vmbrl3_sb3.app.envs.SubprocVecEnv", workers_die)
     _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--n-envs", "2"),
-           f"--n-envs 2: {DOT} cannot be vectorised", "run with --n-envs 1")  # fmt: skip
+           f"--n-envs 2: {DOT} cannot be vectorised", "run with --n-envs 1")
     _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--n-envs", "0"),
-           "--n-envs must be at least 1, got 0", "at least 1")  # fmt: skip
+           "--n-envs must be at least 1, got 0", "at least 1")
 
 
 def test_non_finite_reward_stops_with_the_checkpoint_intact(capsys, tmp_path):
     NanDot.steps = 0
     argv = _train(tmp_path, "--env", "test_bad_input:NanDot", "--pretrained", "none", "--steps", "200",
-                  "--checkpoint-freq", "100")  # fmt: skip
+                  "--checkpoint-freq", "100")
     _error(capsys, argv, "the environment returned a non-finite reward [nan] at step 130", "fix the env's reward")
     run = tmp_path / "runs" / "test_bad_input-NanDot_scratch_s0"
     latest = json.loads((run / "checkpoints" / "latest.json").read_text())
@@ -226,7 +226,7 @@ def test_non_finite_reward_stops_with_the_checkpoint_intact(capsys, tmp_path):
     # the same run folder: a model for 64x64 frames evaluated on a 96x96 env
     _error(capsys, ["eval", "--model", str(run), "--env", "test_bad_input:BigDot"],
            "was trained on 64x64 observations, but test_bad_input:BigDot gives 96x96",
-           "use the env (and frame size) it was trained on")  # fmt: skip
+           "use the env (and frame size) it was trained on")
 
 
 def test_disk_full_while_saving_keeps_the_previous_checkpoint(capsys, tmp_path, monkeypatch):
@@ -243,7 +243,7 @@ def test_disk_full_while_saving_keeps_the_previous_checkpoint(capsys, tmp_path, 
     argv = _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", "150", "--checkpoint-freq", "50")
     run = tmp_path / "runs" / RUN
     message = _error(capsys, argv, f"disk full while writing checkpoint {run / 'checkpoints' / 'step_000000100'}",
-                     "continues from it")  # fmt: skip
+                     "continues from it")
     assert "(step 50, " in message and f"vmbrl3 train --resume {run}" in message and "free space" in message
     assert json.loads((run / "checkpoints" / "latest.json").read_text())["num_timesteps"] == 50
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.json", "step_000000050"]
@@ -305,31 +305,31 @@ def test_a_nan_frame_is_refused_and_a_reset_clears_a_poisoned_state():
 def test_settings_no_update_can_run_with(capsys, tmp_path):
     for key in ("train_freq", "imagination_horizon", "batch_size"):
         _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "-p", f"{key}=0"),
-               f"{key}=0: must be an integer >= 1", f"-p {key}=")  # fmt: skip
+               f"{key}=0: must be an integer >= 1", f"-p {key}=")
     _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "-p", "gamma=2"),
-           "gamma=2.0: must be a number in (0, 1]", "-p gamma=0.99")  # fmt: skip
+           "gamma=2.0: must be a number in (0, 1]", "-p gamma=0.99")
     assert not any((tmp_path / "runs").glob("*"))  # found before the run: no folder that can be neither rerun
     # nor resumed
 
 
 def test_action_space_with_infinite_bounds(capsys, tmp_path):
     _error(capsys, _train(tmp_path, "--env", "test_bad_input:InfDot", "--pretrained", "none"),
-           "VMBRL3 needs a bounded action space", "RescaleAction")  # fmt: skip
+           "VMBRL3 needs a bounded action space", "RescaleAction")
 
 
 def test_replay_buffer_larger_than_memory_and_the_image_size_before_it(capsys, tmp_path, tiny_checkpoint):
     huge = ["-p", "buffer_size=1000000000"]
     _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", *huge),
-           "buffer_size=1000000000 frames of 3x64x64 need", "lower buffer_size, e.g. -p buffer_size=")  # fmt: skip
+           "buffer_size=1000000000 frames of 3x64x64 need", "lower buffer_size, e.g. -p buffer_size=")
     _error(capsys, _train(tmp_path, "--env", "test_bad_input:BigDot", "--pretrained", str(tiny_checkpoint), *huge),
-           "image_size: checkpoint 64 vs agent 96", "use a checkpoint pre-trained for these")  # fmt: skip
+           "image_size: checkpoint 64 vs agent 96", "use a checkpoint pre-trained for these")
 
 
 @pytest.mark.parametrize("command", ["train", "eval", "pretrain"])
 def test_device_unknown_or_absent(capsys, tmp_path, command):
     base = {"train": _train(tmp_path, "--env", DOT, "--pretrained", "none"),
             "eval": ["eval", "--model", str(tmp_path / "agent.zip"), "--env", DOT],
-            "pretrain": _pretrain(tmp_path, tmp_path)}[command]  # fmt: skip
+            "pretrain": _pretrain(tmp_path, tmp_path)}[command]
     if command == "eval":
         from vmbrl3_sb3 import VMBRL3
 
@@ -358,15 +358,15 @@ def test_pretrained_checkpoint_without_config(capsys, tmp_path):
     path = tmp_path / "bare.safetensors"
     save_file({"encoder.w": torch.zeros(2)}, str(path), metadata={"format": FORMAT})
     _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", str(path)),
-           f"{path} has no readable 'config' in its metadata", "rebuild it with vmbrl3 pretrain")  # fmt: skip
+           f"{path} has no readable 'config' in its metadata", "rebuild it with vmbrl3 pretrain")
 
 
 def test_env_raising_in_step_is_one_line_and_keeps_the_checkpoint(capsys, tmp_path):
     StepRaises.steps = 0
     argv = _train(tmp_path, "--env", "test_bad_input:StepRaises", "--pretrained", "none", "--steps", "200",
-                  "--checkpoint-freq", "100")  # fmt: skip
+                  "--checkpoint-freq", "100")
     message = _error(capsys, argv, "the env test_bad_input:StepRaises raised RuntimeError: the simulator diverged",
-                     "fix the env")  # fmt: skip
+                     "fix the env")
     run = tmp_path / "runs" / "test_bad_input-StepRaises_scratch_s0"
     assert "test_bad_input.py" in message and f"vmbrl3 train --resume {run} --env test_bad_input:StepRaises" in message
     assert json.loads((run / "checkpoints" / "latest.json").read_text())["num_timesteps"] == 100
@@ -417,10 +417,10 @@ def test_read_only_output_folder_is_found_before_the_work(capsys, tmp_path, read
                        (_pretrain(ROOT / "tests", tmp_path)[:4] + [str(read_only / "o.safetensors")]
                         + _pretrain(ROOT / "tests", tmp_path)[5:], "--out"),
                        (["collect", "dmc", "--out", str(read_only / "videos"), "--tasks", "cheetah-run"], "--out"),
-                       (["plot", str(tmp_path), "--out", str(read_only / "p.png")], "--out")]:  # fmt: skip
+                       (["plot", str(tmp_path), "--out", str(read_only / "p.png")], "--out")]:
         _error(capsys, argv, f"{flag} {read_only}", "pass a writable place")
     _error(capsys, ["train", *TINY, "--env", DOT, "--pretrained", "none", "--log-dir", str(read_only / "runs")],
-           f"cannot write the run folder {read_only / 'runs' / RUN}", "pass a writable --log-dir")  # fmt: skip
+           f"cannot write the run folder {read_only / 'runs' / RUN}", "pass a writable --log-dir")
 
 
 def test_disk_full_on_a_run_without_checkpoints_names_the_file_and_no_resume(capsys, tmp_path, monkeypatch):
@@ -437,9 +437,9 @@ def test_disk_full_on_a_run_without_checkpoints_names_the_file_and_no_resume(cap
     run = tmp_path / "runs" / RUN
     line = _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", "20",
                                  "--checkpoint-freq", "0"), f"disk full while writing {run / 'final_model.zip'}",
-                  "start the run again: it has no checkpoint to resume from")  # fmt: skip
+                  "start the run again: it has no checkpoint to resume from")
     assert "--resume" not in line
     line = _error(capsys, _train(tmp_path, "--env", DOT, "--pretrained", "none", "--steps", "120", "--seed", "1",
                                  "--checkpoint-freq", "100"), "disk full while writing",
-                  "--resume")  # fmt: skip
+                  "--resume")
     assert "continues from step" in line

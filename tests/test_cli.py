@@ -21,7 +21,7 @@ from vmbrl3_sb3.common.zoo import ZOO_DIR, sha256_of
 DOT = "tests.envs:DotEnv"
 RUN = "tests.envs-DotEnv_vmbrl3_s0"
 TINY = ["--size", "tiny", "--no-progress", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
-        "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32", "-p", "buffer_size=5000"]  # fmt: skip
+        "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32", "-p", "buffer_size=5000"]
 SCHEDULE = ["--eval-freq", "50", "--eval-episodes", "1", "--checkpoint-freq", "100"]
 
 
@@ -45,7 +45,7 @@ def zoo(tmp_path_factory, tiny_checkpoint):
         "absent-small": {"file": "absent-small.safetensors", "size": "small", "description": "never built",
                          "commands": ["vmbrl3 collect metaworld --out data/mw",
                                       "vmbrl3 pretrain --data data/mw --out absent-small.safetensors"]},
-    }  # fmt: skip
+    }
     (folder / "pretrained.yml").write_text(yaml.safe_dump(registry))
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("VMBRL3_ZOO", str(folder))
@@ -151,14 +151,14 @@ def test_resume_continues_the_step_counter(run, tmp_path):
 def test_resume_of_a_run_folder_refuses_other_settings(run, capsys):
     _error(capsys, ["train", "--resume", str(run), "--seed", "3"], "started with --seed 0, not 3")
     _error(capsys, ["train", "--resume", str(run), "--env-kwargs", "episode_length:30"],
-           "started with --env-kwargs {}, not {'episode_length': 30}")  # fmt: skip
+           "started with --env-kwargs {}, not {'episode_length': 30}")
 
 
 def test_another_run_of_the_same_flags_gets_a_numbered_folder(run, tmp_path, capsys):
     log_dir = tmp_path / "runs"
     shutil.copytree(run, log_dir / RUN)
     args = ["train", "--env", DOT, "--pretrained", "tiny-test", *TINY, "--steps", "10", "--eval-freq", "0",
-            "--checkpoint-freq", "0", "--log-dir", str(log_dir)]  # fmt: skip
+            "--checkpoint-freq", "0", "--log-dir", str(log_dir)]
     assert main(args) == 0 and main(args) == 0
     assert f"{log_dir / RUN} exists: this run goes to {log_dir / (RUN + '_3')}" in capsys.readouterr().err
     assert sorted(p.name for p in log_dir.iterdir()) == [RUN, f"{RUN}_2", f"{RUN}_3"]
@@ -173,7 +173,7 @@ def test_env_kwargs_and_tensorboard_log(zoo, tmp_path, capsys):
     log_dir, tensorboard = tmp_path / "runs", tmp_path / "tb"
     args = ["train", "--env", DOT, "--env-kwargs", "episode_length:30", "--pretrained", "tiny-test", *TINY,
             "--steps", "60", "--eval-freq", "30", "--eval-episodes", "1", "--checkpoint-freq", "0",
-            "--log-dir", str(log_dir), "--tensorboard-log", str(tensorboard)]  # fmt: skip
+            "--log-dir", str(log_dir), "--tensorboard-log", str(tensorboard)]
     assert main(args) == 0
     run = log_dir / RUN
     assert yaml.safe_load((run / "config.yml").read_text())["settings"]["env_kwargs"] == {"episode_length": 30}
@@ -184,7 +184,7 @@ def test_env_kwargs_and_tensorboard_log(zoo, tmp_path, capsys):
     assert main(["eval", "--model", str(run), "--env", DOT, "--episodes", "1", "--json", str(result)]) == 0
     assert json.loads(result.read_text())["lengths"] == [30]  # the run's env kwargs by default
     assert main(["eval", "--model", str(run), "--env", DOT, "--episodes", "1", "--env-kwargs", "episode_length:20",
-                 "--json", str(result)]) == 0  # fmt: skip
+                 "--json", str(result)]) == 0
     assert json.loads(result.read_text())["lengths"] == [20]
     capsys.readouterr()
     _error(capsys, [*args[:5], "nope:1", *args[5:], "--seed", "1"],
@@ -198,7 +198,7 @@ def test_several_envs_run_in_subprocesses(tmp_path, capsys, monkeypatch):
     from vmbrl3_sb3 import VMBRL3
 
     args = ["train", "--env", DOT, "--pretrained", "none", *TINY, "--steps", "20", "--eval-freq", "0",
-            "--checkpoint-freq", "0", "--log-dir", str(tmp_path)]  # fmt: skip
+            "--checkpoint-freq", "0", "--log-dir", str(tmp_path)]
     with pytest.warns(UserWarning, match="recorded as variant 'scratch'"):
         assert main([*args, "--n-envs", "2"]) == 0
     run_dir = tmp_path / "tests.envs-DotEnv_scratch_s0"  # no pre-trained weights: a scratch run, named so
@@ -326,9 +326,9 @@ def test_hyperparameters_are_parsed_as_yaml_and_checked():
     from vmbrl3_sb3.app.hyperparams import parse_hyperparams
 
     parsed = parse_hyperparams(["learning_rate=1e-4", "freeze_pretrained=false", "batch_size=8", "gamma=1",
-                                "policy_kwargs={}", "pretrained=null"])  # fmt: skip
+                                "policy_kwargs={}", "pretrained=null"])
     assert parsed == {"learning_rate": 1e-4, "freeze_pretrained": False, "batch_size": 8, "gamma": 1.0,
-                      "policy_kwargs": {}, "pretrained": None}  # fmt: skip
+                      "policy_kwargs": {}, "pretrained": None}
     assert isinstance(parsed["gamma"], float)
     with pytest.raises(ValueError, match=r"batch_size: expected int, got float 4\.5"):
         parse_hyperparams(["batch_size=4.5"])
@@ -351,7 +351,7 @@ def test_hyperparameters_are_parsed_as_yaml_and_checked():
     (["eval", "--model", "missing.zip"], "no model at missing.zip"),
     (["imagine", "--model", "missing.zip", "--env", DOT, "--out", "x.png"], "no model at missing.zip"),
     (["plot", ".", "--out", "x.png"], "is not a vmbrl3 train run folder"),
-])  # fmt: skip
+])
 def test_user_errors_are_one_line(argv, match, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent))
@@ -361,10 +361,10 @@ def test_user_errors_are_one_line(argv, match, capsys, tmp_path, monkeypatch):
 
 def test_missing_checkpoint_and_other_frame_size_errors(zoo, run, capsys, tmp_path):
     err = _error(capsys, ["train", "--env", DOT, "--pretrained", "absent-small", "--log-dir", str(tmp_path)],
-                 "pre-trained checkpoint 'absent-small'")  # fmt: skip
+                 "pre-trained checkpoint 'absent-small'")
     assert "vmbrl3 pretrain --data data/mw --out absent-small.safetensors" in err  # how to build it, below
     _error(capsys, ["eval", "--model", str(run), "--env", "test_cli:BigDotEnv"],
-           "was trained on 64x64 observations, but test_cli:BigDotEnv gives 96x96")  # fmt: skip
+           "was trained on 64x64 observations, but test_cli:BigDotEnv gives 96x96")
 
 
 def test_debug_shows_the_traceback():
@@ -380,11 +380,11 @@ def test_collect_then_pretrain_through_the_cli(tmp_path):
 
     videos, out = tmp_path / "videos", tmp_path / "tiny.safetensors"
     assert main(["collect", "dmc", "--out", str(videos), "--tasks", "cheetah-run", "--episodes-per-task", "2",
-                 "--max-frames", "24", "--no-progress"]) == 0  # fmt: skip
+                 "--max-frames", "24", "--no-progress"]) == 0
     assert len(list(videos.glob("**/*.npz"))) == 2
     assert main(["pretrain", "--data", str(videos), "--out", str(out), "--size", "tiny", "--steps", "2",
                  "--batch-size1", "8", "--batch-size2", "2", "--seq-len", "4", "--eval-every", "0",
-                 "--log-dir", str(tmp_path / "logs")]) == 0  # fmt: skip
+                 "--log-dir", str(tmp_path / "logs")]) == 0
     checkpoint = load_pretrained(out)
     assert checkpoint.config["size"] == "tiny" and checkpoint.task_agnostic
 
@@ -408,9 +408,9 @@ def test_a_run_without_pre_trained_weights_warns_once_in_one_line(tmp_path):
     """What a user sees: one ``vmbrl3: warning: ...`` line, not a Python warning with a file path, nor two."""
     code = ("import sys\nfrom vmbrl3_sb3.app.cli import main\n"
             f"sys.exit(main(['train', '--env', 'tests.envs:DotEnv', '--pretrained', 'none', *{TINY!r}, '--steps', "
-            f"'10', '--eval-freq', '0', '--checkpoint-freq', '0', '--log-dir', {str(tmp_path)!r}]))")  # fmt: skip
+            f"'10', '--eval-freq', '0', '--checkpoint-freq', '0', '--log-dir', {str(tmp_path)!r}]))")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                          cwd=Path(__file__).resolve().parent.parent)  # fmt: skip
+                          cwd=Path(__file__).resolve().parent.parent)
     assert done.returncode == 0, done.stderr[-2000:]
     lines = [line for line in done.stderr.splitlines() if "no pre-trained checkpoint" in line]
     assert len(lines) == 1 and lines[0].startswith("vmbrl3: warning: no pre-trained checkpoint for tests.envs:DotEnv")

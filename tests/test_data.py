@@ -35,7 +35,7 @@ def mw_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     add_collect_arguments(parser)
     args = parser.parse_args(["metaworld", "--out", str(out), "--tasks", "reach,drawer-open", "--exclude",
                               "drawer-open,door-open", "--cameras", ",".join(CAMERAS), "--episodes-per-task", "2",
-                              "--max-frames", "20", "--no-progress"])  # fmt: skip
+                              "--max-frames", "20", "--no-progress"])
     stats = run_collect(args)
     assert stats["episodes"] == 2 and stats["frames"] == 2 * 2 * 11
     return out
@@ -160,7 +160,7 @@ def test_video_files_and_bad_files(tmp_path: Path) -> None:
     assert decoded.shape == (20, 64, 64, 3) and decoded.dtype == np.uint8
     # mp4v is lossy: compare to the source cropped to its centre 60x60 square
     expected = np.stack([cv2.resize(cv2.resize(f, (80, 60))[:, 10:70], (64, 64), interpolation=cv2.INTER_AREA)
-                         for f in frames])  # fmt: skip
+                         for f in frames])
     assert np.abs(decoded.astype(int) - expected).mean() < 8
 
 

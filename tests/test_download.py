@@ -55,7 +55,7 @@ def test_a_good_download_is_verified_and_kept(server, tmp_path, capsys):
     ("/truncated.bin", None, r"broke off after \d+ bytes|is truncated: \d+ of 1048576 bytes arrived"),
     ("/good.bin", 1000, r"is 1048576 bytes, but 1000 were expected"),
     ("/missing.bin", None, r"HTTP 404 Not Found; the file is not there: fix the url"),
-])  # fmt: skip
+])
 def test_a_bad_download_leaves_nothing(server, tmp_path, path, size, match):
     target = tmp_path / "cache" / "file.bin"
     target.parent.mkdir()
@@ -68,7 +68,7 @@ def test_a_bad_download_leaves_nothing(server, tmp_path, path, size, match):
 def test_no_network_and_bad_urls_are_clear(tmp_path):
     url = refused_url()
     with pytest.raises(DownloadError, match=rf"cannot download {url}: .*(refused|Errno).*\(no network\?\); "
-                                            "connect to the network and run again, or put the file"):  # fmt: skip
+                                            "connect to the network and run again, or put the file"):
         download(url, tmp_path / "x.bin", sha256=SHA)
     with pytest.raises(DownloadError, match="only http://, https://, file:// URLs"):
         download("ftp://127.0.0.1/x", tmp_path / "x.bin", sha256=SHA)
@@ -126,11 +126,11 @@ def test_the_resolver_downloads_once_and_verifies(url_zoo, tiny_checkpoint):
     ("dotdot", r"zoo entry 'dotdot' has file '../../escaped.safetensors': it must be a plain file name"),
     ("absolute", r"zoo entry 'absolute' has file '.*abs.safetensors': it must be a plain file name"),
     ("nested", r"zoo entry 'nested' has file 'sub/dir.safetensors': it must be a plain file name"),
-])  # fmt: skip
+])
 def test_cli_download_errors_are_one_line(url_zoo, tmp_path, capsys, name, match):
     """`vmbrl3 train --pretrained NAME` ends with one line `vmbrl3: error: ...` (exit 2), nothing written."""
     argv = ["train", "--env", "tests.envs:DotEnv", "--pretrained", name, "--size", "tiny", "--log-dir",
-            str(tmp_path / "runs"), "--steps", "10", "--no-progress"]  # fmt: skip
+            str(tmp_path / "runs"), "--steps", "10", "--no-progress"]
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("vmbrl3: error: ") and len(err.strip().splitlines()) == 1, err

@@ -44,7 +44,7 @@ def test_a_checkpoint_round_trips_and_its_entry_resolves(hub, tiny_checkpoint, t
     assert hub.files[(REPO, "tiny.safetensors.sha256")] == f"{sha}  tiny.safetensors\n".encode()
     assert pushed.entry == {"file": "tiny.safetensors", "sha256": sha, "bytes": tiny_checkpoint.stat().st_size,
                             "size": "tiny", "encoder": "conv_mae", "image_size": 64,
-                            "url": f"{hub.url}/{REPO}/resolve/main/tiny.safetensors"}  # fmt: skip
+                            "url": f"{hub.url}/{REPO}/resolve/main/tiny.safetensors"}
     path = pull(REPO, "tiny.safetensors")
     assert path == tmp_path / "home" / "pretrained" / "tiny.safetensors" and sha256_of(path) == sha
     # the pushed entry in a registry: the resolver downloads it by name (its url branch), verified

@@ -22,7 +22,7 @@ LAYERS = {
     "vmbrl3_sb3.pretraining": 4,
     "vmbrl3_sb3.app": 5,
     "vmbrl3_sb3": 6,
-}  # fmt: skip
+}
 
 
 def modules(root: Path, packages: tuple[str, ...] = PACKAGES) -> dict[str, Path]:
@@ -71,7 +71,7 @@ def layer(name: str, layers: dict[str, int] = LAYERS) -> int:
 def upward(edges: dict[str, set[str]], layers: dict[str, int] = LAYERS) -> list[str]:
     """``importer -> imported`` for each import of a higher layer."""
     return sorted(f"{a} -> {b}" for a, targets in edges.items() for b in targets
-                  if layer(b, layers) > layer(a, layers))  # fmt: skip
+                  if layer(b, layers) > layer(a, layers))
 
 
 def circles(edges: dict[str, set[str]]) -> list[list[str]]:
@@ -120,14 +120,14 @@ def test_every_module_has_a_layer_and_the_layers_are_folders():
     top = {name.split(".")[1] for name in names if name.startswith("vmbrl3_sb3.") and name.count(".") >= 1}
     assert {"common", "nets", "agent", "pretraining", "app"} <= top
     flat = sorted(n for n in names if n.count(".") == 1 and n.startswith("vmbrl3_sb3.") and not n.endswith("_old_paths")
-                  and n.split(".")[1] not in {"common", "nets", "agent", "pretraining", "app"})  # fmt: skip
+                  and n.split(".")[1] not in {"common", "nets", "agent", "pretraining", "app"})
     assert flat == [], f"modules outside the layers' folders: {flat}"
 
 
 def test_the_checks_find_a_circle_and_an_upward_import(tmp_path):
     for name, text in {"pkg/__init__.py": "", "pkg/low/__init__.py": "", "pkg/high/__init__.py": "",
                        "pkg/low/a.py": "def f():\n    from pkg.high import b\n",
-                       "pkg/high/b.py": "from ..low import a\n"}.items():  # fmt: skip
+                       "pkg/high/b.py": "from ..low import a\n"}.items():
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / name).write_text(text)
     edges = graph(tmp_path, ("pkg",))

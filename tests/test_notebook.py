@@ -37,7 +37,7 @@ def test_quickstart_notebook_runs(tmp_path, monkeypatch):
     monkeypatch.setenv("VMBRL3_HOME", str(tmp_path / "home"))  # no checkpoint from the user's cache
     notebook = nbformat.read(NOTEBOOK, as_version=4)
     client = nbclient.NotebookClient(notebook, timeout=600, kernel_name="python3",
-                                     resources={"metadata": {"path": str(tmp_path)}})  # fmt: skip
+                                     resources={"metadata": {"path": str(tmp_path)}})
     client.execute()
     outputs = _outputs(notebook)
     assert not [o for o in outputs if o.output_type == "error"]

@@ -23,7 +23,7 @@ DATA = Path(__file__).resolve().parent / "data"
 ROOT = DATA.parent.parent
 #: The settings the old zip was saved with (``learn(24)`` on DotEnv, seed 1: 25 steps).
 OLD_AGENT = dict(seed=1, size="tiny", learning_starts=20, batch_size=2, batch_length=8, pretrain_gradient_steps=1,
-                 buffer_size=200, mae_batch_size=4)  # fmt: skip
+                 buffer_size=200, mae_batch_size=4)
 
 
 @pytest.mark.parametrize("old", sorted(OLD_PATHS))
@@ -35,7 +35,7 @@ def test_an_old_module_path_is_the_new_module(old):
 def test_python_m_of_an_old_path_runs_the_new_module():
     for old in ("vmbrl3_sb3.cli", "vmbrl3_sb3.pretrain"):
         result = subprocess.run([sys.executable, "-m", old, "--help"], capture_output=True, text=True, cwd=ROOT,
-                                timeout=120)  # fmt: skip
+                                timeout=120)
         assert result.returncode == 0 and result.stdout.startswith("usage: vmbrl3"), result.stderr[-2000:]
 
 

@@ -17,11 +17,11 @@ def _run(folder, env, variant, seed, scores, successes=False):
     """A run folder as vmbrl3 train leaves it: config.yml and evaluations.npz (3 episodes per evaluation)."""
     folder.mkdir(parents=True)
     config = {"format": RUN_FORMAT, "env": env, "variant": variant, "seed": seed, "action_repeat": 2, "settings": {},
-              "resumed": []}  # fmt: skip
+              "resumed": []}
     (folder / "config.yml").write_text(yaml.safe_dump(config))
     results = np.repeat(np.asarray(scores, dtype=np.float64)[:, None], 3, axis=1)
     arrays = {"timesteps": 1000 * np.arange(1, len(scores) + 1), "results": results,
-              "ep_lengths": np.full_like(results, 500)}  # fmt: skip
+              "ep_lengths": np.full_like(results, 500)}
     if successes:
         arrays["successes"] = (results > 0.5).astype(np.float64)
     atomic_save_npz(folder / "evaluations.npz", **arrays)

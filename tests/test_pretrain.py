@@ -51,13 +51,13 @@ def squares(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def metaworld_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("mw")
     collect_metaworld(root, ["reach"], exclude=["drawer-open"], cameras=["corner2", "corner3"],
-                      episodes_per_task=2, max_frames=30, progress=False)  # fmt: skip
+                      episodes_per_task=2, max_frames=30, progress=False)
     return root
 
 
 def config(data: Path, out: Path, **kwargs) -> PretrainConfig:
     base = dict(size="tiny", seq_len=8, batch_size1=8, batch_size2=2, eval_batches=1, log_every=1000,
-                eval_every=0, log_dir=str(out.parent / f"{out.stem}_logs"))  # fmt: skip
+                eval_every=0, log_dir=str(out.parent / f"{out.stem}_logs"))
     return PretrainConfig(data=str(data), out=str(out), **{**base, **kwargs})
 
 
@@ -101,7 +101,7 @@ def test_collect_then_pretrain(metaworld_dir: Path, tmp_path: Path) -> None:
 def test_losses_fall(squares: Path, tmp_path: Path) -> None:
     out = tmp_path / "learn.safetensors"
     pretrain(config(squares, out, steps=120, lr1=1e-3, lr2=1e-3, warmup=10, batch_size1=16, batch_size2=4,
-                    eval_batches=2, val_fraction=0.3))  # fmt: skip
+                    eval_batches=2, val_fraction=0.3))
     stages = load_pretrained(out).info["stages"]
     mae, wm = stages["1"], stages["2"]
     assert mae["val"]["val_mae_loss"] < 0.5 * mae["val_init"]["val_mae_loss"]
@@ -146,7 +146,7 @@ def test_ctrl_c_saves_state(squares: Path, tmp_path: Path) -> None:
     out = tmp_path / "sig.safetensors"
     cmd = [sys.executable, "-m", "vmbrl3_sb3.pretraining.pretrain", "--data", str(squares), "--out", str(out),
            "--stage", "1",
-           "--steps", "100000", "--log-every", "5", "--log-dir", str(tmp_path / "logs"), *FAST]  # fmt: skip
+           "--steps", "100000", "--log-every", "5", "--log-dir", str(tmp_path / "logs"), *FAST]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     for line in proc.stdout:
@@ -177,7 +177,7 @@ def test_sigterm_to_vmbrl3_pretrain_exits_143_with_a_resumable_state(squares, tm
     monkeypatch.setattr(Pretrainer, "_update", update_then_sigterm)
     out = tmp_path / "term.safetensors"
     argv = ["pretrain", "--data", str(squares), "--out", str(out), "--steps", "3", "--eval-every", "0",
-            "--log-dir", str(tmp_path / "logs"), *FAST]  # fmt: skip
+            "--log-dir", str(tmp_path / "logs"), *FAST]
     assert cli(argv) == 143
     assert "stopped at wm step 2" in capsys.readouterr().out and not out.exists()
     saved = torch.load(tmp_path / "term.safetensors.state.pt", weights_only=True)
@@ -205,7 +205,7 @@ def test_ddp_two_processes(metaworld_dir: Path, tmp_path: Path) -> None:
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
            "-m", "vmbrl3_sb3.pretraining.pretrain", "--data", str(metaworld_dir), "--out", str(out), "--steps", "3",
            "--log-dir", str(tmp_path / "logs"), "--debug-dump", str(dump), "--checkpoint-every", "2",
-           *FAST]  # fmt: skip
+           *FAST]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]

@@ -50,5 +50,5 @@ def test_the_readme_python_blocks_run(tmp_path):
         program = program.replace(long, short)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     result = subprocess.run([sys.executable, "-c", program], cwd=tmp_path, env=env, capture_output=True, text=True,
-                            timeout=900)  # fmt: skip
+                            timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]

@@ -28,7 +28,7 @@ RUN = "tests.envs-DotEnv_scratch_s0"  # --pretrained none: a scratch run
 DOT = "tests.envs:DotEnv"  # an import path: a resume names it with --env (a run folder's is never imported alone)
 TINY = ["--size", "tiny", "--no-progress", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
         "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32", "-p", "buffer_size=5000",
-        "--env", "tests.envs:DotEnv", "--pretrained", "none", "--eval-freq", "0"]  # fmt: skip
+        "--env", "tests.envs:DotEnv", "--pretrained", "none", "--eval-freq", "0"]
 K = 150  # a multiple of DotEnv's 50-step episodes and of train_freq 5: the checkpoint lies on an episode boundary
 TIMING = ("time/fps", "time/time_elapsed")
 
@@ -62,7 +62,7 @@ def test_resume_equals_uninterrupted(tmp_path):
     assert len(a_rows) == len(b_rows) and any(int(r["time/total_timesteps"]) > K for r in a_rows)
     for a_row, b_row in zip(a_rows, b_rows, strict=True):
         assert {k: v for k, v in a_row.items() if k not in TIMING} == {k: v for k, v in b_row.items()
-                                                                      if k not in TIMING}  # fmt: skip
+                                                                      if k not in TIMING}
     a_state, b_state = _final_state(a_run), _final_state(b_run)
     losses = {k: v for k, v in a_state["logger"]["pending"]["values"].items() if k.startswith("train/")}
     assert losses and losses == {k: b_state["logger"]["pending"]["values"][k] for k in losses}  # the last update's
@@ -111,11 +111,11 @@ def _signal_after_checkpoint(tmp_path: Path, sig: int, n_envs: int = 1) -> int:
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": path}  # this checkout, not another install
     args = [sys.executable, "-m", "vmbrl3_sb3.app.cli", "train", *TINY, "--steps", "400", "--checkpoint-freq", "100",
-            "--log-dir", str(log_dir), "--n-envs", str(n_envs)]  # fmt: skip
+            "--log-dir", str(log_dir), "--n-envs", str(n_envs)]
     pointer = run_dir / "checkpoints" / "latest.json"
     with open(tmp_path / "train.log", "wb") as out:
         process = subprocess.Popen(args, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
-                                   preexec_fn=_own_group_default_sigint)  # fmt: skip
+                                   preexec_fn=_own_group_default_sigint)
         try:
             deadline = time.monotonic() + 120
             while not pointer.is_file() and process.poll() is None and time.monotonic() < deadline:
@@ -149,7 +149,7 @@ def test_sigterm_and_ctrl_c_checkpoint_at_the_episode_end_and_stop_with_a_resume
     assert f"vmbrl3 train: {name}: training on to the end of the current episode" in log
     hint = re.search(rf"`vmbrl3 train --resume {re.escape(str(tmp_path / 'runs' / RUN))} --env {DOT}` continues from "
                      r"step (\d+)",
-                     log)  # fmt: skip
+                     log)
     assert hint is not None and "Traceback" not in log
     step = int(hint.group(1))
     assert step > 100 and step % (50 * n_envs) == 0  # a checkpoint of its own, at the end of the episode it was in

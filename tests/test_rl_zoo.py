@@ -58,16 +58,16 @@ def test_the_generator_follows_the_zoo_and_refuses_groups(tmp_path, monkeypatch,
     folder.mkdir()
     (folder / "vmbrl3.yml").write_text(yaml.safe_dump({
         "default": {"size": "tiny", "batch_size": 8}, "dmc": {"concat_embed": True},
-        "DMC-walker-walk": {"batch_size": 4}, "My-env-v0": {"variant": "scratch", "pretrained": "x"}}))  # fmt: skip
+        "DMC-walker-walk": {"batch_size": 4}, "My-env-v0": {"variant": "scratch", "pretrained": "x"}}))
     monkeypatch.setenv("VMBRL3_ZOO", str(folder))
     table = rl_zoo_hyperparams(["DMC-walker-walk", "My-env-v0"], n_timesteps=50)
     assert table["DMC-walker-walk"] == {"n_timesteps": 50, "policy": "VMBRL3Policy", "size": "tiny", "batch_size": 4,
-                                        "concat_embed": True, "pretrained": None, "variant": "scratch"}  # fmt: skip
+                                        "concat_embed": True, "pretrained": None, "variant": "scratch"}
     assert table["My-env-v0"]["pretrained"] is None  # scratch: no checkpoint, as VMBRL3.from_zoo reads it
     assert "My-env-v0" in rl_zoo_hyperparams(n_timesteps=1)  # the zoo's own ids are listed too
     monkeypatch.delenv("VMBRL3_ZOO")
     presets = {size: rl_zoo_hyperparams(["DMC-cheetah-run"], size=size)["DMC-cheetah-run"]
-               for size in ("tiny", "small")}  # fmt: skip
+               for size in ("tiny", "small")}
     assert presets["small"]["pretrained"] == zoo_arguments("DMC-cheetah-run", {"size": "small"}, DEFAULTS)["pretrained"]
     assert presets["tiny"]["pretrained"] == zoo_arguments("DMC-cheetah-run", {"size": "tiny"}, DEFAULTS)["pretrained"]
     assert presets["tiny"]["size"] == "tiny" and presets["tiny"]["pretrained"] != presets["small"]["pretrained"]
@@ -84,7 +84,7 @@ def test_rl_zoo_train_runs_vmbrl3(tmp_path, monkeypatch):
     folder = tmp_path / "zoo"
     folder.mkdir()
     tiny = {"learning_starts": 100, "batch_size": 4, "batch_length": 16, "pretrain_gradient_steps": 1,
-            "mae_batch_size": 16, "buffer_size": 2000}  # fmt: skip
+            "mae_batch_size": 16, "buffer_size": 2000}
     (folder / "vmbrl3.yml").write_text(yaml.safe_dump({"default": {"size": "tiny"}, "VMBRL3Dot-v0": tiny}))
     (tmp_path / "dot_ids.py").write_text('import gymnasium as gym\n\ngym.register("VMBRL3Dot-v0", "envs:DotEnv")\n')
     config = tmp_path / "vmbrl3.yml"
@@ -92,9 +92,9 @@ def test_rl_zoo_train_runs_vmbrl3(tmp_path, monkeypatch):
     write_rl_zoo_hyperparams(config, env_ids=["VMBRL3Dot-v0"], n_timesteps=120)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(TESTS)])}
     code = ("from rl_zoo3.utils import ALGOS; from vmbrl3_sb3 import VMBRL3; ALGOS['vmbrl3'] = VMBRL3; "
-            "from rl_zoo3.train import train; train()")  # fmt: skip
+            "from rl_zoo3.train import train; train()")
     argv = [sys.executable, "-c", code, "--algo", "vmbrl3", "--env", "VMBRL3Dot-v0", "--gym-packages", "dot_ids",
-            "--conf-file", str(config), "-f", str(tmp_path / "logs"), "--eval-freq", "-1", "--seed", "0"]  # fmt: skip
+            "--conf-file", str(config), "-f", str(tmp_path / "logs"), "--eval-freq", "-1", "--seed", "0"]
     done = subprocess.run(argv, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
     model = VMBRL3.load(tmp_path / "logs" / "vmbrl3" / "VMBRL3Dot-v0_1" / "VMBRL3Dot-v0.zip")

@@ -19,7 +19,7 @@ DOT = "tests.envs:DotEnv"
 RUN = "tests.envs-DotEnv_scratch_s0"  # --pretrained none: a scratch run
 TINY = ["--size", "tiny", "--no-progress", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
         "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32", "-p", "buffer_size=5000",
-        "--env", DOT, "--pretrained", "none", "--eval-freq", "0"]  # fmt: skip
+        "--env", DOT, "--pretrained", "none", "--eval-freq", "0"]
 NEWEST, BEFORE = "step_000000300", "step_000000200"
 
 
@@ -104,7 +104,7 @@ def test_when_no_checkpoint_can_be_read_nothing_is_touched(run, capsys):
         (run / "checkpoints" / name / "replay.npz").write_bytes(b"PK\x03\x04 not a replay buffer")
     before = sorted(str(p.relative_to(run)) for p in run.rglob("*"))
     _error(capsys, ["train", "--resume", str(run), "--env", DOT], "no checkpoint can be read", NEWEST, BEFORE,
-           "restore them from a copy")  # fmt: skip
+           "restore them from a copy")
     assert sorted(str(p.relative_to(run)) for p in run.rglob("*")) == before
 
 
@@ -136,7 +136,7 @@ def test_a_run_folder_env_import_path_is_never_imported_alone(run, tmp_path, mon
 def test_a_second_writer_is_refused_naming_the_holder_and_the_lock_goes_with_it(run, capsys):
     holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom vmbrl3_sb3.app.run_folder import RunLock\n"
                                f"RunLock({str(run)!r}).acquire()\nprint('held', flush=True)\ntime.sleep(120)"],
-                              cwd=ROOT, stdout=subprocess.PIPE, text=True)  # fmt: skip
+                              cwd=ROOT, stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
         config = (run / "config.yml").read_text()

@@ -276,9 +276,9 @@ def _zip_with_bomb(raw: bytes, entry: str, prefix: bytes, zeros_mib: int) -> byt
     for name, method, payload, crc, size in members:
         offset, encoded = out.tell(), name.encode()
         out.write(struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, 0, method, 0, 0x21, crc, len(payload), size,
-                              len(encoded), 0) + encoded + payload)  # fmt: skip
+                              len(encoded), 0) + encoded + payload)
         central.write(struct.pack("<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, method, 0, 0x21, crc, len(payload),
-                                  size, len(encoded), 0, 0, 0, 0, 0, offset) + encoded)  # fmt: skip
+                                  size, len(encoded), 0, 0, 0, 0, 0, offset) + encoded)
     start = out.tell()
     out.write(central.getvalue())
     out.write(struct.pack("<IHHHHIIH", 0x06054B50, 0, 0, len(members), len(members), len(central.getvalue()), start, 0))
@@ -290,7 +290,7 @@ def _peak_rss_mib() -> float:
 
 
 @pytest.mark.parametrize(("entry", "zeros_mib", "limit"), [("policy.pth", 1536, safe_zip.MAX_MEMBER_BYTES),
-                                                           ("data", 64, safe_zip.MAX_TEXT_BYTES)])  # fmt: skip
+                                                           ("data", 64, safe_zip.MAX_TEXT_BYTES)])
 def test_zip_bomb_is_refused_before_it_is_inflated(agent, tmp_path, entry, zeros_mib, limit):
     """A 1.5 GiB ``policy.pth`` of deflated zeros is a 1.6 MB file: refused from the zip's directory, unread."""
     path = tmp_path / "bomb.zip"
@@ -300,7 +300,7 @@ def test_zip_bomb_is_refused_before_it_is_inflated(agent, tmp_path, entry, zeros
     before = _peak_rss_mib()
     for load in (safe_zip.prepare_load, VMBRL3.load):
         with pytest.raises(ValueError, match=rf"bomb\.zip: entry '{entry}' is {zeros_mib << 20} bytes, over the "
-                                             rf"limit of {limit}; refusing to read it"):  # fmt: skip
+                                             rf"limit of {limit}; refusing to read it"):
             load(path)
     assert _peak_rss_mib() - before < 100
 

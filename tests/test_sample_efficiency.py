@@ -24,19 +24,19 @@ pytestmark = pytest.mark.slow  # a benchmark
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["--size", "tiny", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
-        "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32", "-p", "buffer_size=5000"]  # fmt: skip
+        "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32", "-p", "buffer_size=5000"]
 DOT = "tests.envs:DotEnv"
 
 
 def _run(runs_dir: Path, env: str, variant: str, seed: int, scores: list[float], complete: bool,
-         success: bool, steps: int = 4000, episodes: int = 5, returns: list[float] | None = None) -> None:  # fmt: skip
+         success: bool, steps: int = 4000, episodes: int = 5, returns: list[float] | None = None) -> None:
     """A run folder as ``vmbrl3 train`` leaves it: evaluations every 1000 steps with these mean scores (success
     rates if ``success``, with ``returns`` as the returns, else returns)."""
     name = f"{env}_{variant}_s{seed}"
     run_dir = runs_dir / name
     (run_dir / "checkpoints").mkdir(parents=True)
     config = {"format": "vmbrl3-run-1", "env": env, "variant": variant, "seed": seed, "action_repeat": 2,
-              "settings": {"env": env, "variant": variant, "seed": seed, "steps": steps}}  # fmt: skip
+              "settings": {"env": env, "variant": variant, "seed": seed, "steps": steps}}
     (run_dir / "config.yml").write_text(yaml.safe_dump(config))
     timesteps = np.arange(1, len(scores) + 1) * 1000
     arrays = {"timesteps": timesteps, "ep_lengths": np.full((len(scores), episodes), 250)}
@@ -67,7 +67,7 @@ def test_aggregation_frames_to_target_and_ratio(tmp_path, capsys):
     _run(runs, dmc, "vmbrl3", 0, [50.0, 60.0, 70.0, 80.0], True, False)
     argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", mw, dmc,
             "--variants", "vmbrl3", "scratch", "naive_finetune", "--seeds", "0", "1", "--steps", "4000",
-            "--eval-freq", "1000"]  # fmt: skip
+            "--eval-freq", "1000"]
     assert main(argv) == 0
     report = json.loads(out.read_text())
     assert "sample_efficiency: 7/12 runs complete" in capsys.readouterr().out
@@ -110,7 +110,7 @@ def test_aggregation_frames_to_target_and_ratio(tmp_path, capsys):
     assert runs_by_name[f"{mw}_vmbrl3_s0"]["status"] == "complete"
     assert runs_by_name[f"{mw}_vmbrl3_s0"]["wall_seconds"] is None  # no ledger: not run by the script
     assert report["status"] == {**report["status"], "total": 12, "complete": 7, "partial": 1, "not_started": 4,
-                                "failed": 0, "study_complete": False}  # fmt: skip
+                                "failed": 0, "study_complete": False}
     assert report["budget"]["steps"] == 4000 and report["budget"]["frames"] == {mw: 8000, dmc: 8000}
     assert "not the paper's budget" in report["budget"]["note"]
     assert report["machine"]["cpu_model"] and "torch" in report["machine"]["packages"]
@@ -127,18 +127,18 @@ def test_pace_per_thread_count():
          "steps_after": 2000},
         {"command": "OMP_NUM_THREADS=2 python -m vmbrl3_sb3.app.cli train", "wall_seconds": 10.0, "steps_before": 2000,
          "steps_after": 2000},
-    ]  # fmt: skip
+    ]
     one, two = pace(invocations, 4000)
     assert one == {"threads": 1, "invocations": 1, "steps": 1000, "wall_seconds": 100.0,
-                   "seconds_per_1000_steps": 100.0, "run_seconds_at_this_pace": 400}  # fmt: skip
+                   "seconds_per_1000_steps": 100.0, "run_seconds_at_this_pace": 400}
     assert two == {"threads": 2, "invocations": 2, "steps": 1000, "wall_seconds": 70.0,
-                   "seconds_per_1000_steps": 70.0, "run_seconds_at_this_pace": 280}  # fmt: skip
+                   "seconds_per_1000_steps": 70.0, "run_seconds_at_this_pace": 280}
     assert pace([], 4000) == []
 
 
 def test_seed_major_order():
     assert planned_runs(["A", "B"], ["vmbrl3", "scratch"], [0, 1])[:4] == [
-        ("A", "vmbrl3", 0), ("A", "scratch", 0), ("B", "vmbrl3", 0), ("B", "scratch", 0)]  # fmt: skip
+        ("A", "vmbrl3", 0), ("A", "scratch", 0), ("B", "vmbrl3", 0), ("B", "scratch", 0)]
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -153,7 +153,7 @@ def test_seed_major_order():
     (["--tasks", "DMC-cheetah-rn"], "nearest: DMC-cheetah-run"),
     (["--tasks", DOT, "-p", "batch_sise=4"], "unknown hyperparameter"),
     (["--aggregate-only", "--runs-dir", "/nonexistent/se"], "does not exist"),
-])  # fmt: skip
+])
 def test_bad_input(argv, message, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(argv)
@@ -171,7 +171,7 @@ def test_tiny_study_stops_at_time_limit_resumes_and_skips_finished(tmp_path, tin
     runs, out = tmp_path / "runs", tmp_path / "se.json"
     argv = ["--tasks", DOT, "--variants", "vmbrl3", "scratch", "--seeds", "0", "--steps", "200", "--eval-freq", "100",
             "--eval-episodes", "1", "--pretrained", str(tiny_checkpoint), "--runs-dir", str(runs), "--out", str(out),
-            *TINY]  # fmt: skip
+            *TINY]
     first, second = "tests.envs-DotEnv_vmbrl3_s0", "tests.envs-DotEnv_scratch_s0"
 
     assert main([*argv, "--time-limit", "0.05"]) == 0  # 3 s: the first run is stopped, the second never starts
@@ -256,7 +256,7 @@ def _ledger(runs: Path) -> dict:
 
 def _stand_in_argv(runs: Path, out: Path, *more: str) -> list[str]:
     return ["--tasks", DOT, "--variants", "vmbrl3", "scratch", "naive_finetune", "--seeds", "0", "--steps", "200",
-            "--eval-freq", "100", "--runs-dir", str(runs), "--out", str(out), *more]  # fmt: skip
+            "--eval-freq", "100", "--runs-dir", str(runs), "--out", str(out), *more]
 
 
 def test_workers_fill_free_slots_in_plan_order_and_hold_the_lock(tmp_path, monkeypatch):
@@ -381,7 +381,7 @@ def test_a_lock_whose_holder_died_says_so(tmp_path, capsys):
 def _tiny_argv(runs: Path, out: Path, checkpoint: Path, *more: str, variants=("vmbrl3", "scratch")) -> list[str]:
     return ["--tasks", DOT, "--variants", *variants, "--seeds", "0", "--steps", "200", "--eval-freq", "100",
             "--eval-episodes", "1", "--pretrained", str(checkpoint), "--runs-dir", str(runs), "--out", str(out),
-            *TINY, *more]  # fmt: skip
+            *TINY, *more]
 
 
 def _started(record: dict) -> float:
@@ -409,7 +409,7 @@ def test_tiny_study_two_workers_run_at_once_and_match_one_worker(tmp_path, tiny_
     assert main(_tiny_argv(alone / "runs", alone / "se.json", tiny_checkpoint, variants=["scratch"])) == 0
     assert _ledger(alone / "runs")["sessions"][-1]["workers"] == 1
     with np.load(parallel / "runs" / names[1] / "evaluations.npz") as two, \
-            np.load(alone / "runs" / names[1] / "evaluations.npz") as one:  # fmt: skip
+            np.load(alone / "runs" / names[1] / "evaluations.npz") as one:
         assert list(two["timesteps"]) == list(one["timesteps"]) == [0, 100, 200]  # the untrained policy first
         np.testing.assert_array_equal(two["results"], one["results"])
     final = json.loads((alone / "se.json").read_text())["tasks"][DOT]["variants"]["scratch"]["final_score_mean"]
@@ -455,7 +455,7 @@ def test_success_rate_task_also_summarized_by_return(tmp_path, capsys):
     _run(runs, mw, "scratch", 0, [0.0] * 4, True, True, returns=[100.0, 200.0, 300.0, 400.0])
     _run(runs, mw, "vmbrl3", 0, [0.0] * 4, True, True, returns=[200.0, 400.0, 450.0, 500.0])
     argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", mw,
-            "--variants", "vmbrl3", "scratch", "--seeds", "0", "--steps", "4000", "--eval-freq", "1000"]  # fmt: skip
+            "--variants", "vmbrl3", "scratch", "--seeds", "0", "--steps", "4000", "--eval-freq", "1000"]
     assert main(argv) == 0
     task = json.loads(out.read_text())["tasks"][mw]
     assert task["metric"] == "success rate" and task["target_trivial"] is True
@@ -502,7 +502,7 @@ def test_final_train_is_the_mean_over_seeds_of_the_last_logged_values(tmp_path):
     assert se.last_logged(runs / f"{dmc}_scratch_s1") == {"train/reward_loss": 0.5}
     assert se.last_logged(tmp_path / "nowhere") == {}
     argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", dmc, "--variants", "scratch",
-            "--seeds", "0", "1", "--steps", "2000", "--eval-freq", "1000"]  # fmt: skip
+            "--seeds", "0", "1", "--steps", "2000", "--eval-freq", "1000"]
     assert main(argv) == 0
     final_train = json.loads(out.read_text())["tasks"][dmc]["variants"]["scratch"]["final_train"]
     assert final_train == {"reward_loss": pytest.approx(0.375)}

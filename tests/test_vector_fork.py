@@ -18,7 +18,7 @@ def run_python(code: str, timeout: float = 180) -> subprocess.CompletedProcess:
     """Run ``code`` in a fresh interpreter; a hang past ``timeout`` kills its process group and fails."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)  # fmt: skip
+                            text=True, start_new_session=True)
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:

@@ -32,7 +32,7 @@ def test_gymnasium_record_video_writes_every_frame_of_an_episode(tmp_path):
 def test_sb3_vec_video_recorder(tmp_path):
     make = lambda: gym.make("DMC-cartpole-balance", render_mode="rgb_array", render_size=64)  # noqa: E731
     venv = VecVideoRecorder(DummyVecEnv([make]), str(tmp_path), record_video_trigger=lambda step: step == 0,
-                            video_length=5)  # fmt: skip
+                            video_length=5)
     venv.reset()
     for _ in range(6):
         venv.step(np.zeros((1, 1)))

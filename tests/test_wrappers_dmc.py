@@ -86,7 +86,7 @@ def test_frames_rewards_and_state_equal_dm_controls_own_step(domain, task):
     env = wrappers.DMCPixelEnv(domain, task, size=16)
     env.reset(seed=3)
     library = suite.load(domain, task, task_kwargs={"time_limit": float("inf")},
-                         environment_kwargs={"flat_observation": True})  # fmt: skip
+                         environment_kwargs={"flat_observation": True})
     library.reset()
     library.physics.set_state(env.physics.get_state())
     library.physics.forward()

@@ -90,7 +90,7 @@ def test_frames_are_upright_rotations_of_metaworlds_own():
     raw = gym.make(
         "Meta-World/MT1", env_name="drawer-open-v3", render_mode="rgb_array", camera_name="corner2",
         width=64, height=64, seed=0, disable_env_checker=True,
-    )  # fmt: skip
+    )
     raw.reset(seed=0)
     model, data = raw.unwrapped.model, raw.unwrapped.data
     rolled = raw.render()  # Meta-world's own frame

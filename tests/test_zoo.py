@@ -89,11 +89,11 @@ ZOO_BEFORE = {
             "use_continuation": False, "actor_dist": "trunc_normal"},
     "metaworld": {"pretrained": {"tiny": "metaworld-tiny", "small": "metaworld-small"}, "concat_embed": False,
                   "use_continuation": False, "actor_dist": "trunc_normal"},
-}  # fmt: skip
+}
 
 
 @pytest.mark.parametrize("env_id, group", [("DMC-cheetah-run", "dmc"), ("MW-drawer-open", "metaworld"),
-                                           ("tests.envs:DotEnv", None)])  # fmt: skip
+                                           ("tests.envs:DotEnv", None)])
 @pytest.mark.parametrize("size", [None, "tiny"])
 def test_the_zoo_resolves_the_values_it_did(env_id, group, size):
     explicit = {} if size is None else {"size": size}

@@ -36,7 +36,7 @@ class OldPathFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
     """Finds an old module path and loads it as its new module (``get_code`` serves ``python -m``)."""
 
     def find_spec(self, fullname: str, path: object = None, target: ModuleType | None = None
-                  ) -> importlib.machinery.ModuleSpec | None:  # fmt: skip
+                  ) -> importlib.machinery.ModuleSpec | None:
         new = OLD_PATHS.get(fullname)
         if new is None:
             return None

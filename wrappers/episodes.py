@@ -35,7 +35,7 @@ class EnvErrors(gym.Wrapper):
             frames = traceback.extract_tb(err.__traceback__)
             where = f" at {Path(frames[-1].filename).name}:{frames[-1].lineno}" if frames else ""
             raise EnvError(f"the env {self.env_id} raised {type(err).__name__}: {err} in {name}(){where}; "
-                           "fix the env") from err  # fmt: skip
+                           "fix the env") from err
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict]:
         return self._call("reset", self.env.reset, **kwargs)

@@ -78,7 +78,7 @@ class MetaWorldPixelEnv(PixelEnv):
         self._mt1 = gym.make(
             "Meta-World/MT1", env_name=f"{task}-v3", seed=0, render_mode="rgb_array", camera_name=camera,
             width=size, height=size, disable_env_checker=True,
-        )  # fmt: skip
+        )
         sim = self._mt1.unwrapped
         sim.set_task(self._mt1.get_wrapper_attr("tasks")[0])  # goal-observable, 39-number state
         sim._freeze_rand_vec, sim.seeded_rand_vec = False, True  # new goal per reset, from sim.np_random

@@ -141,7 +141,7 @@ class SequenceReplayBuffer(BaseBuffer):
         fit = f", e.g. -p buffer_size={nice} (half of the memory)" if memory else " (-p buffer_size=...)"
         shape = "x".join(str(n) for n in self.obs_shape)
         return ValueError(f"buffer_size={self.total_buffer_size} frames of {shape} need {need / 2**30:.1f} GiB{there}; "
-                          f"lower buffer_size{fit}")  # fmt: skip
+                          f"lower buffer_size{fit}")
 
     def _allocate(self) -> None:
         """Fresh zeroed arrays (``np.zeros`` pages are committed only when written) and counters."""

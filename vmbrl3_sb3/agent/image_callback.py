@@ -36,11 +36,11 @@ class ImageLogCallback(BaseCallback):
     """
 
     def __init__(self, log_freq: int = 10_000, context: int = 5, horizon: int = 15, n_frames: int = 8,
-                 save_dir: str | Path | None = None, seed: int = 0, verbose: int = 0) -> None:  # fmt: skip
+                 save_dir: str | Path | None = None, seed: int = 0, verbose: int = 0) -> None:
         super().__init__(verbose)
         if log_freq < 1 or context < 1 or horizon < 1 or n_frames < 1:
             raise ValueError(f"log_freq, context, horizon and n_frames must be positive, got {log_freq}, {context}, "
-                             f"{horizon}, {n_frames}")  # fmt: skip
+                             f"{horizon}, {n_frames}")
         self.log_freq, self.context, self.horizon, self.n_frames = log_freq, context, horizon, n_frames
         self.save_dir = Path(save_dir) if save_dir is not None else None
         self.seed = seed

@@ -22,7 +22,7 @@ from vmbrl3_sb3.nets.rssm import State
 
 
 def rollout(model: Any, env: gym.Env, steps: int, seed: int | None = 0,
-            deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+            deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Act for ``steps`` steps: frames (T, H, W, 3) uint8 seen before each action, actions (T, A) in [-1, 1]."""
     obs, _ = env.reset(seed=seed)
     frames, actions, state = [], [], None
@@ -33,7 +33,7 @@ def rollout(model: Any, env: gym.Env, steps: int, seed: int | None = 0,
         obs, _, terminated, truncated, _ = env.step(action)
         if (terminated or truncated) and t < steps - 1:
             raise ValueError(f"the episode ended after {t + 1} steps, before the {steps} steps of the strip; "
-                             "lower --context/--horizon")  # fmt: skip
+                             "lower --context/--horizon")
     return np.stack(frames), np.stack(actions).astype(np.float32)
 
 

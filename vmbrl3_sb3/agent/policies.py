@@ -35,7 +35,7 @@ def check_finite_observation(observation: Any) -> None:
         if array.dtype.kind in "fc" and not np.isfinite(array).all():
             bad = int(array.size - np.isfinite(array).sum())
             raise ValueError(f"the observation holds {bad} NaN/inf value(s) of {array.size}: VMBRL3 takes uint8 frames "
-                             "in [0, 255]; fix the env (or its wrappers) that made it")  # fmt: skip
+                             "in [0, 255]; fix the env (or its wrappers) that made it")
 
 
 class VMBRL3Policy(BasePolicy):

@@ -406,7 +406,7 @@ def _objects(archive: zipfile.ZipFile, name: str, custom_objects: dict[str, Any]
     foreign = _foreign_policy(data)
     if foreign is not None and "policy_class" not in (custom_objects or {}):
         raise ValueError(f"{name} is not a VMBRL3 agent: its policy is {foreign} (e.g. a zip saved by SB3's PPO or "
-                         "SAC); load it with the algorithm that saved it, e.g. stable_baselines3.PPO.load")  # fmt: skip
+                         "SAC); load it with the algorithm that saved it, e.g. stable_baselines3.PPO.load")
     pending = [k for k in serialized_keys(data) if k not in (custom_objects or {}) and k not in NEUTRALIZED]
     values: dict[str, Any] = {}
     if pending and SAFE_ENTRY in archive.namelist():

@@ -186,7 +186,7 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
                        learning_starts=learning_starts, imagination_horizon=imagination_horizon,
                        mae_batch_size=mae_batch_size, target_update_interval=target_update_interval, gamma=gamma,
                        lambda_=lambda_, kl_balance=kl_balance, free_nats=free_nats, mask_ratio=mask_ratio,
-                       grad_clip=grad_clip, encoder_lr=encoder_lr, actor_lr=actor_lr, critic_lr=critic_lr)  # fmt: skip
+                       grad_clip=grad_clip, encoder_lr=encoder_lr, actor_lr=actor_lr, critic_lr=critic_lr)
         resolve_device(device)  # SB3 would train on the CPU silently when the GPU asked for is not there
         if isinstance(env, str):
             env = wrappers.make(env)
@@ -266,7 +266,7 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
     def defaults(cls) -> dict[str, Any]:
         """Each argument's default, by name: the one place the agent's defaults are written (its signature)."""
         return {name: p.default for name, p in inspect.signature(cls.__init__).parameters.items()
-                if p.default is not inspect.Parameter.empty}  # fmt: skip
+                if p.default is not inspect.Parameter.empty}
 
     @classmethod
     def from_zoo(cls: type[SelfVMBRL3], env_id: str, env: GymEnv | None = None, **overrides: Any) -> SelfVMBRL3:
@@ -464,7 +464,7 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
 
     # -- saving and loading ---------------------------------------------------------------------------
     def save(self, path: safe_zip.PathOrFile, exclude: Iterable[str] | None = None,  # type: ignore[override]
-             include: Iterable[str] | None = None) -> None:  # fmt: skip
+             include: Iterable[str] | None = None) -> None:
         """SB3's zip plus a pickle-free copy of every pickled value, written atomically."""
         buffer = io.BytesIO()
         super().save(buffer, exclude, include)

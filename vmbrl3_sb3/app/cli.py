@@ -27,11 +27,11 @@ class UnknownName(KeyError):
 
 
 USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError,
-                                                UnknownName)  # fmt: skip
+                                                UnknownName)
 #: errnos of a place that cannot be written (vmbrl3_sb3.common.io.NOT_WRITABLE; not imported: --help stays fast).
 NOT_WRITABLE = (errno.EROFS, errno.EACCES, errno.EPERM)
 ENV_HELP = ("a registered id (DMC-<domain>-<task>, MW-<task>) or any gym.Env class (or factory) by import path, "
-            "package.module:EnvClass")  # fmt: skip
+            "package.module:EnvClass")
 
 
 class _Formatter(argparse.RawDescriptionHelpFormatter):
@@ -44,7 +44,7 @@ def _examples(*lines: str) -> str:
 
 def _parser(name: str, subparsers: argparse._SubParsersAction, help_: str, *examples: str) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(name, help=help_.replace("%", "%%"), description=help_, epilog=_examples(*examples),
-                                   formatter_class=_Formatter)  # fmt: skip
+                                   formatter_class=_Formatter)
     parser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
     return parser
 
@@ -85,7 +85,7 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     a("-p", "--hyperparam", dest="hyperparams", action="append", default=from_cfg, metavar="KEY=VALUE",
       help="override an agent hyperparameter (YAML value), e.g. -p batch_size=32 -p learning_rate=1e-4")
     a("--progress", action=argparse.BooleanOptionalAction, default=None,
-      help="progress bar (default: when stdout is a terminal)")  # fmt: skip
+      help="progress bar (default: when stdout is a terminal)")
 
 
 def _run_train(args: argparse.Namespace) -> None:
@@ -128,7 +128,7 @@ def _run_eval(args: argparse.Namespace) -> None:
 
     env_kwargs = None if args.env_kwargs is None else parse_env_kwargs(args.env_kwargs)
     run_eval(args.model, args.env, args.episodes, args.deterministic, args.video, args.json, args.seed, args.device,
-             env_kwargs)  # fmt: skip
+             env_kwargs)
 
 
 def _add_plot(p: argparse.ArgumentParser) -> None:
@@ -215,7 +215,7 @@ def _run_zoo(args: argparse.Namespace) -> None:
         from vmbrl3_sb3.app.hyperparams import NOT_HYPERPARAMS, agent_defaults
 
         print(f"# {args.env_id}: VMBRL3's defaults, then zoo_configs/vmbrl3.yml's group and own entry"
-              + (f", size {args.size}" if args.size else ""))  # fmt: skip
+              + (f", size {args.size}" if args.size else ""))
         defaults = agent_defaults()
         merged = {k: v for k, v in defaults.items() if k not in NOT_HYPERPARAMS and k != "policy_kwargs"}
         merged.update(zoo.zoo_arguments(args.env_id, explicit, defaults))
@@ -238,7 +238,7 @@ def _run_zoo(args: argparse.Namespace) -> None:
     for name, entry in entries.items():
         present = "yes" if zoo.locate(name) is not None else "no"
         rows.append((name, str(entry.get("size", "")), present, str(entry.get("file", "")),
-                     str(entry.get("description", "")).strip().replace("\n", " ")))  # fmt: skip
+                     str(entry.get("description", "")).strip().replace("\n", " ")))
     widths = [max(len(row[i]) for row in rows) for i in range(4)]
     for row in rows:
         print("  ".join(cell.ljust(width) for cell, width in zip(row[:4], widths, strict=True)) + "  " + row[4])
@@ -319,7 +319,7 @@ COMMANDS: tuple[Command, ...] = (
         "vmbrl3 zoo push runs/DMC-cheetah-run_vmbrl3_s0/final_model.zip --repo-id me/vmbrl3-cheetah",
         "vmbrl3 zoo pull me/vmbrl3-cheetah final_model.zip --out cheetah.zip",
         "vmbrl3 zoo pull metaworld-small")),
-)  # fmt: skip
+)
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -332,7 +332,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                          "vmbrl3 train --env DMC-cheetah-run --pretrained mw.safetensors",
                          "vmbrl3 eval --model runs/DMC-cheetah-run_vmbrl3_s0 --video cheetah.mp4",
                          "vmbrl3 plot runs/* --out curves.png --table", "vmbrl3 <command> --help"),
-    )  # fmt: skip
+    )
     parser.add_argument("--debug", action="store_true", default=False, help="show tracebacks of errors")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="<command>")
     for name, add, run, (help_, *examples) in COMMANDS:
@@ -369,7 +369,7 @@ def _on_sigterm(signum: int, frame: Any) -> None:
 
 
 def _format_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
-                    line: str | None = None) -> str:  # fmt: skip
+                    line: str | None = None) -> str:
     """The package's own user warnings as one line ``vmbrl3: warning: ...``; any other warning as Python shows it."""
     if issubclass(category, UserWarning) and f"{os.sep}vmbrl3_sb3{os.sep}" in filename:
         return f"vmbrl3: warning: {message}\n"

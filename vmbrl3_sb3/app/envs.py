@@ -76,7 +76,7 @@ def make_env(env_id: str, render_mode: str | None = None, env_kwargs: dict[str, 
         if not env_kwargs or "argument" not in str(err):
             raise
         raise ValueError(f"--env-kwargs {env_kwargs}: {env_id} does not take them ({err}); pass only arguments "
-                         "of the env, e.g. --env-kwargs size:84") from err  # fmt: skip
+                         "of the env, e.g. --env-kwargs size:84") from err
 
 
 def _make_env(env_id: str, render_mode: str | None, env_kwargs: dict[str, Any]) -> gym.Env:
@@ -103,7 +103,7 @@ def action_repeat_of(env: gym.Env) -> int:
 
 
 def monitored_env(env_id: str, seed: int | None = None, index: int = 0,
-                  env_kwargs: dict[str, Any] | None = None) -> gym.Env:  # fmt: skip
+                  env_kwargs: dict[str, Any] | None = None) -> gym.Env:
     """``env_id`` with success tracking (:class:`AnySuccess`) in SB3's ``Monitor``; with ``seed`` its resets are
     seeded per episode (:class:`SeededEpisodes`, env ``index`` of a vectorised set)."""
     env: gym.Env = AnySuccess(EnvErrors(make_env(env_id, env_kwargs=env_kwargs), env_id))
@@ -121,7 +121,7 @@ def _worker_env(env_id: str, seed: int | None, index: int, env_kwargs: dict[str,
 
 
 def make_vec_env(env_id: str, n_envs: int = 1, seed: int | None = None,
-                 env_kwargs: dict[str, Any] | None = None) -> VecEnv:  # fmt: skip
+                 env_kwargs: dict[str, Any] | None = None) -> VecEnv:
     """``n_envs`` monitored copies: ``DummyVecEnv`` for one, ``SubprocVecEnv`` (one process each) for more.
 
     With ``seed``, every reset of env ``i`` is seeded from ``(seed, i, episode index)`` (:class:`SeededEpisodes`);

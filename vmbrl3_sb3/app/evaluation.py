@@ -53,15 +53,15 @@ def check_fits(model: Any, env: gym.Env, model_path: Path, env_id: str) -> None:
     trained, given = tuple(model.observation_space.shape), _channel_first(tuple(env.observation_space.shape))
     if trained != given:
         raise ValueError(f"{model_path} was trained on {trained[1]}x{trained[2]} observations, but {env_id} gives "
-                         f"{given[1]}x{given[2]}; use the env (and frame size) it was trained on")  # fmt: skip
+                         f"{given[1]}x{given[2]}; use the env (and frame size) it was trained on")
     if tuple(model.action_space.shape) != tuple(env.action_space.shape):
         raise ValueError(f"{model_path} acts with {model.action_space.shape} actions, but {env_id} takes "
-                         f"{env.action_space.shape}")  # fmt: skip
+                         f"{env.action_space.shape}")
 
 
 def load_for_env(model_path: str | Path, env_id: str | None = None, device: str = "auto",
                  render_mode: str | None = None, env_kwargs: dict[str, Any] | None = None,
-                 ) -> tuple[Any, gym.Env, str]:  # fmt: skip
+                 ) -> tuple[Any, gym.Env, str]:
     """The model, a fitting env and the env id.
 
     ``env_id`` defaults to the one in the run's config.yml, which must then be a registered id
@@ -114,7 +114,7 @@ def video_frame(env: gym.Env, obs: np.ndarray, size: int = VIDEO_SIZE) -> np.nda
 
 
 def evaluate(model: Any, env: gym.Env, episodes: int = 10, deterministic: bool = True, seed: int = 0,
-             recorder: VideoRecorder | None = None, progress: bool = False) -> dict[str, Any]:  # fmt: skip
+             recorder: VideoRecorder | None = None, progress: bool = False) -> dict[str, Any]:
     """Run ``episodes`` episodes; returns, lengths and (where the env reports ``success``) successes.
 
     :param deterministic: act with the policy's mode (the default, as SB3's ``evaluate_policy``), else sample.
@@ -145,7 +145,7 @@ def evaluate(model: Any, env: gym.Env, episodes: int = 10, deterministic: bool =
         if progress:
             video = f", video {recorder.frames} frames" if recorder is not None else ""
             print(f"episode {episode + 1}/{episodes}: return {total:.2f}, length {length}{video}", file=sys.stderr,
-                  flush=True)  # fmt: skip
+                  flush=True)
     return {
         "episodes": episodes,
         "deterministic": deterministic,
@@ -162,7 +162,7 @@ def evaluate(model: Any, env: gym.Env, episodes: int = 10, deterministic: bool =
 
 def run_eval(model_path: str | Path, env_id: str | None = None, episodes: int = 10, deterministic: bool = True,
              video: str | Path | None = None, json_path: str | Path | None = None, seed: int = 0,
-             device: str = "auto", env_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
+             device: str = "auto", env_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
     """``vmbrl3 eval``: evaluate (deterministic by default), print a line per episode and a summary, and write the
     video (H.264 mp4) and the JSON if asked."""
     for path, flag in ((json_path, "--json"), (video, "--video")):
@@ -170,7 +170,7 @@ def run_eval(model_path: str | Path, env_id: str | None = None, episodes: int = 
             check_writable(path, flag)  # before the episodes, not after them
     render_mode = "rgb_array" if video is not None else None
     model, env, env_id = load_for_env(model_path, env_id, device=device, render_mode=render_mode,
-                                      env_kwargs=env_kwargs)  # fmt: skip
+                                      env_kwargs=env_kwargs)
     try:
         if video is None:
             result = evaluate(model, env, episodes, deterministic, seed, progress=True)
@@ -180,9 +180,9 @@ def run_eval(model_path: str | Path, env_id: str | None = None, episodes: int = 
     finally:
         env.close()
     result = {"env": env_id, "model": str(resolve_model(model_path)), **result,
-              "video": str(video) if video is not None else None}  # fmt: skip
+              "video": str(video) if video is not None else None}
     line = (f"{env_id}: return {result['mean_return']:.2f} +- {result['std_return']:.2f} over {episodes} episode(s), "
-            f"length {result['mean_length']:.0f}")  # fmt: skip
+            f"length {result['mean_length']:.0f}")
     if result["success_rate"] is not None:
         line += f", success rate {100 * result['success_rate']:.0f}%"
     print(line)

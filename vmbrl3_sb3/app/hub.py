@@ -59,7 +59,7 @@ def _kind(path: Path) -> str:
     kind = KINDS.get(path.suffix)
     if kind is None:
         raise HubError(f"{path}: push takes an agent .zip (model.save) or a pre-trained .safetensors "
-                       f"(vmbrl3 pretrain), not a {path.suffix or 'suffix-less'} file")  # fmt: skip
+                       f"(vmbrl3 pretrain), not a {path.suffix or 'suffix-less'} file")
     return kind
 
 
@@ -94,7 +94,7 @@ def _hub_error(err: Exception, what: str, fix: str) -> HubError:
 
 def push(path: str | Path, repo_id: str, path_in_repo: str | None = None, revision: str | None = None,
          private: bool = False, commit_message: str | None = None, token: str | None = None,
-         endpoint: str | None = None) -> Pushed:  # fmt: skip
+         endpoint: str | None = None) -> Pushed:
     """Upload an agent zip or a pre-trained checkpoint, with its ``.sha256``, to ``repo_id`` (created if needed).
 
     :param path_in_repo: the file's name in the repository (default: its own name).
@@ -112,31 +112,31 @@ def push(path: str | Path, repo_id: str, path_in_repo: str | None = None, revisi
     api = hub.HfApi(endpoint=endpoint, token=token)
     operations = [hub.CommitOperationAdd(path_in_repo=name, path_or_fileobj=str(path)),
                   hub.CommitOperationAdd(path_in_repo=f"{name}.sha256",
-                                         path_or_fileobj=f"{digest}  {Path(name).name}\n".encode())]  # fmt: skip
+                                         path_or_fileobj=f"{digest}  {Path(name).name}\n".encode())]
     what = f"cannot push {path} to {repo_id}"
     try:
         api.create_repo(repo_id, private=private, exist_ok=True)
         commit = api.create_commit(repo_id, operations, commit_message=commit_message or f"Upload {name} ({kind})",
-                                   revision=revision)  # fmt: skip
+                                   revision=revision)
     except (hub.errors.HfHubHTTPError, OSError, ValueError, *_network_errors()) as err:
         raise _hub_error(err, what, "check the repo id, your write token (HF_TOKEN) and the network") from err
     url = hub.hf_hub_url(repo_id, name, revision=revision or "main", endpoint=endpoint)
     entry: dict[str, Any] = {}
     if kind == "checkpoint":
         entry = {"file": Path(name).name, "sha256": digest, "bytes": size, "size": config.get("size"),
-                 "encoder": config.get("encoder"), "image_size": config.get("image_size"), "url": url}  # fmt: skip
+                 "encoder": config.get("encoder"), "image_size": config.get("image_size"), "url": url}
     return Pushed(repo_id, name, url, digest, size, str(commit.commit_url), entry)
 
 
 def _expected_sha256(hub: Any, repo_id: str, filename: str, revision: str | None, endpoint: str | None,
-                     token: str | None, folder: Path) -> str:  # fmt: skip
+                     token: str | None, folder: Path) -> str:
     """The digest in the repository's ``<filename>.sha256`` (as :func:`push` writes it)."""
     try:
         sidecar = hub.hf_hub_download(repo_id, f"{filename}.sha256", revision=revision, endpoint=endpoint,
-                                      token=token, cache_dir=folder)  # fmt: skip
+                                      token=token, cache_dir=folder)
     except hub.errors.EntryNotFoundError as err:
         raise HubError(f"{repo_id} has no {filename}.sha256 to check {filename} against; pass the digest with "
-                       "--sha256 HEX (sha256=...)") from err  # fmt: skip
+                       "--sha256 HEX (sha256=...)") from err
     words = Path(sidecar).read_text().split()
     digest = words[0].lower() if words else ""
     if len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest):
@@ -157,7 +157,7 @@ def _network_errors() -> tuple[type[BaseException], ...]:
 
 
 def _reachable(hub: Any, repo_id: str, filename: str, revision: str | None, endpoint: str | None,
-               token: str | None, what: str) -> None:  # fmt: skip
+               token: str | None, what: str) -> None:
     """One HEAD request without retries: no network fails now with one clear line, not after minutes of backoff."""
     url = hub.hf_hub_url(repo_id, filename, revision=revision, endpoint=endpoint)
     try:
@@ -167,11 +167,11 @@ def _reachable(hub: Any, repo_id: str, filename: str, revision: str | None, endp
     except _network_errors() as err:
         where = endpoint or hub.constants.ENDPOINT
         raise HubError(f"{what}: cannot reach {where} ({type(err).__name__}: {err}; no network?); connect to the "
-                       "network and run again, or set HF_ENDPOINT to a hub you can reach") from err  # fmt: skip
+                       "network and run again, or set HF_ENDPOINT to a hub you can reach") from err
 
 
 def pull(repo_id: str, filename: str, out: str | Path | None = None, revision: str | None = None,
-         sha256: str | None = None, token: str | None = None, endpoint: str | None = None) -> Path:  # fmt: skip
+         sha256: str | None = None, token: str | None = None, endpoint: str | None = None) -> Path:
     """Download ``filename`` of ``repo_id``, verify its sha256, and place it; returns where it is.
 
     A ``.safetensors`` checkpoint goes to ``out`` or ``$VMBRL3_HOME/pretrained/<name>`` (then
@@ -189,7 +189,7 @@ def pull(repo_id: str, filename: str, out: str | Path | None = None, revision: s
         _reachable(hub, repo_id, filename, revision, endpoint, token, what)
         expected = (sha256 or "").lower() or _expected_sha256(hub, repo_id, filename, revision, endpoint, token, folder)
         downloaded = Path(hub.hf_hub_download(repo_id, filename, revision=revision, endpoint=endpoint, token=token,
-                                              cache_dir=folder))  # fmt: skip
+                                              cache_dir=folder))
     except HubError:
         raise
     except (hub.errors.HfHubHTTPError, hub.errors.EntryNotFoundError, OSError, ValueError) as err:
@@ -199,7 +199,7 @@ def pull(repo_id: str, filename: str, out: str | Path | None = None, revision: s
         downloaded.resolve().unlink(missing_ok=True)  # the blob in the cache, then its link
         downloaded.unlink(missing_ok=True)
         raise HubError(f"{filename} from {repo_id} has sha256 {actual}, but {expected} was expected: refusing it "
-                       "(removed); the file in the repository is not the one its digest names")  # fmt: skip
+                       "(removed); the file in the repository is not the one its digest names")
     name = Path(filename).name
     default = cache_dir() / "pretrained" / name if kind == "checkpoint" else Path.cwd() / name
     target = Path(out) if out is not None else default

@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 
 #: Agent arguments that flags set, not ``-p``.
 NOT_HYPERPARAMS = {"env": "--env", "seed": "--seed", "device": "--device", "tensorboard_log": "--tensorboard-log",
-                   "policy": None, "_init_setup_model": None}  # fmt: skip
+                   "policy": None, "_init_setup_model": None}
 SHORTCUT_FLAGS = ("pretrained", "variant", "size", "encoder")
 
 
@@ -71,7 +71,7 @@ def check_hyperparam(key: str, value: Any, source: str = "-p") -> Any:
     if key in NOT_HYPERPARAMS:
         flag = NOT_HYPERPARAMS[key]
         raise ValueError(f"{source} {key}: set by {flag}, not a hyperparameter" if flag else
-                         f"{source} {key}: not settable")  # fmt: skip
+                         f"{source} {key}: not settable")
     if key not in params:
         valid = [k for k in params if k not in NOT_HYPERPARAMS]
         nearest = difflib.get_close_matches(key, valid, n=3, cutoff=0.0)
@@ -129,7 +129,7 @@ def agent_arguments(env_id: str, settings: TrainConfig) -> dict[str, Any]:
     merged = zoo_arguments(env_id, overrides, agent_defaults())
     return {key: value if key in overrides else
             check_hyperparam(key, value, source=f"zoo_configs/vmbrl3.yml ({env_id}):")
-            for key, value in merged.items()}  # fmt: skip
+            for key, value in merged.items()}
 
 
 __all__ = ["agent_arguments", "agent_defaults", "agent_parameters", "check_hyperparam", "parse_hyperparams"]

@@ -11,7 +11,7 @@ from vmbrl3_sb3.common.io import check_writable
 
 
 def run_imagine(model_path: str | Path, env_id: str | None, out: str | Path, context: int = 5, horizon: int = 15,
-                seed: int = 0, device: str = "auto") -> Path:  # fmt: skip
+                seed: int = 0, device: str = "auto") -> Path:
     """``vmbrl3 imagine``: write the strip of the model at ``model_path`` in ``env_id`` as a PNG."""
     check_writable(out, "--out")
     model, env, env_id = load_for_env(model_path, env_id, device=device)

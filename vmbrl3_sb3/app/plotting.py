@@ -118,7 +118,7 @@ def figure(curves: list[Curve]) -> Figure:
             low, high = bootstrap_band(values)
             color = colors[variant]
             ax.plot(grid, values.mean(0), color=color,
-                    label=f"{variant} (mean of {len(runs)} seed{'s' * (len(runs) > 1)})")  # fmt: skip
+                    label=f"{variant} (mean of {len(runs)} seed{'s' * (len(runs) > 1)})")
             ax.fill_between(grid, low, high, color=color, alpha=0.25, linewidth=0)
         ax.fill_between([], [], color="0.6", alpha=0.4, linewidth=0, label=BAND_LABEL)
         ax.set_title(env)
@@ -202,7 +202,7 @@ def find_runs(paths: Sequence[str | Path]) -> list[Path]:
             print(f"vmbrl3 plot: skipped run folders without evaluations.npz yet: {skipped}", file=sys.stderr)
         if not found:
             raise FileNotFoundError(f"{path} is not a vmbrl3 train run folder (no {CONFIG} in it) and holds none "
-                                    "with evaluations; give run folders or the --log-dir of vmbrl3 train")  # fmt: skip
+                                    "with evaluations; give run folders or the --log-dir of vmbrl3 train")
         runs.extend(found)
     return runs
 
@@ -213,14 +213,14 @@ def _image_bytes(fig: Figure, out: Path) -> bytes:
     supported = fig.canvas.get_supported_filetypes()
     if kind not in supported:
         raise ValueError(f"--out {out}: {kind or 'no suffix'} is not an image format matplotlib writes; "
-                         f"end it in one of {', '.join('.' + k for k in sorted(supported))}")  # fmt: skip
+                         f"end it in one of {', '.join('.' + k for k in sorted(supported))}")
     buffer = io.BytesIO()
     fig.savefig(buffer, format=kind, dpi=DPI)
     return buffer.getvalue()
 
 
 def plot_runs(run_dirs: Sequence[str | Path], out: str | Path, table: bool = False,
-              profile: bool = False) -> dict[str, Path]:  # fmt: skip
+              profile: bool = False) -> dict[str, Path]:
     """``vmbrl3 plot``: write the curves (format from ``out``'s suffix), with ``table`` a markdown table beside it
     (``OUT.md``), with ``profile`` the performance profile (``OUT_profile.SUFFIX``); returns the paths."""
     if not run_dirs:

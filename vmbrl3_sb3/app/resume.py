@@ -71,7 +71,7 @@ def _rng_state(model: Any) -> dict[str, Any]:
     np_state["state"]["key"] = np_state["state"]["key"].tolist()
     cuda = [s.tolist() for s in torch.cuda.get_rng_state_all()] if torch.cuda.is_available() else []
     return {"torch": torch.get_rng_state().tolist(), "cuda": cuda, "numpy": np_state, "python": list(random.getstate()),
-            "action_space": model.action_space.np_random.bit_generator.state}  # fmt: skip
+            "action_space": model.action_space.np_random.bit_generator.state}
 
 
 def _set_rng_state(model: Any, state: dict[str, Any]) -> None:
@@ -88,7 +88,7 @@ def _set_rng_state(model: Any, state: dict[str, Any]) -> None:
 
 def _guard_state(guard: Any) -> dict[str, Any]:
     return {"updates": guard.updates, "consecutive": guard.consecutive, "total_skips": guard.total_skips,
-            "skips": dict(guard.skips), "streak": dict(guard._streak), "last_reason": guard._last_reason}  # fmt: skip
+            "skips": dict(guard.skips), "streak": dict(guard._streak), "last_reason": guard._last_reason}
 
 
 def _set_guard_state(guard: Any, state: dict[str, Any]) -> None:
@@ -115,7 +115,7 @@ def set_pending_logs(logger: Logger, pending: dict[str, Any]) -> None:
     logger.name_to_value.update(pending["values"])
     logger.name_to_count.update(pending["counts"])
     logger.name_to_excluded.update({k: tuple(v) if isinstance(v, list) else v
-                                    for k, v in pending["excluded"].items()})  # fmt: skip
+                                    for k, v in pending["excluded"].items()})
 
 
 def _next_episodes(env: VecEnv) -> list[int] | None:
@@ -160,7 +160,7 @@ def checkpoint_candidates(run_dir: str | Path) -> tuple[list[Path], str | None]:
     run_dir = Path(run_dir)
     folders = sorted((f for f in (run_dir / CHECKPOINTS).glob("step_*")
                       if f.is_dir() and STEP_DIR.fullmatch(f.name) and (f / "state.json").is_file()),
-                     key=lambda f: f.name, reverse=True)  # fmt: skip
+                     key=lambda f: f.name, reverse=True)
     pointed, problem = _pointer(run_dir)
     if pointed is not None:
         return [pointed, *(f for f in folders if f.name < pointed.name)], None
@@ -269,7 +269,7 @@ def clear_outputs(run_dir: Path) -> None:
     """Remove what a killed run left before its first complete checkpoint, before starting it over (half-written
     ``step_*`` folders included; there is no complete one when this is called)."""
     for path in [run_dir / "evaluations.npz", run_dir / "progress.csv", run_dir / FINAL_MODEL, run_dir / BEST_MODEL,
-                 *run_dir.glob("events.out.tfevents.*")]:  # fmt: skip
+                 *run_dir.glob("events.out.tfevents.*")]:
         path.unlink(missing_ok=True)
     prune_checkpoints(run_dir, None)
 
@@ -282,7 +282,7 @@ def disk_full(err: OSError, run_dir: Path) -> OSError | None:
     then = resume_hint(run_dir) if latest_step(run_dir) is not None else (
         "start the run again: it has no checkpoint to resume from (--checkpoint-freq 0, or none written yet)")
     return OSError(errno.ENOSPC, f"disk full while writing {err.filename or 'a file of the run'} on "
-                                 f"{_mount_of(run_dir)}: free space, then {then}", err.filename)  # fmt: skip
+                                 f"{_mount_of(run_dir)}: free space, then {then}", err.filename)
 
 
 def save_checkpoint(model: Any, run_dir: Path, evaluation: Evaluation | None) -> Path:
@@ -303,7 +303,7 @@ def save_checkpoint(model: Any, run_dir: Path, evaluation: Evaluation | None) ->
             old = (f"the previous checkpoint (step {kept}, {run_dir / CHECKPOINTS / LATEST}) is intact: free space, "
                    f"then `{resume_command(run_dir)}` continues from it")
         raise OSError(errno.ENOSPC, f"disk full while writing checkpoint {folder} (step {step}) on "
-                                    f"{_mount_of(run_dir)}; {old}") from err  # fmt: skip
+                                    f"{_mount_of(run_dir)}; {old}") from err
 
 
 def _mount_of(path: Path) -> str:
@@ -353,7 +353,7 @@ class CheckpointEveryCallback(BaseCallback):
     """
 
     def __init__(self, run_dir: Path, freq: int, evaluation: Evaluation | None,
-                 stop: StopRequest | None = None) -> None:  # fmt: skip
+                 stop: StopRequest | None = None) -> None:
         super().__init__()
         self.run_dir, self.freq, self.evaluation, self.stop = run_dir, freq, evaluation, stop
         self.next_step = freq
@@ -414,7 +414,7 @@ def restore_checkpoint(model: Any, checkpoint: Path, seed: int) -> dict[str, Any
 
 
 def restore_newest(candidates: list[Path], problem: str | None, load: Callable[[Path], Any],
-                   seed: int) -> tuple[Any, dict[str, Any]]:  # fmt: skip
+                   seed: int) -> tuple[Any, dict[str, Any]]:
     """The model of the newest checkpoint of ``candidates`` (:func:`checkpoint_candidates`) that can be read
     (``load(folder)`` then :func:`restore_checkpoint`), and its state.json; ``problem``: what is wrong with
     latest.json. A checkpoint that cannot be read is never deleted: when an older one is read instead, the newer
@@ -432,13 +432,13 @@ def restore_newest(candidates: list[Path], problem: str | None, load: Callable[[
         tried = "; ".join(f"{c.name}: {_first_line(e)}" for c, e in failed)
         run_dir = candidates[0].parent.parent if candidates else "the run"
         raise ValueError(f"--resume {run_dir}: no checkpoint can be read ({tried}){'; ' + problem if problem else ''}. "
-                         "They are left as they are: restore them from a copy, or start another run")  # fmt: skip
+                         "They are left as they are: restore them from a copy, or start another run")
     if problem is not None:
         print(f"{problem}: resuming from the newest complete checkpoint, {checkpoint.name}", file=sys.stderr)
     for folder, err in failed:
         aside = set_aside(folder)
         print(f"checkpoint {folder} cannot be read ({_first_line(err)}): kept as {aside}; resuming from the one "
-              f"before it, {checkpoint.name}", file=sys.stderr)  # fmt: skip
+              f"before it, {checkpoint.name}", file=sys.stderr)
     return model, state
 
 
@@ -452,4 +452,4 @@ __all__ = [
     "clear_outputs", "disk_full", "remove_temp_files",
     "latest_checkpoint", "latest_step", "make_logger", "prune_checkpoints", "restore_checkpoint", "restore_newest",
     "resume_hint", "save_checkpoint", "set_aside", "set_pending_logs", "step_of",
-]  # fmt: skip
+]

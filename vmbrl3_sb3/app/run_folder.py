@@ -45,7 +45,7 @@ def read_config(run_dir: str | Path) -> dict[str, Any]:
     except (yaml.YAMLError, UnicodeDecodeError) as err:
         detail = " ".join(str(err).split())
         raise ValueError(f"{path} is not valid YAML ({detail}); restore it (every run writes it atomically, so "
-                         "someone edited it) or start another run") from err  # fmt: skip
+                         "someone edited it) or start another run") from err
     if not isinstance(config, dict) or config.get("format") != RUN_FORMAT:
         raise ValueError(f"{path} is not a vmbrl3 run config (format {RUN_FORMAT})")
     resumed = config.setdefault("resumed", [])

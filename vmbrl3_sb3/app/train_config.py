@@ -57,7 +57,7 @@ class TrainConfig:
             raise ValueError(f"--steps must be a positive number, got {config.steps}; pass e.g. --steps 100000")
         if config.eval_episodes < 1:
             raise ValueError(f"--eval-episodes must be positive, got {config.eval_episodes}; pass e.g. "
-                             "--eval-episodes 5")  # fmt: skip
+                             "--eval-episodes 5")
         for key in ("eval_freq", "checkpoint_freq"):
             if getattr(config, key) < 0:
                 raise ValueError(f"--{key.replace('_', '-')} must be 0 (off) or positive, got {getattr(config, key)}")
@@ -72,7 +72,7 @@ class TrainConfig:
             if key not in RESUMABLE_CHANGES and key in settings and settings[key] != value:
                 flag = "-p" if key == "hyperparams" else f"--{key.replace('_', '-')}"
                 raise ValueError(f"--resume {run_dir}: the run was started with {flag} {settings[key]!r}, not "
-                                 f"{value!r}; drop the flag or start another run")  # fmt: skip
+                                 f"{value!r}; drop the flag or start another run")
         settings.update({k: options[k] for k in RESUMABLE_CHANGES if k in options})
         return cls(**settings)
 

@@ -45,7 +45,7 @@ def _versions() -> dict[str, str]:
 
     return {"vmbrl3_sb3": __version__, "stable_baselines3": stable_baselines3.__version__,
             "torch": torch.__version__, "gymnasium": gym.__version__, "numpy": np.__version__,
-            "python": platform.python_version()}  # fmt: skip
+            "python": platform.python_version()}
 
 
 def _new_config(settings: TrainConfig, agent: dict[str, Any], env: gym.Env, command: str | None) -> dict[str, Any]:
@@ -59,7 +59,7 @@ def _new_config(settings: TrainConfig, agent: dict[str, Any], env: gym.Env, comm
             if "does not exist" not in str(err):
                 raise
             raise FileNotFoundError(f"--pretrained: {err}; give an existing .safetensors file, a zoo name "
-                                    "(vmbrl3 zoo list) or --pretrained none") from err  # fmt: skip
+                                    "(vmbrl3 zoo list) or --pretrained none") from err
         pretrained = {"name": str(agent["pretrained"]), "path": str(path), "sha256": sha256_of(path)}
     full = {k: v for k, v in agent_defaults().items() if k not in NOT_HYPERPARAMS}
     full.update(agent)
@@ -118,7 +118,7 @@ class RunEvalCallback(EvalCallback):
         """``evaluations.npz`` with SB3's keys, atomically (SB3's own file in ``.evaluations/`` is removed)."""
         arrays = {"timesteps": np.asarray(self.evaluations_timesteps, dtype=np.int64),
                   "results": np.asarray(self.evaluations_results, dtype=np.float64),
-                  "ep_lengths": np.asarray(self.evaluations_length, dtype=np.int64)}  # fmt: skip
+                  "ep_lengths": np.asarray(self.evaluations_length, dtype=np.int64)}
         if self.evaluations_successes:
             arrays["successes"] = np.asarray(self.evaluations_successes, dtype=bool)
         atomic_save_npz(self.out, **arrays)
@@ -129,7 +129,7 @@ class RunEvalCallback(EvalCallback):
         return {"n_calls": self.n_calls, "timesteps": self.evaluations_timesteps,
                 "results": self.evaluations_results, "ep_lengths": self.evaluations_length,
                 "successes": self.evaluations_successes, "best_mean_reward": float(self.best_mean_reward),
-                "last_mean_reward": float(self.last_mean_reward)}  # fmt: skip
+                "last_mean_reward": float(self.last_mean_reward)}
 
     def restore(self, position: dict[str, Any]) -> None:
         """Continue from :meth:`position`, rewriting ``evaluations.npz`` to match it."""
@@ -150,7 +150,7 @@ class ImaginationCallback(BaseCallback):
     """After each evaluation: the imagination strip (:mod:`vmbrl3_sb3.agent.imagine`) as a tensorboard image and PNG."""
 
     def __init__(self, env_id: str, run: Run, seed: int, context: int = 5, horizon: int = 15,
-                 env_kwargs: dict[str, Any] | None = None) -> None:  # fmt: skip
+                 env_kwargs: dict[str, Any] | None = None) -> None:
         super().__init__()
         self.env_id, self.run, self.seed, self.env_kwargs = env_id, run, seed, env_kwargs
         self.context, self.horizon = context, horizon
@@ -241,7 +241,7 @@ def _train(run: Run, options: dict[str, Any], progress: bool | None, command: st
         config["settings"] = settings.as_dict()
         if not candidates and run.final_model.is_file():
             raise ValueError(f"--resume {run.path}: the run has finished and kept no checkpoint (--checkpoint-freq 0), "
-                             "so it cannot go on; start another run")  # fmt: skip
+                             "so it cannot go on; start another run")
         if not candidates:
             print(f"{run.path} has no complete checkpoint yet: starting it over", file=sys.stderr)
             run.clear_outputs()
@@ -260,7 +260,7 @@ def _train(run: Run, options: dict[str, Any], progress: bool | None, command: st
         probe.close()
     env = make_vec_env(settings.env, settings.n_envs, seed=settings.seed, env_kwargs=env_kwargs)
     eval_env = VecTransposeImage(DummyVecEnv([functools.partial(monitored_env, settings.env,
-                                                                env_kwargs=env_kwargs)]))  # fmt: skip
+                                                                env_kwargs=env_kwargs)]))
     callbacks: list[BaseCallback] = []
     try:
         model, state = _model(run, env, settings, agent, config, candidates, problem)
@@ -268,7 +268,7 @@ def _train(run: Run, options: dict[str, Any], progress: bool | None, command: st
         with _stop_request(run, settings) as stop:
             callbacks = _callbacks(run, eval_env, settings, state, stop)
             _learn(model, run, settings.steps, CallbackList(callbacks), resumed=state is not None,
-                   progress=sys.stdout.isatty() if progress is None else progress)  # fmt: skip
+                   progress=sys.stdout.isatty() if progress is None else progress)
         evaluation = next((c for c in callbacks if isinstance(c, RunEvalCallback)), None)
         atomic_write(run.final_model, model.save)
         if settings.checkpoint_freq > 0 and run.latest_step() != model.num_timesteps:
@@ -295,7 +295,7 @@ def _check_spaces(env_id: str, env: gym.Env) -> None:
 
 
 def _model(run: Run, env: VecEnv, settings: TrainConfig, agent: dict[str, Any], config: dict[str, Any],
-           candidates: list[Path], problem: str | None) -> tuple[Any, dict[str, Any] | None]:  # fmt: skip
+           candidates: list[Path], problem: str | None) -> tuple[Any, dict[str, Any] | None]:
     """A new agent (no ``candidates``), or the agent of the newest readable checkpoint of ``candidates`` (newest
     first) with its replay buffer, RNG states and logger position; ``problem`` says what is wrong with latest.json.
 
@@ -310,7 +310,7 @@ def _model(run: Run, env: VecEnv, settings: TrainConfig, agent: dict[str, Any], 
         model.set_logger(run.logger(tensorboard_log=settings.tensorboard_log))
         return model, None
     model, state = restore_newest(candidates, problem, lambda c: VMBRL3.load(c / "model.zip", env=env,
-                                                                          device=settings.device), seed)  # fmt: skip
+                                                                          device=settings.device), seed)
     model.set_logger(run.logger(state["logger"]["csv_rows"], settings.tensorboard_log))
     if "pending" in state["logger"]:
         set_pending_logs(model.logger, state["logger"]["pending"])
@@ -320,7 +320,7 @@ def _model(run: Run, env: VecEnv, settings: TrainConfig, agent: dict[str, Any], 
 
 
 def _callbacks(run: Run, eval_env: VecEnv, settings: TrainConfig, state: dict[str, Any] | None,
-               stop: StopRequest | None) -> list[BaseCallback]:  # fmt: skip
+               stop: StopRequest | None) -> list[BaseCallback]:
     """Evaluations (with the imagination strip after each) and checkpoints, continuing from ``state``; a requested
     ``stop`` checkpoints at the next episode boundary and stops."""
     callbacks: list[BaseCallback] = []
@@ -332,7 +332,7 @@ def _callbacks(run: Run, eval_env: VecEnv, settings: TrainConfig, state: dict[st
             callback_after_eval=ImaginationCallback(settings.env, run, seed, env_kwargs=settings.env_kwargs),
             n_eval_episodes=settings.eval_episodes,
             eval_freq=max(1, settings.eval_freq // settings.n_envs), deterministic=True, verbose=1,
-        )  # fmt: skip
+        )
         if state is not None and state["evaluation"] is not None:
             evaluation.restore(state["evaluation"])
         callbacks.append(evaluation)
@@ -350,7 +350,7 @@ def _stop_request(run: Run, settings: TrainConfig) -> contextlib.AbstractContext
         step = run.latest_step()
         now = f"from step {step}" if step is not None else "from the start"
         return (f"vmbrl3 train: {name}: training on to the end of the current episode to write a checkpoint there, "
-                f"then stopping; {name} again stops at once (`--resume` then goes on {now})")  # fmt: skip
+                f"then stopping; {name} again stops at once (`--resume` then goes on {now})")
 
     return StopRequest(notice)
 
@@ -360,7 +360,7 @@ def _learn(model: Any, run: Run, steps: int, callback: BaseCallback, resumed: bo
     remaining = steps - int(model.num_timesteps)
     if remaining <= 0:
         print(f"{run.path} has already run {model.num_timesteps} of {steps} steps; raise --steps to train on",
-              file=sys.stderr)  # fmt: skip
+              file=sys.stderr)
         return
     try:
         model.learn(remaining, callback=callback, reset_num_timesteps=not resumed, progress_bar=progress)

@@ -44,7 +44,7 @@ class VideoRecorder:
             self.writer = imageio_ffmpeg.write_frames(
                 str(self.tmp), self.size, fps=self.fps, codec=CODEC, pix_fmt_out="yuv420p", macro_block_size=2,
                 ffmpeg_log_level="error", output_params=["-movflags", "+faststart"],
-            )  # fmt: skip
+            )
             self.writer.send(None)  # start ffmpeg
         elif (width, height) != self.size:
             raise ValueError(f"video frame of {width}x{height}, but the video is {self.size[0]}x{self.size[1]}")

@@ -33,7 +33,7 @@ def add_zoo_commands(sub: argparse._SubParsersAction) -> None:
     pull.add_argument("source", metavar="NAME|USER/NAME", help="a pretrained.yml name, or a Hub repository")
     pull.add_argument("filename", nargs="?", default=None, help="the file in the repository (with USER/NAME)")
     pull.add_argument("--out", default=None, help="where to put it (default: checkpoints in the zoo cache, "
-                                                  "agents in the current folder)")  # fmt: skip
+                                                  "agents in the current folder)")
     pull.add_argument("--revision", default=None, help="branch, tag or commit (default main)")
     pull.add_argument("--sha256", default=None, metavar="HEX", help="expected digest (default: the repo's .sha256)")
 
@@ -46,16 +46,16 @@ def _run_rl_zoo(args: argparse.Namespace) -> None:
     print(f"rl-zoo hyperparameters for VMBRL3: {path}\n"
           "train with: python -c 'from rl_zoo3.utils import ALGOS; from vmbrl3_sb3 import VMBRL3; "
           "ALGOS[\"vmbrl3\"] = VMBRL3; from rl_zoo3.train import train; train()' --algo vmbrl3 "
-          f"--env DMC-cheetah-run --gym-packages wrappers --conf-file {path}")  # fmt: skip
+          f"--env DMC-cheetah-run --gym-packages wrappers --conf-file {path}")
 
 
 def _run_push(args: argparse.Namespace) -> None:
     from vmbrl3_sb3.app.hub import push
 
     pushed = push(args.file, args.repo_id, path_in_repo=args.path_in_repo, revision=args.revision,
-                  private=args.private, commit_message=args.message)  # fmt: skip
+                  private=args.private, commit_message=args.message)
     print(f"pushed {args.file} ({pushed.bytes} bytes, sha256 {pushed.sha256}) and {pushed.path_in_repo}.sha256: "
-          f"{pushed.url}\ncommit: {pushed.commit_url}")  # fmt: skip
+          f"{pushed.url}\ncommit: {pushed.commit_url}")
     if pushed.entry:
         name = pushed.path_in_repo.rsplit("/", 1)[-1].removesuffix(".safetensors")
         print("add this entry to zoo_configs/pretrained.yml (with description, data and commands) to use it by name:")
@@ -70,7 +70,7 @@ def _run_pull(args: argparse.Namespace) -> None:
 
         if args.sha256 or args.revision or args.out:
             raise ValueError("--sha256, --revision and --out go with a Hub repository and file "
-                             "(vmbrl3 zoo pull USER/NAME FILE); a zoo name has its own")  # fmt: skip
+                             "(vmbrl3 zoo pull USER/NAME FILE); a zoo name has its own")
         print(f"{args.source}: {resolve_pretrained(args.source)} (sha256 verified)")
         return
     from vmbrl3_sb3.app.hub import pull
@@ -82,4 +82,4 @@ def _run_pull(args: argparse.Namespace) -> None:
 
 ZOO_COMMANDS: dict[str, Callable[[argparse.Namespace], None]] = {
     "rl-zoo": _run_rl_zoo, "push": _run_push, "pull": _run_pull,
-}  # fmt: skip
+}

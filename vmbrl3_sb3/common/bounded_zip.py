@@ -25,11 +25,11 @@ CHUNK = 1 << 22
 def too_large(name: str, what: str, size: int, limit: int) -> ValueError:
     """The error for ``what`` of file ``name`` being ``size`` bytes, over ``limit``."""
     return ValueError(f"{name}: {what} is {size} bytes, over the limit of {limit}; refusing to read it "
-                      "(a zip bomb, or not a file vmbrl3 wrote)")  # fmt: skip
+                      "(a zip bomb, or not a file vmbrl3 wrote)")
 
 
 def check_member_sizes(archive: zipfile.ZipFile, name: str, limit_of: Callable[[str], int], total: int,
-                       members: int) -> None:  # fmt: skip
+                       members: int) -> None:
     """Refuse ``archive`` (file ``name``) when it has more than ``members`` entries, an entry declares more than
     ``limit_of(entry)`` bytes, or all of them more than ``total``; reads only the zip's directory."""
     infos = archive.infolist()
@@ -54,17 +54,17 @@ def read_member(archive: zipfile.ZipFile, entry: str, name: str, limit: int, kee
                 size += len(chunk)
                 if size > info.file_size:
                     raise ValueError(f"{name}: entry {entry!r} inflates past its declared {info.file_size} bytes; "
-                                     "refusing it (a zip bomb, or a corrupted file)")  # fmt: skip
+                                     "refusing it (a zip bomb, or a corrupted file)")
                 if size > limit:
                     raise too_large(name, f"entry {entry!r}", info.file_size, limit)
                 if keep:
                     data += chunk
     except zipfile.BadZipFile as err:
         raise ValueError(f"{name} is corrupted: entry {entry!r} fails its checksum ({err}); "
-                         "write it again or copy it again") from err  # fmt: skip
+                         "write it again or copy it again") from err
     except (zlib.error, EOFError, OSError, NotImplementedError) as err:
         raise ValueError(f"{name} is corrupted: entry {entry!r} cannot be inflated ({type(err).__name__}: {err}); "
-                         "write it again or copy it again") from err  # fmt: skip
+                         "write it again or copy it again") from err
     return bytes(data)
 
 

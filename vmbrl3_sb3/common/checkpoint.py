@@ -85,7 +85,7 @@ def _metadata(header: bytes, path: Path) -> tuple[dict[str, Any], dict[str, Any]
             raise ValueError("not a JSON object")
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{path} has no readable 'config' in its metadata ({type(err).__name__}: {err}), so it "
-                         "cannot be checked against the agent; rebuild it with vmbrl3 pretrain") from err  # fmt: skip
+                         "cannot be checked against the agent; rebuild it with vmbrl3 pretrain") from err
     return config, info
 
 
@@ -99,7 +99,7 @@ def read_pretrained_config(path: str | Path) -> dict[str, Any]:
         length = int.from_bytes(head, "little") if len(head) == 8 else -1
         if not 0 < length <= min(MAX_HEADER_BYTES, path.stat().st_size - 8):
             raise ValueError(f"{path} is not a readable safetensors checkpoint (header of {length} bytes); "
-                             "rebuild or re-download it")  # fmt: skip
+                             "rebuild or re-download it")
         return _metadata(f.read(length), path)[0]
 
 

@@ -43,7 +43,7 @@ def _reason(err: BaseException) -> str:
 
 
 def _copy(response: BinaryIO, f: BinaryIO, url: str, expected_bytes: int | None, sha256: str,
-          progress: bool | None) -> None:  # fmt: skip
+          progress: bool | None) -> None:
     """Stream ``response`` into ``f``; raise DownloadError unless its length and sha256 are the expected ones."""
     from tqdm.auto import tqdm
 
@@ -51,7 +51,7 @@ def _copy(response: BinaryIO, f: BinaryIO, url: str, expected_bytes: int | None,
     large = expected_bytes is None or expected_bytes >= PROGRESS_MIN_BYTES
     disable = (None if large else True) if progress is None else not progress  # None: on a terminal only
     with tqdm(total=expected_bytes, unit="B", unit_scale=True, unit_divisor=1024, file=sys.stderr,
-              desc=Path(urllib.parse.urlparse(url).path).name, disable=disable, leave=False) as bar:  # fmt: skip
+              desc=Path(urllib.parse.urlparse(url).path).name, disable=disable, leave=False) as bar:
         try:
             for chunk in iter(lambda: response.read(CHUNK), b""):
                 digest.update(chunk)
@@ -60,18 +60,18 @@ def _copy(response: BinaryIO, f: BinaryIO, url: str, expected_bytes: int | None,
                 bar.update(len(chunk))
         except (http.client.IncompleteRead, ConnectionError, TimeoutError) as err:
             raise DownloadError(f"the download of {url} broke off after {received} bytes ({_reason(err)}); "
-                                "run the command again to retry") from err  # fmt: skip
+                                "run the command again to retry") from err
     if expected_bytes is not None and received != expected_bytes:
         raise DownloadError(f"the download of {url} is truncated: {received} of {expected_bytes} bytes arrived "
-                            "(nothing was kept); run the command again to retry")  # fmt: skip
+                            "(nothing was kept); run the command again to retry")
     actual = digest.hexdigest()
     if actual != sha256:
         raise DownloadError(f"{url} has sha256 {actual}, but {sha256} was expected: refusing it (nothing was kept); "
-                            "the file at the URL is not the registered one: fix the url or the sha256")  # fmt: skip
+                            "the file at the URL is not the registered one: fix the url or the sha256")
 
 
 def download(url: str, target: str | Path, sha256: str, size: int | None = None, timeout: float = 60.0,
-             progress: bool | None = None) -> Path:  # fmt: skip
+             progress: bool | None = None) -> Path:
     """Download ``url`` to ``target`` atomically, keeping it only if its sha256 (and ``size`` in bytes) match.
 
     :param sha256: the expected hex digest (required: an unverified download is never kept).
@@ -83,7 +83,7 @@ def download(url: str, target: str | Path, sha256: str, size: int | None = None,
     scheme = urllib.parse.urlparse(url).scheme
     if scheme not in SCHEMES:
         raise DownloadError(f"cannot download {url}: only {', '.join(s + '://' for s in SCHEMES)} URLs are "
-                            "supported; fix the url")  # fmt: skip
+                            "supported; fix the url")
     if not sha256:
         raise DownloadError(f"refusing to download {url} without a sha256 to check it against; add one")
     try:
@@ -93,12 +93,12 @@ def download(url: str, target: str | Path, sha256: str, size: int | None = None,
         raise DownloadError(f"cannot download {url}: {_reason(err)}; {hint}") from err
     except (urllib.error.URLError, OSError) as err:
         raise DownloadError(f"cannot download {url}: {_reason(err)} (no network?); connect to the network and run "
-                            f"again, or put the file (sha256 {sha256}) at {target} yourself") from err  # fmt: skip
+                            f"again, or put the file (sha256 {sha256}) at {target} yourself") from err
     with response:
         length = response.headers.get("Content-Length") if scheme != "file" else None
         expected = size if size is not None else (int(length) if length and length.isdigit() else None)
         if size is not None and length and length.isdigit() and int(length) != size:
             raise DownloadError(f"{url} is {length} bytes, but {size} were expected: refusing it; fix the url "
-                                "or the size")  # fmt: skip
+                                "or the size")
         atomic_write(target, lambda f: _copy(response, f, url, expected, sha256, progress))
     return target

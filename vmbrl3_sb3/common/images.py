@@ -35,7 +35,7 @@ MARK = (220, 30, 30)
 
 
 def _text(image: np.ndarray, text: str, x: int, y: int, color: tuple[int, int, int] = (0, 0, 0),
-          center: bool = False) -> None:  # fmt: skip
+          center: bool = False) -> None:
     """Draw ``text`` with its baseline at ``y`` (left edge ``x``, or centred on ``x``), in place."""
     import cv2
 
@@ -47,7 +47,7 @@ def _text(image: np.ndarray, text: str, x: int, y: int, color: tuple[int, int, i
 
 def labeled_grid(rows: list[np.ndarray], row_labels: list[str], col_labels: list[str] | None = None,
                  spans: list[tuple[int, int, str]] | None = None, divider: int | None = None,
-                 pad: int = 2) -> np.ndarray:  # fmt: skip
+                 pad: int = 2) -> np.ndarray:
     """:func:`grid` with a label left of each row and a header above: column labels (e.g. frame indices) and
     ``spans`` ``(first, end, text)`` naming a range of columns; ``divider`` draws a red line before that column.
     A row label may have several lines (``"error\\ngray = 0"``).

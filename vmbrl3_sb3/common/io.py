@@ -81,7 +81,7 @@ def check_writable(path: str | os.PathLike[str], flag: str, folder: bool = False
             pass
     except OSError as err:
         raise ValueError(f"{flag} {path}: cannot write into {target} ({err.strerror}); pass a writable place "
-                         "(or fix its permissions)") from err  # fmt: skip
+                         "(or fix its permissions)") from err
     return target
 
 

@@ -19,14 +19,14 @@ from gymnasium import spaces
 INT_SETTINGS: dict[str, int] = {
     "batch_size": 1, "batch_length": 1, "train_freq": 1, "imagination_horizon": 1, "mae_batch_size": 1,
     "target_update_interval": 1, "learning_starts": 0, "pretrain_gradient_steps": 0, "gradient_steps": -1,
-}  # fmt: skip
+}
 #: Float settings: key -> (low, high, whether low itself is allowed); high is allowed.
 FLOAT_SETTINGS: dict[str, tuple[float, float, bool]] = {
     "gamma": (0.0, 1.0, False), "lambda_": (0.0, 1.0, True), "kl_balance": (0.0, 1.0, True),
     "mask_ratio": (0.0, 0.99, True), "free_nats": (0.0, float("inf"), True), "grad_clip": (0.0, float("inf"), False),
     "encoder_lr": (0.0, float("inf"), False), "actor_lr": (0.0, float("inf"), False),
     "critic_lr": (0.0, float("inf"), False),
-}  # fmt: skip
+}
 
 
 def check_env_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
@@ -87,7 +87,7 @@ def check_settings(defaults: Mapping[str, Any], **settings: Any) -> None:
             if number is None or not (low < number <= high or (low_ok and number == low)):
                 bound = "[" if low_ok else "("
                 raise ValueError(f"{key}={value!r}: must be a number in {bound}{low:g}, {high:g}], e.g. {key}={good:g} "
-                                 f"(-p {key}={good:g})")  # fmt: skip
+                                 f"(-p {key}={good:g})")
 
 
 def resolve_device(device: torch.device | str, flag: str = "device") -> torch.device:
@@ -99,13 +99,13 @@ def resolve_device(device: torch.device | str, flag: str = "device") -> torch.de
         dev = torch.device(device)
     except (RuntimeError, TypeError, ValueError) as err:
         raise ValueError(f"{flag} {device!r} is not a torch device ({str(err).splitlines()[0]}); use auto, cpu, "
-                         "cuda or cuda:N") from err  # fmt: skip
+                         "cuda or cuda:N") from err
     if dev.type == "cuda":
         count = torch.cuda.device_count() if torch.cuda.is_available() else 0
         if count == 0:
             build = f"torch {torch.__version__}" + ("" if torch.version.cuda else ", a build without CUDA")
             raise ValueError(f"{flag} {device!r}: no CUDA GPU is visible ({build}); use {flag} cpu (or auto, which "
-                             "picks a GPU when there is one)")  # fmt: skip
+                             "picks a GPU when there is one)")
         if dev.index is not None and dev.index >= count:
             raise ValueError(f"{flag} {device!r}: this machine has {count} CUDA GPU(s), cuda:0 to cuda:{count - 1}")
     elif dev.type == "mps" and not torch.backends.mps.is_available():

@@ -161,7 +161,7 @@ def entry_file(name: str, entry: dict[str, Any]) -> str:
     """The entry's ``file``, checked to be a plain file name: a registry entry cannot reach outside the cache."""
     file = entry.get("file")
     plain = (isinstance(file, str) and file not in ("", ".", "..") and PurePosixPath(file).name == file
-             and PureWindowsPath(file).name == file)  # fmt: skip
+             and PureWindowsPath(file).name == file)
     if not plain:
         raise ValueError(f"zoo entry {name!r} has file {file!r}: it must be a plain file name (no folder, no '..', "
                          f"not absolute), as it is stored in {cache_dir() / 'pretrained'}; fix pretrained.yml")

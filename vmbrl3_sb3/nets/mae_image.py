@@ -21,7 +21,7 @@ MASK_GRAY = 128 / 255
 
 @torch.no_grad()
 def mae_reconstruction(encoder: nn.Module, frames: torch.Tensor, mask_ratio: float,
-                       generator: torch.Generator | None = None) -> np.ndarray:  # fmt: skip
+                       generator: torch.Generator | None = None) -> np.ndarray:
     """Rows input / masked (gray patches are hidden) / reconstruction (visible patches pasted back), labelled.
 
     :param encoder: an encoder of :mod:`vmbrl3_sb3.nets.encoders` (``reconstruct(frames, mask_ratio)``).
@@ -38,4 +38,4 @@ def mae_reconstruction(encoder: nn.Module, frames: torch.Tensor, mask_ratio: flo
     else:
         masked = images
     return labeled_grid([to_uint8(images), to_uint8(masked), to_uint8(recon)],
-                        ["input", f"masked\n{mask_ratio:.0%} hidden", "MAE recon"])  # fmt: skip
+                        ["input", f"masked\n{mask_ratio:.0%} hidden", "MAE recon"])

@@ -53,11 +53,11 @@ class Manifest:
     def __init__(self, folder: Path, settings: dict[str, Any]) -> None:
         self.path = folder / MANIFEST
         self.data: dict[str, Any] = {"format": FORMAT, **settings, "tasks": [], "cameras": [],
-                                     "held_out_tasks": [], "episodes": []}  # fmt: skip
+                                     "held_out_tasks": [], "episodes": []}
         if self.path.is_file():
             old = json.loads(self.path.read_text())
             wrong = [f"{k}: {old.get(k)!r} there, {settings.get(k)!r} now" for k in EPISODE_KEYS
-                     if old.get(k) != settings.get(k)]  # fmt: skip
+                     if old.get(k) != settings.get(k)]
             if wrong:
                 raise ValueError(
                     f"{folder} holds a collection made with other settings ({'; '.join(wrong)}). "
@@ -104,11 +104,11 @@ def _save_episode(
         job.files[camera], frames=frames, actions=actions.astype(np.float32), rewards=rewards.astype(np.float32),
         task=np.array(job.task), camera=np.array(camera), seed=np.array(job.seed, np.int64),
         episode=np.array(job.episode, np.int64), rollout=np.array(rollout), **extra,
-    )  # fmt: skip
+    )
     return {
         "file": job.files[camera].name, "task": job.task, "camera": camera, "length": len(frames), "seed": job.seed,
         "episode": job.episode, "rollout": rollout, "success": None if success is None else bool(success.any()),
-    }  # fmt: skip
+    }
 
 
 def _run_jobs(
@@ -158,7 +158,7 @@ class _MetaWorldRecorder:
 
     def __init__(self, cameras: Sequence[str], size: int, action_repeat: int, max_frames: int, noise: float):
         self.cameras, self.size, self.action_repeat, self.max_frames, self.noise = (
-            list(cameras), size, action_repeat, max_frames, noise)  # fmt: skip
+            list(cameras), size, action_repeat, max_frames, noise)
         self.task: str | None = None
         self.env: Any = None
         self.extra: list[Any] = []
@@ -169,7 +169,7 @@ class _MetaWorldRecorder:
 
         self.close()
         self.env = wrappers.MetaWorldPixelEnv(task, size=self.size, camera=self.cameras[0], fast_render=True,
-                                              action_repeat=self.action_repeat, time_limit=self.max_frames)  # fmt: skip
+                                              action_repeat=self.action_repeat, time_limit=self.max_frames)
         self.extra = [FrameRenderer(self.env.model, self.size, c, fast=True) for c in self.cameras[1:]]
         self.task = task
 
@@ -241,7 +241,7 @@ def collect_metaworld(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     settings = {"source": "metaworld", "image_size": size, "action_repeat": action_repeat,
-                "max_frames": max_frames, "noise": noise, "policy": "expert", "seed": seed}  # fmt: skip
+                "max_frames": max_frames, "noise": noise, "policy": "expert", "seed": seed}
     manifest = Manifest(out, settings)
     manifest.extend("tasks", tasks)
     manifest.extend("cameras", cameras)
@@ -282,7 +282,7 @@ def _dmc_rollout(
 
     domain, task = job.task.split("-", 1)
     env = wrappers.DMCPixelEnv(domain, task, size=size, camera=camera, action_repeat=action_repeat,
-                               time_limit=max_frames)  # fmt: skip
+                               time_limit=max_frames)
     try:
         rng = np.random.default_rng(job.seed)
         kind = DMC_POLICIES[job.episode % 3] if policy == "mixed" else policy
@@ -330,7 +330,7 @@ def collect_dmc(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     settings = {"source": "dmc", "image_size": size, "action_repeat": action_repeat, "max_frames": max_frames,
-                "noise": None, "policy": policy, "seed": seed}  # fmt: skip
+                "noise": None, "policy": policy, "seed": seed}
     manifest = Manifest(out, settings)
     cam = "default" if camera is None else f"cam{camera}"
     manifest.extend("tasks", tasks)
@@ -378,16 +378,16 @@ def add_collect_arguments(subparsers: argparse._SubParsersAction | argparse.Argu
 def run_collect(args: argparse.Namespace) -> dict[str, float]:
     """Run the collection ``args.source`` parsed by :func:`add_collect_arguments`; prints a summary."""
     common = {"seed": args.seed, "size": args.size, "action_repeat": args.action_repeat,
-              "max_frames": args.max_frames, "progress": not args.no_progress}  # fmt: skip
+              "max_frames": args.max_frames, "progress": not args.no_progress}
     if args.source == "metaworld":
         tasks = None if args.tasks == "all" else _names(args.tasks)
         stats = collect_metaworld(args.out, tasks, _names(args.exclude), _names(args.cameras),
-                                  args.episodes_per_task, args.noise, **common)  # fmt: skip
+                                  args.episodes_per_task, args.noise, **common)
     else:
         stats = collect_dmc(args.out, _names(args.tasks), args.episodes_per_task, args.policy, args.camera, **common)
     rate = stats["frames"] / max(stats["seconds"], 1e-9)
     print(f"collected {stats['episodes']} episode(s), {stats['frames']} frames in {stats['seconds']:.0f} s "
-          f"({rate:.0f} frames/s) into {args.out}")  # fmt: skip
+          f"({rate:.0f} frames/s) into {args.out}")
     return stats
 
 

@@ -38,7 +38,7 @@ def episode_entry(path: Path) -> dict[str, Any] | None:
                 "file": path.name, "task": str(z["task"]), "camera": str(z["camera"]), "length": len(z["frames"]),
                 "seed": int(z["seed"]), "episode": int(z["episode"]), "rollout": str(z["rollout"]),
                 "success": bool(z["success"].any()) if "success" in z and len(z["success"]) else None,
-            }  # fmt: skip
+            }
     except (OSError, KeyError, ValueError, zipfile.BadZipFile):
         return None
 
@@ -169,7 +169,7 @@ class VideoFolder:
         files = sorted(
             p for p in self.root.rglob("*")
             if p.suffix.lower() in (".npz", *VIDEO_EXTENSIONS) and not p.name.startswith(".") and p.is_file()
-        )  # fmt: skip
+        )
         self.videos: list[VideoInfo] = []
         self._decoded: dict[int, np.ndarray] = {}
         skipped: list[str] = []
@@ -277,7 +277,7 @@ class VideoFolder:
             "tasks": sorted({v.task for v in videos if v.task}),
             "cameras": sorted({v.camera for v in videos if v.camera}),
             "held_out_tasks": list(self.manifest.get("held_out_tasks", [])),
-        }  # fmt: skip
+        }
 
 
 class SequenceDataset(Dataset):

@@ -63,7 +63,7 @@ IMAGE_SIZE = 64
 GRAD_CLIP = 100.0
 #: Settings a resumed run must share with the run that wrote the training state.
 RESUME_KEYS = ("data", "size", "encoder", "stage", "interleave", "init", "seed", "batch_size1", "batch_size2",
-               "seq_len", "mask_ratio", "val_fraction")  # fmt: skip
+               "seq_len", "mask_ratio", "val_fraction")
 
 
 @dataclass
@@ -188,7 +188,7 @@ class Pretrainer:
         self.wm = (
             TaskAgnosticModel(self.encoder.num_tokens, self.encoder.token_dim, preset).to(self.dist.device)
             if needs_wm else None
-        )  # fmt: skip
+        )
         self.init_info: dict[str, Any] = {}
         if cfg.init:
             self._load_init(cfg.init)
@@ -199,7 +199,7 @@ class Pretrainer:
         self._tokens: dict[int, torch.Tensor] | None = None
         self._writer: Any = None
         self._stop = StopRequest(lambda name: f"{name}: stopping after this step with the state saved "
-                                              f"({name} again aborts without saving)")  # fmt: skip
+                                              f"({name} again aborts without saving)")
         self.started = time.perf_counter()
 
     # -------------------------------------------------------------------------------------- bookkeeping
@@ -222,7 +222,7 @@ class Pretrainer:
         if ckpt.task_agnostic and self.wm is not None:
             self.wm.load_state_dict(ckpt.task_agnostic)
         self.init_info = {"path": str(path), "config": ckpt.config, "stages": ckpt.info.get("stages", {}),
-                          "data": ckpt.info.get("data")}  # fmt: skip
+                          "data": ckpt.info.get("data")}
         self.log(f"initialised from {path} ({', '.join(k for k in ('encoder', 'task_agnostic') if getattr(ckpt, k))})")
 
     def _resume_config(self) -> dict[str, Any]:
@@ -247,7 +247,7 @@ class Pretrainer:
             "wm": self.wm.state_dict() if self.wm is not None else {},
             "opt_wm": self.opt_wm.state_dict() if self.opt_wm is not None else {},
             "rng": [r for r, _ in rngs], "cuda_rng": [c for _, c in rngs if c is not None],
-        }  # fmt: skip
+        }
         atomic_write(self.state_path, lambda f: torch.save(state, f))
 
     def load_state(self) -> bool:
@@ -280,7 +280,7 @@ class Pretrainer:
                 torch.cuda.set_rng_state(state["cuda_rng"][self.dist.rank].cpu(), self.dist.device)
         else:
             self.log(f"warning: the state was written by {len(state['rng'])} process(es), this run has "
-                     f"{self.dist.world}: data order and random draws differ from an uninterrupted run")  # fmt: skip
+                     f"{self.dist.world}: data order and random draws differ from an uninterrupted run")
         name = self.phases[min(self.phase, len(self.phases) - 1)][0]
         self.log(f"resumed from {self.state_path}: phase {name}, step {self.step}")
         return True
@@ -293,7 +293,7 @@ class Pretrainer:
             dataset, batch_size=batch, sampler=sampler, drop_last=True, num_workers=workers,
             pin_memory=self.dist.device.type == "cuda", generator=torch.Generator().manual_seed(seed),
             prefetch_factor=4 if workers else None, persistent_workers=False,
-        )  # fmt: skip
+        )
         return iter(loader)
 
     def _use_feature_cache(self, steps: int) -> bool:
@@ -317,7 +317,7 @@ class Pretrainer:
             cache[v] = torch.cat(parts)
         mib = sum(t.numel() * 2 for t in cache.values()) / 2**20
         self.log(f"cached the encoder tokens of {sum(len(t) for t in cache.values())} frames ({mib:.0f} MiB float16) "
-                 f"in {time.perf_counter() - start:.1f} s")  # fmt: skip
+                 f"in {time.perf_counter() - start:.1f} s")
         return cache
 
     def _tokens_of(self, batch: torch.Tensor) -> torch.Tensor:
@@ -387,7 +387,7 @@ class Pretrainer:
             if name in ("mae", "joint"):
                 frames = self._eval_frames()
                 losses = [self.encoder.loss(b.to(self.dist.device), self.cfg.mask_ratio)[0].item()
-                          for b in frames.split(self.cfg.batch_size1)]  # fmt: skip
+                          for b in frames.split(self.cfg.batch_size1)]
                 metrics["val_mae_loss"] = float(np.mean(losses))
                 if images and self.dist.main:
                     self._mae_png(frames[:8])
@@ -417,7 +417,7 @@ class Pretrainer:
         from vmbrl3_sb3.nets.mae_image import mae_reconstruction
 
         self._save_png("mae_recon.png", mae_reconstruction(self.encoder, frames.to(self.dist.device),
-                                                           self.cfg.mask_ratio))  # fmt: skip
+                                                           self.cfg.mask_ratio))
 
     def _open_loop_png(self, windows: torch.Tensor) -> None:
         """Per window: observed frames, the decoder's view of their tokens, frames decoded from predicted tokens."""
@@ -432,7 +432,7 @@ class Pretrainer:
             rows.append(to_uint8(windows[b, cols]))
             rows.append(to_uint8(decode(tokens[b, cols])))
             rows.append(np.concatenate([blank if c < context else to_uint8(decode(pred[b, c - context][None]))
-                                        for c in cols]))  # fmt: skip
+                                        for c in cols]))
         self._save_png("open_loop.png", image_grid(rows))
 
     def _save_png(self, name: str, image: np.ndarray) -> None:
@@ -464,7 +464,7 @@ class Pretrainer:
         train_wm = name in ("wm", "joint")
         mae = self._wrap(LossOf(self.encoder, "loss", mask_ratio=cfg.mask_ratio)) if train_mae else None
         wm = self._wrap(LossOf(self.wm, "loss", kl_balance=cfg.kl_balance, free_nats=cfg.free_nats,
-                                kl_scale=cfg.kl_scale)) if train_wm else None  # fmt: skip
+                                kl_scale=cfg.kl_scale)) if train_wm else None
         frames_it = seq_it = None
         if train_mae:
             frames_it = self._loader(FrameDataset(self.folder, self.train_ids), cfg.batch_size1, cfg.seed, cfg.workers)
@@ -479,7 +479,7 @@ class Pretrainer:
         if self.wm is not None:
             self.wm.train(train_wm)
         self.log(f"phase {name}: steps {self.step}/{steps} on {len(self.train_ids)} training videos "
-                 f"({self.dist.world} process(es), {self.dist.device})")  # fmt: skip
+                 f"({self.dist.world} process(es), {self.dist.device})")
         if self.step == 0:
             self.results[name] = {"val_init": self.evaluate(name, images=False)}
             self._log_metrics({f"{k}_init": v for k, v in self.results[name]["val_init"].items()}, "val", name)
@@ -559,9 +559,9 @@ class Pretrainer:
         cfg = self.cfg
         stages = dict(self.init_info.get("stages", {}))
         stage1 = {"mask_ratio": cfg.mask_ratio, "batch_size_frames": cfg.batch_size1, "lr": cfg.lr1,
-                  "warmup": cfg.warmup}  # fmt: skip
+                  "warmup": cfg.warmup}
         stage2 = {"seq_len": cfg.seq_len, "batch_size_sequences": cfg.batch_size2, "lr": cfg.lr2,
-                  "kl_balance": cfg.kl_balance, "free_nats": cfg.free_nats, "kl_scale": cfg.kl_scale}  # fmt: skip
+                  "kl_balance": cfg.kl_balance, "free_nats": cfg.free_nats, "kl_scale": cfg.kl_scale}
         for name, res in self.results.items():
             key, settings = {"mae": ("1", stage1), "wm": ("2", stage2), "joint": ("1+2", {**stage1, **stage2})}[name]
             stages[key] = {**res, **settings, "encoder": cfg.encoder}
@@ -569,13 +569,13 @@ class Pretrainer:
         data = self.folder.describe()
         data["split"] = {"val_fraction": cfg.val_fraction, "seed": cfg.seed, "train_videos": len(self.train_ids),
                          "val_videos": len(self.val_ids),
-                         "val_frames": int(sum(self.folder.videos[i].length for i in self.val_ids))}  # fmt: skip
+                         "val_frames": int(sum(self.folder.videos[i].length for i in self.val_ids))}
         info = {
             "stages": stages, "val": val, "data": data, "command": cfg.command, "world_size": self.dist.world,
             "device": str(self.dist.device), "train_seconds": round(time.perf_counter() - self.started, 1),
             "torch": torch.__version__, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "args": {k: v for k, v in dataclasses.asdict(cfg).items() if k != "command"},
-        }  # fmt: skip
+        }
         if self.init_info:
             info["init"] = {k: self.init_info[k] for k in ("path", "data")}
         return info
@@ -625,7 +625,7 @@ def resolve_config(cfg: PretrainConfig) -> PretrainConfig:
         if single is None:
             flag = "--" + name.replace("_", "-")
             raise ValueError(f"{flag} is ambiguous with --stage all: use {flag}1 (stage 1, frames) and "
-                             f"{flag}2 (stage 2, sequences)")  # fmt: skip
+                             f"{flag}2 (stage 2, sequences)")
         setattr(cfg, f"{name}{single}", value)
     cfg.steps1 = cfg.steps1 if cfg.steps1 is not None else cfg.steps
     cfg.steps2 = cfg.steps2 if cfg.steps2 is not None else cfg.steps
@@ -691,7 +691,7 @@ def add_pretrain_arguments(parser: argparse.ArgumentParser) -> None:
     a("--val-fraction", type=float, default=d.val_fraction, help="share of rollouts held out for validation")
     a("--device", default=d.device, help="auto (CUDA when present), cpu, cuda, cuda:1, ...")
     a("--feature-cache", choices=("auto", "on", "off"), default=d.feature_cache,
-      help="stage 2: keep the frozen encoder's tokens of every frame in RAM (float16)")  # fmt: skip
+      help="stage 2: keep the frozen encoder's tokens of every frame in RAM (float16)")
     a("--no-resume", dest="resume", action="store_false", help="ignore an existing training state")
     a("--stop-after", type=int, default=None, help="stop (state saved) after this many steps of this invocation")
     a("--time-limit", type=float, default=None, help="stop (state saved) after this many minutes")
@@ -710,7 +710,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="vmbrl3 pretrain", description="Pre-train the encoder (stage 1) and the action-free world model "
         "(stage 2) on videos. Runs under torchrun for DDP.",
-    )  # fmt: skip
+    )
     add_pretrain_arguments(parser)
     try:
         run_pretrain(parser.parse_args(argv), argv)
@@ -726,4 +726,4 @@ if __name__ == "__main__":
 
 
 __all__ = ["PretrainConfig", "Pretrainer", "StreamSampler", "add_pretrain_arguments", "pretrain", "resolve_config",
-           "run_pretrain"]  # fmt: skip
+           "run_pretrain"]
