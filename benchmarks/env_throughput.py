@@ -38,8 +38,7 @@ class BareLoop:
     It runs on its own copy of the toolkit env's MuJoCo model (same cameras, same fast render
     settings) and starts each round from the toolkit env's state, so both render the same scenes.
 
-    Args:
-        env: the toolkit env (unwrapped) whose model to copy.
+    :param env: the toolkit env (unwrapped) whose model to copy.
     """
 
     _MODEL_FIELDS = ("body_pos", "body_quat", "geom_pos", "geom_quat", "site_pos", "site_quat", "cam_pos", "cam_quat")
@@ -99,8 +98,7 @@ class LibraryLoop(BareLoop):
     dm_control's ``control.Environment.step`` or Meta-world's ``SawyerXYZEnv.step``, on a second
     instance of the task: the toolkit minus the toolkit, to tell its own overhead from theirs.
 
-    Args:
-        env: the toolkit env (unwrapped) whose task to load again.
+    :param env: the toolkit env (unwrapped) whose task to load again.
     """
 
     def __init__(self, env: wrappers.PixelEnv) -> None:
@@ -207,13 +205,13 @@ def plot(results: dict, path: Path) -> None:
         rounds = [results[i]["rounds"][f"{name}_steps_per_s"] for i in ids]
         medians = [results[i][f"{name}_steps_per_s"] for i in ids]
         errors = [[m - min(r) for m, r in zip(medians, rounds, strict=True)],
-                  [max(r) - m for m, r in zip(medians, rounds, strict=True)]]  # fmt: skip
+                  [max(r) - m for m, r in zip(medians, rounds, strict=True)]]
         ax.bar(x + offset, medians, 0.27, yerr=errors, label=label[name], color=color, capsize=3)
     for i, env_id in enumerate(ids):
         top = max(max(results[env_id]["rounds"][f"{n}_steps_per_s"]) for n in ("toolkit", "library", "bare"))
         r = results[env_id]
         ax.text(i, top * 1.03, f"toolkit/bare {r['ratio']:.2f}\ntoolkit/library {r['ratio_to_library']:.2f}",
-                ha="center", fontsize=8)  # fmt: skip
+                ha="center", fontsize=8)
     ax.set_xticks(x, ids)
     ax.set_ylabel("agent steps / s (64x64, repeat 2)")
     ax.set_ylim(0, ax.get_ylim()[1] * 1.15)

@@ -93,7 +93,7 @@ def replay_states(task: str, episode: dict[str, np.ndarray]) -> np.ndarray:
     error = np.abs(np.stack(frames).astype(np.float32) - episode["frames"].astype(np.float32)).mean()
     if error > 2.0:
         raise ValueError(f"replaying {task} from seed {int(episode['seed'])} gave other frames (mean abs error "
-                         f"{error:.1f}): the env's settings differ from the collection's")  # fmt: skip
+                         f"{error:.1f}): the env's settings differ from the collection's")
     return np.stack(states).astype(np.float64)
 
 
@@ -175,7 +175,7 @@ def run(task: str, setting: str, seed: int, data: dict[str, Any], args: argparse
     kwargs = {"pretrained": args.pretrained, **overrides}
     frames = sum(len(e["actions"]) + 1 for e in data["train"])
     agent = VMBRL3(task, size=args.size, seed=seed, buffer_size=frames, batch_size=args.batch_size,
-                   batch_length=args.batch_length, device="cpu", **kwargs)  # fmt: skip
+                   batch_length=args.batch_length, device="cpu", **kwargs)
     fill(agent.replay_buffer, data["train"])
     mean_reward = float(np.mean(np.concatenate([e["rewards"] for e in data["train"]])))
     reference = representations(agent, data["test"][0])["tokens"]
@@ -204,10 +204,10 @@ def run(task: str, setting: str, seed: int, data: dict[str, Any], args: argparse
         shown = [f"r2_{p}_{r}" for p in ("positions", "velocities", "state") for r in REPRESENTATIONS]
         print(f"  {task} {setting} s{seed} K={k}: "
               + " ".join(f"{m[3:]} {result[m]:.2f}" for m in shown if m in result)
-              + f" reward_mse {result['reward_mse']:.3g} drift {result['token_drift']:.3f}", flush=True)  # fmt: skip
+              + f" reward_mse {result['reward_mse']:.3g} drift {result['token_drift']:.3f}", flush=True)
     agent.env.close()
     return {"task": task, "setting": setting, "seed": seed, "arguments": {k: str(v) for k, v in kwargs.items()},
-            "evals": evals, "update_seconds": seconds / max(1, done), "warm_up_seconds": warm_up_seconds}  # fmt: skip
+            "evals": evals, "update_seconds": seconds / max(1, done), "warm_up_seconds": warm_up_seconds}
 
 
 def datasets(task: str, root: Path) -> list[Path]:
@@ -228,12 +228,12 @@ def load_data(task: str, args: argparse.Namespace) -> dict[str, Any]:
     env = wrappers.make(task)
     obs_space = gym.spaces.Box(0, 255, env.observation_space.shape[::-1], np.uint8)  # channel-first
     buffer = SequenceReplayBuffer(sum(len(e["actions"]) + 1 for e in test), obs_space, env.action_space,
-                                  device="cpu", seed=0)  # fmt: skip
+                                  device="cpu", seed=0)
     env.close()
     fill(buffer, test)
     picks = np.random.default_rng(0).permutation(len(train))[: args.probe_episodes]
     return {"train": train, "test": test, "probe_train": [train[i] for i in sorted(picks)],
-            "windows": buffer.sample(args.windows, args.context + 15)}  # fmt: skip
+            "windows": buffer.sample(args.windows, args.context + 15)}
 
 
 # ------------------------------------------------------------------------------------------------ report
@@ -270,7 +270,7 @@ def plot(summary: dict[str, Any], path: Path) -> None:
 
     tasks = list(summary)
     parts = sorted({k.split("_")[1] for t in tasks for s in summary[t].values() for k in s["curve"][-1]
-                    if k.startswith("r2_") and not k.endswith("_std")})  # fmt: skip
+                    if k.startswith("r2_") and not k.endswith("_std")})
     cols = len(parts) + 1
     fig, axes = plt.subplots(len(tasks), cols, figsize=(4.6 * cols, 3.4 * len(tasks)), dpi=110, squeeze=False)
     for row, task in enumerate(tasks):
@@ -283,7 +283,7 @@ def plot(summary: dict[str, Any], path: Path) -> None:
                 keys = [f"r2_{part}_{r}" for r in REPRESENTATIONS]
                 xs = [j + i * width for j, key in enumerate(keys) if key in last]
                 ax.bar(xs, [last[k] for k in keys if k in last], width, yerr=[last[f"{k}_std"] for k in keys
-                       if k in last], label=setting, capsize=2)  # fmt: skip
+                       if k in last], label=setting, capsize=2)
             ax.set_xticks([j + 0.4 - width / 2 for j in range(len(REPRESENTATIONS))], REPRESENTATIONS, fontsize=7)
             ax.set_ylim(min(0.0, ax.get_ylim()[0]), 1.0)
             k = summary[task][settings[0]]["curve"][-1]["updates"]
@@ -333,7 +333,7 @@ def main() -> None:
     a("--held-out", type=int, default=2, help="episodes held out per dataset folder")
     a("--probe-episodes", type=int, default=8, help="training episodes the ridge probes are fitted on (at most)")
     a("--work", type=Path, default=ROOT / "data" / "transfer", help="datasets (shared with benchmarks.transfer) "
-      "and the cached runs")  # fmt: skip
+      "and the cached runs")
     a("--out", type=Path, default=RESULTS / "probe.json", help="the JSON report (the PNG goes beside it)")
     args = parser.parse_args()
     args.checkpoints = _checkpoints(args.checkpoints)
@@ -342,7 +342,7 @@ def main() -> None:
         parser.error(f"unknown --settings {sorted(unknown)}")
     args.settings = [*args.settings, *(c for c in args.checkpoints if c not in args.settings)]
     tag_keys = ("pretrained", "size", "batch_size", "batch_length", "context", "windows", "held_out", "probe_episodes",
-                "evals", "warmup")  # fmt: skip
+                "evals", "warmup")
     cache = args.work / "probe_runs"
     cache.mkdir(parents=True, exist_ok=True)
     runs, start = [], time.perf_counter()
@@ -372,7 +372,7 @@ def main() -> None:
         "setting_arguments": SETTINGS,
         "results": summary,
         "runs": runs,
-    })  # fmt: skip
+    })
     plot(summary, args.out.with_suffix(".png"))
     for task, settings in summary.items():
         for setting, result in settings.items():
@@ -381,7 +381,7 @@ def main() -> None:
                   + " ".join(f"{k[3:]} {last[k]:.2f}" for k in sorted(last) if k.startswith("r2_")
                              and not k.endswith("_std"))
                   + f" reward_mse/mean {last['reward_mse'] / max(last['reward_mse_of_mean'], 1e-12):.2f}"
-                  + f" drift {last['token_drift']:.3f}")  # fmt: skip
+                  + f" drift {last['token_drift']:.3f}")
 
 
 if __name__ == "__main__":

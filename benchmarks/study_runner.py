@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from benchmarks.common import StealMeter, write_json
-from vmbrl3_sb3.app.training import FINAL_MODEL, latest_step
+from vmbrl3_sb3.app.run import Run
 
 ROOT = Path(__file__).resolve().parent.parent
 LEDGER = "ledger.json"
@@ -61,14 +61,14 @@ class PlannedRun:
 def steps_done(run_dir: Path) -> int:
     """The step of the run's newest complete checkpoint (0 when there is none or it is unreadable)."""
     try:
-        return int(latest_step(run_dir) or 0)
+        return int(Run(run_dir).latest_step() or 0)
     except (OSError, ValueError, KeyError):
         return 0
 
 
 def run_finished(run_dir: Path, steps: int) -> bool:
     """Whether a run has its final model and a checkpoint at ``steps`` or more."""
-    return (run_dir / FINAL_MODEL).is_file() and steps_done(run_dir) >= steps
+    return Run(run_dir).final_model.is_file() and steps_done(run_dir) >= steps
 
 
 def _now() -> str:
@@ -140,7 +140,7 @@ class StudyLock:
         except BlockingIOError:
             os.close(fd)
             raise StudyLocked(f"--runs-dir {self.runs_dir} is in use by another study ({self._holder()}; lock "
-                              f"{self.path}): wait for it, stop it, or use another --runs-dir") from None  # fmt: skip
+                              f"{self.path}): wait for it, stop it, or use another --runs-dir") from None
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n{self.command}\n".encode())
         self.fd = fd
@@ -196,23 +196,22 @@ class Study:
     """Trains the plan's unfinished runs, up to ``workers`` subprocesses at a time, stopping at ``time_limit``
     minutes, Ctrl-C or SIGTERM.
 
-    Args:
-        plan: the runs, in the order they start.
-        runs_dir: where the ledger and the logs go (the runs' folders are their own ``run_dir``).
-        steps: agent steps of a finished run (one with its final model and a checkpoint at ``steps``).
-        workers: runs training at the same time.
-        threads: ``OMP_NUM_THREADS`` of each run.
-        time_limit: minutes after which the running runs are stopped and no new one starts (None: no limit).
-        command: this study's command line, for the ledger and the lock.
-        machine: :func:`benchmarks.common.machine_info` of this machine, for the ledger.
-        report: called with the ledger after every run that ends (``final=False``) and by :meth:`write`.
-        lock: the held :class:`StudyLock` of ``runs_dir``, which the runs inherit.
+    :param plan: the runs, in the order they start.
+    :param runs_dir: where the ledger and the logs go (the runs' folders are their own ``run_dir``).
+    :param steps: agent steps of a finished run (one with its final model and a checkpoint at ``steps``).
+    :param workers: runs training at the same time.
+    :param threads: ``OMP_NUM_THREADS`` of each run.
+    :param time_limit: minutes after which the running runs are stopped and no new one starts (None: no limit).
+    :param command: this study's command line, for the ledger and the lock.
+    :param machine: :func:`benchmarks.common.machine_info` of this machine, for the ledger.
+    :param report: called with the ledger after every run that ends (``final=False``) and by :meth:`write`.
+    :param lock: the held :class:`StudyLock` of ``runs_dir``, which the runs inherit.
     """
 
     def __init__(self, plan: list[PlannedRun], runs_dir: Path, steps: int, workers: int, threads: int,
                  time_limit: float | None, command: str, machine: dict[str, Any],
                  report: Callable[[dict[str, Any], bool], dict[str, Any]],
-                 lock: StudyLock | None = None) -> None:  # fmt: skip
+                 lock: StudyLock | None = None) -> None:
         self.plan, self.runs_dir, self.steps = plan, Path(runs_dir), steps
         self.workers, self.threads, self.command, self.report = workers, threads, command, report
         self.ledger = read_ledger(self.runs_dir)
@@ -228,7 +227,7 @@ class Study:
                                         "cpu_count": machine["cpu_count"],
                                         "torch": machine["packages"].get("torch"), "threads": threads,
                                         "workers": workers, "seconds": None, "stopped_by": None,
-                                        "runs_started": 0}  # fmt: skip
+                                        "runs_started": 0}
         self._libc = _libc()
 
     def _on_signal(self, signum: int, frame: Any) -> None:
@@ -305,7 +304,7 @@ class Study:
             out.write(f"\n=== {_now()} {shown}\n".encode())
             out.flush()
             process = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                       preexec_fn=self._child_setup, pass_fds=inherit)  # fmt: skip
+                                       preexec_fn=self._child_setup, pass_fds=inherit)
         except BaseException:
             out.close()
             raise
@@ -323,7 +322,7 @@ class Study:
         failed = failed_exit(code, stopped_by)
         record = {"started": run.started, "command": run.shown, "wall_seconds": round(wall, 1), "exit_code": code,
                   "stopped_by": stopped_by, "steps_before": run.steps_before, "steps_after": done,
-                  "error_tail": _log_tail(run.log, run.offset) if failed else None}  # fmt: skip
+                  "error_tail": _log_tail(run.log, run.offset) if failed else None}
         entry = self.ledger["runs"].setdefault(name, {"task": planned.task, "variant": planned.variant,
                                                          "seed": planned.seed})
         entry.setdefault("invocations", [])

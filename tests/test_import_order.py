@@ -11,6 +11,8 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.slow  # a fresh interpreter each
+
 SIMULATORS = ("mujoco", "dm_control", "metaworld", "OpenGL")
 
 STEP_AND_ADAM = """

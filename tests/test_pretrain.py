@@ -17,7 +17,7 @@ from vmbrl3_sb3.agent.world_model import TaskAgnosticModel
 from vmbrl3_sb3.common.checkpoint import load_pretrained
 from vmbrl3_sb3.common.io import atomic_save_npz
 from vmbrl3_sb3.common.presets import get_preset
-from vmbrl3_sb3.nets.encoders import make_encoder
+from vmbrl3_sb3.nets import make_encoder
 from vmbrl3_sb3.pretraining.collect import collect_metaworld
 from vmbrl3_sb3.pretraining.pretrain import PretrainConfig, _param_hash, main, pretrain
 
@@ -51,13 +51,13 @@ def squares(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def metaworld_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("mw")
     collect_metaworld(root, ["reach"], exclude=["drawer-open"], cameras=["corner2", "corner3"],
-                      episodes_per_task=2, max_frames=30, progress=False)  # fmt: skip
+                      episodes_per_task=2, max_frames=30, progress=False)
     return root
 
 
 def config(data: Path, out: Path, **kwargs) -> PretrainConfig:
     base = dict(size="tiny", seq_len=8, batch_size1=8, batch_size2=2, eval_batches=1, log_every=1000,
-                eval_every=0, log_dir=str(out.parent / f"{out.stem}_logs"))  # fmt: skip
+                eval_every=0, log_dir=str(out.parent / f"{out.stem}_logs"))
     return PretrainConfig(data=str(data), out=str(out), **{**base, **kwargs})
 
 
@@ -101,7 +101,7 @@ def test_collect_then_pretrain(metaworld_dir: Path, tmp_path: Path) -> None:
 def test_losses_fall(squares: Path, tmp_path: Path) -> None:
     out = tmp_path / "learn.safetensors"
     pretrain(config(squares, out, steps=120, lr1=1e-3, lr2=1e-3, warmup=10, batch_size1=16, batch_size2=4,
-                    eval_batches=2, val_fraction=0.3))  # fmt: skip
+                    eval_batches=2, val_fraction=0.3))
     stages = load_pretrained(out).info["stages"]
     mae, wm = stages["1"], stages["2"]
     assert mae["val"]["val_mae_loss"] < 0.5 * mae["val_init"]["val_mae_loss"]
@@ -141,11 +141,13 @@ def test_longer_rerun_continues(squares: Path, tmp_path: Path) -> None:
     assert load_pretrained(twice).info["stages"]["1"]["steps"] == 2
 
 
+@pytest.mark.slow  # a subprocess
 def test_ctrl_c_saves_state(squares: Path, tmp_path: Path) -> None:
     """The first SIGINT stops after the current step with the training state saved; a rerun resumes."""
     out = tmp_path / "sig.safetensors"
-    cmd = [sys.executable, "-m", "vmbrl3_sb3.pretraining.pretrain", "--data", str(squares), "--out", str(out), "--stage", "1",
-           "--steps", "100000", "--log-every", "5", "--log-dir", str(tmp_path / "logs"), *FAST]  # fmt: skip
+    cmd = [sys.executable, "-m", "vmbrl3_sb3.pretraining.pretrain", "--data", str(squares), "--out", str(out),
+           "--stage", "1",
+           "--steps", "100000", "--log-every", "5", "--log-dir", str(tmp_path / "logs"), *FAST]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     for line in proc.stdout:
@@ -176,7 +178,7 @@ def test_sigterm_to_vmbrl3_pretrain_exits_143_with_a_resumable_state(squares, tm
     monkeypatch.setattr(Pretrainer, "_update", update_then_sigterm)
     out = tmp_path / "term.safetensors"
     argv = ["pretrain", "--data", str(squares), "--out", str(out), "--steps", "3", "--eval-every", "0",
-            "--log-dir", str(tmp_path / "logs"), *FAST]  # fmt: skip
+            "--log-dir", str(tmp_path / "logs"), *FAST]
     assert cli(argv) == 143
     assert "stopped at wm step 2" in capsys.readouterr().out and not out.exists()
     saved = torch.load(tmp_path / "term.safetensors.state.pt", weights_only=True)
@@ -197,13 +199,14 @@ def test_encoders_and_interleave(squares: Path, tmp_path: Path, encoder: str, in
     assert "val_tf_loss" in ckpt.info["val"]
 
 
+@pytest.mark.slow  # a subprocess
 def test_ddp_two_processes(metaworld_dir: Path, tmp_path: Path) -> None:
     """torchrun with 2 CPU processes (gloo): both ranks end with the same parameters, only rank 0 writes."""
     out, dump = tmp_path / "ddp.safetensors", tmp_path / "dump"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
            "-m", "vmbrl3_sb3.pretraining.pretrain", "--data", str(metaworld_dir), "--out", str(out), "--steps", "3",
            "--log-dir", str(tmp_path / "logs"), "--debug-dump", str(dump), "--checkpoint-every", "2",
-           *FAST]  # fmt: skip
+           *FAST]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
@@ -220,8 +223,10 @@ def test_ddp_two_processes(metaworld_dir: Path, tmp_path: Path) -> None:
     assert result.stdout.count("wrote ") == 1  # rank 0 alone writes and logs
 
 
+@pytest.mark.slow  # a subprocess
 def test_cli_help_and_errors(squares: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    result = subprocess.run([sys.executable, "-m", "vmbrl3_sb3.pretraining.pretrain", "--help"], capture_output=True, text=True)
+    result = subprocess.run([sys.executable, "-m", "vmbrl3_sb3.pretraining.pretrain", "--help"], capture_output=True,
+                            text=True)
     assert result.returncode == 0 and "--interleave" in result.stdout and "torchrun" in result.stdout
     out = str(tmp_path / "x.safetensors")
     for args, message in [

@@ -59,7 +59,7 @@ def test_one_run_per_setting(cheetah, tiny_checkpoint):
     fill(buffer, test)
     data = {"train": train, "test": test, "probe_train": train, "windows": buffer.sample(4, 10)}
     args = argparse.Namespace(pretrained=str(tiny_checkpoint), size="tiny", batch_size=4, batch_length=10,
-                              context=5, evals=[0, 3], warmup=2, checkpoints={})  # fmt: skip
+                              context=5, evals=[0, 3], warmup=2, checkpoints={})
     default = probe.run(TASK, "default", 0, data, args)
     fixed = probe.run(TASK, "encoder_fixed", 0, data, args)
     for result in (default, fixed):

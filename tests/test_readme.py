@@ -11,6 +11,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.slow  # the README's blocks, in a fresh interpreter
 README = Path(__file__).resolve().parent.parent / "README.md"
 SKIP = re.compile(r"<!--.*readme-test: skip \((.+)\) -->\s*$")
 #: What the test shortens, each to be found in the README (a README that changed fails here, not slowly).
@@ -47,5 +50,5 @@ def test_the_readme_python_blocks_run(tmp_path):
         program = program.replace(long, short)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     result = subprocess.run([sys.executable, "-c", program], cwd=tmp_path, env=env, capture_output=True, text=True,
-                            timeout=900)  # fmt: skip
+                            timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]

@@ -41,7 +41,7 @@ def test_encoder_held_fixed_and_warmed_up(tiny_checkpoint):
     assert fixed._n_updates > 0 and not _changed(fixed.policy.encoder, before)
 
     warm = VMBRL3(DotEnv(), pretrained=tiny_checkpoint, finetune_encoder=False, encoder_warmup_steps=6,
-                  encoder_lr_warmup=4, seed=0, **FAST)  # fmt: skip
+                  encoder_lr_warmup=4, seed=0, **FAST)
     warm.learn(130)
     assert warm._encoder_updates == 6  # the warm-up's MAE updates, none after
     assert _changed(warm.policy.encoder, before)
@@ -55,7 +55,8 @@ def test_encoder_held_fixed_and_warmed_up(tiny_checkpoint):
 
 def test_beta_pre_weights_the_task_agnostic_loss_of_a_fine_tuned_model():
     torch.manual_seed(0)
-    wm = WorldModel(64, 32, 2, get_preset("tiny"))
+    wm = WorldModel(64, 32, 2, get_preset("tiny"), variant="vmbrl3", concat_embed=True, use_continuation=False,
+                    intrinsic_bonus=False)
     tokens, actions = torch.randn(2, 8, 64, 32), torch.randn(2, 8, 2)
     rewards, term = torch.randn(2, 8), torch.zeros(2, 8)
     loss0, metrics0, _ = wm.loss(tokens, actions, rewards, term, frozen=False)  # eq. 6 with beta_tf = 0

@@ -11,19 +11,18 @@ exact); frame indices above, a red line where imagination starts.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 
-from vmbrl3_sb3.common.images import labeled_grid, to_uint8, write_png
+from vmbrl3_sb3.common.images import labeled_grid, to_uint8
 from vmbrl3_sb3.nets.rssm import State
 
 
 def rollout(model: Any, env: gym.Env, steps: int, seed: int | None = 0,
-            deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+            deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Act for ``steps`` steps: frames (T, H, W, 3) uint8 seen before each action, actions (T, A) in [-1, 1]."""
     obs, _ = env.reset(seed=seed)
     frames, actions, state = [], [], None
@@ -34,7 +33,7 @@ def rollout(model: Any, env: gym.Env, steps: int, seed: int | None = 0,
         obs, _, terminated, truncated, _ = env.step(action)
         if (terminated or truncated) and t < steps - 1:
             raise ValueError(f"the episode ended after {t + 1} steps, before the {steps} steps of the strip; "
-                             "lower --context/--horizon")  # fmt: skip
+                             "lower --context/--horizon")
     return np.stack(frames), np.stack(actions).astype(np.float32)
 
 
@@ -64,14 +63,15 @@ def imagine(model: Any, frames: np.ndarray, actions: np.ndarray, context: int) -
     prev = torch.zeros(1, steps, actions.shape[-1], device=device)
     prev[0, 1:] = torch.as_tensor(actions[:-1], device=device)
     wm = policy.world_model
-    tc = wm.task_conditional
+    task_conditional = wm.task_conditional
     posterior = wm.observe(tokens[:, :context], prev[:, :context], frozen=True).states
     state = State(posterior.deter[:, -1], posterior.stoch[:, -1])
     feats = []
     for t in range(context, steps):
-        state = tc.rssm.imagine_step(state, prev[:, t])
+        state = task_conditional.rssm.imagine_step(state, prev[:, t])
         feats.append(state.feat())
-    predicted = torch.cat([tc.representation(posterior.feat()), tc.representation(torch.stack(feats, 1))], 1)
+    predict = task_conditional.representation
+    predicted = torch.cat([predict(posterior.feat()), predict(torch.stack(feats, 1))], 1)
     images = policy.encoder.decode(predicted[0])
     return to_uint8(images)
 
@@ -109,21 +109,4 @@ def imagination_strip(
         return make_strip(frames, imagine(model, frames, actions, context), context)
 
 
-def run_imagine(model_path: str | Path, env_id: str | None, out: str | Path, context: int = 5, horizon: int = 15,
-                seed: int = 0, device: str = "auto") -> Path:  # fmt: skip
-    """``vmbrl3 imagine``: write the strip of the model at ``model_path`` in ``env_id`` as a PNG."""
-    from vmbrl3_sb3.app.evaluation import load_for_env
-    from vmbrl3_sb3.common.io import check_writable
-
-    check_writable(out, "--out")
-    model, env, env_id = load_for_env(model_path, env_id, device=device)
-    try:
-        image = imagination_strip(model, env, context, horizon, seed=seed)
-    finally:
-        env.close()
-    path = write_png(out, image)
-    print(f"imagination strip ({context} observed + {horizon} imagined frames of {env_id}): {path}")
-    return path
-
-
-__all__ = ["error_frames", "imagination_strip", "imagine", "make_strip", "rollout", "run_imagine"]
+__all__ = ["error_frames", "imagination_strip", "imagine", "make_strip", "rollout"]

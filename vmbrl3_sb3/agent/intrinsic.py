@@ -30,7 +30,7 @@ class IntrinsicBonus(nn.Module):
     def __init__(
         self, feat_dim: int, k: int = 16, window: int = 5, queue_size: int = 4096, dim: int = 128,
         momentum: float = 0.99,
-    ) -> None:  # fmt: skip
+    ) -> None:
         super().__init__()
         self.k, self.window, self.momentum = k, window, momentum
         generator = torch.Generator().manual_seed(0)

@@ -18,7 +18,7 @@ from stable_baselines3.common.type_aliases import Schedule
 from vmbrl3_sb3.agent.behavior import ActorCritic
 from vmbrl3_sb3.agent.world_model import WorldModel
 from vmbrl3_sb3.common.presets import get_preset
-from vmbrl3_sb3.nets.encoders import make_encoder
+from vmbrl3_sb3.nets import make_encoder
 from vmbrl3_sb3.nets.rssm import State
 
 #: The recurrent state handed back by :meth:`VMBRL3Policy.predict`, numpy arrays with a leading env dim:
@@ -35,11 +35,13 @@ def check_finite_observation(observation: Any) -> None:
         if array.dtype.kind in "fc" and not np.isfinite(array).all():
             bad = int(array.size - np.isfinite(array).sum())
             raise ValueError(f"the observation holds {bad} NaN/inf value(s) of {array.size}: VMBRL3 takes uint8 frames "
-                             "in [0, 255]; fix the env (or its wrappers) that made it")  # fmt: skip
+                             "in [0, 255]; fix the env (or its wrappers) that made it")
 
 
 class VMBRL3Policy(BasePolicy):
     """Encoder (stage 1), stacked world model (stages 2-3) and actor-critic.
+
+    Built by :class:`~vmbrl3_sb3.agent.vmbrl3.VMBRL3`, whose signature holds the defaults of these settings.
 
     :param observation_space: channel-first uint8 image space (3, H, W).
     :param action_space: continuous Box action space.
@@ -64,19 +66,20 @@ class VMBRL3Policy(BasePolicy):
         observation_space: spaces.Box,
         action_space: spaces.Box,
         lr_schedule: Schedule,
-        size: str = "small",
-        encoder: str = "conv_mae",
-        variant: str = "vmbrl3",
-        concat_embed: bool = True,
-        use_continuation: bool = False,
-        freeze_task_agnostic: bool = False,
-        train_embedding: bool = False,
-        intrinsic_bonus: bool = False,
-        encoder_lr: float = 3e-4,
-        actor_lr: float = 8e-5,
-        critic_lr: float = 8e-5,
-        adam_eps: float = 1e-5,
-        behavior_kwargs: dict[str, Any] | None = None,
+        *,
+        size: str,
+        encoder: str,
+        variant: str,
+        concat_embed: bool,
+        use_continuation: bool,
+        freeze_task_agnostic: bool,
+        train_embedding: bool,
+        intrinsic_bonus: bool,
+        encoder_lr: float,
+        actor_lr: float,
+        critic_lr: float,
+        adam_eps: float,
+        behavior_kwargs: dict[str, Any],
     ) -> None:
         super().__init__(observation_space, action_space, squash_output=True, normalize_images=False)
         self.size, self.encoder_kind, self.variant = size, encoder, variant
@@ -84,7 +87,7 @@ class VMBRL3Policy(BasePolicy):
         self.freeze_task_agnostic = freeze_task_agnostic
         self.train_embedding, self.intrinsic_bonus = train_embedding, intrinsic_bonus
         self.encoder_lr, self.actor_lr, self.critic_lr, self.adam_eps = encoder_lr, actor_lr, critic_lr, adam_eps
-        self.behavior_kwargs = dict(behavior_kwargs or {})
+        self.behavior_kwargs = dict(behavior_kwargs)
         preset = get_preset(size)
         action_dim = int(np.prod(action_space.shape))
         self.encoder = make_encoder(encoder, preset, image_size=observation_space.shape[-1])

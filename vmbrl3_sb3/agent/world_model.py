@@ -20,11 +20,9 @@ from torch import nn
 from torch.profiler import record_function
 
 from vmbrl3_sb3.agent.intrinsic import IntrinsicBonus
-from vmbrl3_sb3.common.presets import SizePreset
+from vmbrl3_sb3.common.presets import VARIANTS, SizePreset
 from vmbrl3_sb3.nets.common import mlp, sincos_2d, transformer
 from vmbrl3_sb3.nets.rssm import RSSM, State, kl_balance_loss
-
-VARIANTS = ("vmbrl3", "scratch", "naive_finetune")
 
 
 def _grid(num_tokens: int) -> int:
@@ -194,10 +192,11 @@ class WorldModel(nn.Module):
         token_dim: int,
         action_dim: int,
         preset: SizePreset,
-        variant: str = "vmbrl3",
-        concat_embed: bool = True,
-        use_continuation: bool = False,
-        intrinsic_bonus: bool = False,
+        *,
+        variant: str,
+        concat_embed: bool,
+        use_continuation: bool,
+        intrinsic_bonus: bool,
     ) -> None:
         super().__init__()
         if variant not in VARIANTS:
@@ -216,7 +215,7 @@ class WorldModel(nn.Module):
         )
         if intrinsic_bonus and not self.stacked:
             raise ValueError("the intrinsic bonus reads the task-agnostic model's states: use a stacked variant "
-                             "(vmbrl3 or scratch), or intrinsic_beta=0")  # fmt: skip
+                             "(vmbrl3 or scratch), or intrinsic_beta=0")
         self.intrinsic = IntrinsicBonus(self.task_agnostic.rssm.feat_dim) if intrinsic_bonus else None
 
     @property

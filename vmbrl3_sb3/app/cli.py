@@ -27,11 +27,11 @@ class UnknownName(KeyError):
 
 
 USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError,
-                                                UnknownName)  # fmt: skip
+                                                UnknownName)
 #: errnos of a place that cannot be written (vmbrl3_sb3.common.io.NOT_WRITABLE; not imported: --help stays fast).
 NOT_WRITABLE = (errno.EROFS, errno.EACCES, errno.EPERM)
 ENV_HELP = ("a registered id (DMC-<domain>-<task>, MW-<task>) or any gym.Env class (or factory) by import path, "
-            "package.module:EnvClass")  # fmt: skip
+            "package.module:EnvClass")
 
 
 class _Formatter(argparse.RawDescriptionHelpFormatter):
@@ -44,7 +44,7 @@ def _examples(*lines: str) -> str:
 
 def _parser(name: str, subparsers: argparse._SubParsersAction, help_: str, *examples: str) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(name, help=help_.replace("%", "%%"), description=help_, epilog=_examples(*examples),
-                                   formatter_class=_Formatter)  # fmt: skip
+                                   formatter_class=_Formatter)
     parser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
     return parser
 
@@ -53,6 +53,8 @@ def _parser(name: str, subparsers: argparse._SubParsersAction, help_: str, *exam
 
 
 def _add_train(p: argparse.ArgumentParser) -> None:
+    from vmbrl3_sb3.app.train_config import TrainConfig as D  # the defaults the help names
+
     from_cfg = argparse.SUPPRESS  # only the flags given are set: a resumed run compares them with its config
     a = p.add_argument
     a("--env", default=from_cfg, help=f"the task: {ENV_HELP}")
@@ -63,34 +65,36 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     a("--variant", default=from_cfg, choices=("vmbrl3", "scratch", "naive_finetune"), help="default: the zoo's")
     a("--size", default=from_cfg, choices=("tiny", "small", "paper"), help="size preset (default: the zoo's)")
     a("--encoder", default=from_cfg, choices=("conv_mae", "mae", "cnn"), help="encoder (default: the zoo's)")
-    a("--steps", type=int, default=from_cfg, help="total env steps (default 250000)")
-    a("--seed", type=int, default=from_cfg, help="default 0")
-    a("--n-envs", type=int, default=from_cfg, help="parallel envs, one process each when > 1 (default 1)")
+    a("--steps", type=int, default=from_cfg, help=f"total env steps (default {D.steps})")
+    a("--seed", type=int, default=from_cfg, help=f"default {D.seed}")
+    a("--n-envs", type=int, default=from_cfg, help=f"parallel envs, one process each when > 1 (default {D.n_envs})")
     a("--log-dir", default=from_cfg,
       help="runs go to LOG_DIR/<env>_<variant>_s<seed>/, another run of the same flags to ..._2/, ..._3/ "
-      "(default runs)")
+      f"(default {D.log_dir})")
     a("--tensorboard-log", default=from_cfg, metavar="DIR",
       help="write the tensorboard events to DIR/<run folder name>/ (default: the run folder)")
-    a("--eval-freq", type=int, default=from_cfg, help="evaluate every F env steps, 0: never (default 10000)")
-    a("--eval-episodes", type=int, default=from_cfg, help="episodes per evaluation (default 5)")
+    a("--eval-freq", type=int, default=from_cfg, help=f"evaluate every F env steps, 0: never (default {D.eval_freq})")
+    a("--eval-episodes", type=int, default=from_cfg, help=f"episodes per evaluation (default {D.eval_episodes})")
     a("--checkpoint-freq", type=int, default=from_cfg,
-      help="write a resumable checkpoint every C env steps, 0: never (default 25000); Ctrl-C / SIGTERM then "
+      help=f"write a resumable checkpoint every C env steps, 0: never (default {D.checkpoint_freq}); Ctrl-C / "
+      "SIGTERM then "
       "train on to the episode end and checkpoint there (a second one stops at once)")
     a("--resume", nargs="?", const=True, default=None, metavar="RUN_DIR",
       help="continue RUN_DIR, or the run the other flags name (a new one if none), from its newest checkpoint")
-    a("--device", default=from_cfg, help="auto (CUDA when present), cpu, cuda, ... (default auto)")
+    a("--device", default=from_cfg, help=f"auto (CUDA when present), cpu, cuda, ... (default {D.device})")
     a("-p", "--hyperparam", dest="hyperparams", action="append", default=from_cfg, metavar="KEY=VALUE",
       help="override an agent hyperparameter (YAML value), e.g. -p batch_size=32 -p learning_rate=1e-4")
     a("--progress", action=argparse.BooleanOptionalAction, default=None,
-      help="progress bar (default: when stdout is a terminal)")  # fmt: skip
+      help="progress bar (default: when stdout is a terminal)")
 
 
 def _run_train(args: argparse.Namespace) -> None:
     from vmbrl3_sb3.app.envs import parse_env_kwargs
     from vmbrl3_sb3.app.hyperparams import parse_hyperparams
-    from vmbrl3_sb3.app.training import DEFAULTS, train
+    from vmbrl3_sb3.app.train_config import TrainConfig
+    from vmbrl3_sb3.app.training import train
 
-    options = {key: value for key, value in vars(args).items() if key in DEFAULTS}
+    options = {key: value for key, value in vars(args).items() if key in TrainConfig.keys()}
     if "env_kwargs" in options:
         options["env_kwargs"] = parse_env_kwargs(options["env_kwargs"])
     if "hyperparams" in options:
@@ -124,7 +128,7 @@ def _run_eval(args: argparse.Namespace) -> None:
 
     env_kwargs = None if args.env_kwargs is None else parse_env_kwargs(args.env_kwargs)
     run_eval(args.model, args.env, args.episodes, args.deterministic, args.video, args.json, args.seed, args.device,
-             env_kwargs)  # fmt: skip
+             env_kwargs)
 
 
 def _add_plot(p: argparse.ArgumentParser) -> None:
@@ -158,7 +162,7 @@ def _add_imagine(p: argparse.ArgumentParser) -> None:
 
 
 def _run_imagine(args: argparse.Namespace) -> None:
-    from vmbrl3_sb3.agent.imagine import run_imagine
+    from vmbrl3_sb3.app.imagine import run_imagine
 
     run_imagine(args.model, args.env, args.out, args.context, args.horizon, args.seed, args.device)
 
@@ -208,9 +212,14 @@ def _run_zoo(args: argparse.Namespace) -> None:
             if args.env_id not in gym.registry:
                 wrappers.make(args.env_id)  # the error names the nearest ids
         explicit = {"size": args.size} if args.size else {}
-        print(f"# {args.env_id}: zoo_configs/vmbrl3.yml default + group + own entry"
-              + (f", size {args.size}" if args.size else ""))  # fmt: skip
-        print(yaml.safe_dump(zoo.zoo_arguments(args.env_id, explicit), sort_keys=False), end="")
+        from vmbrl3_sb3.app.hyperparams import NOT_HYPERPARAMS, agent_defaults
+
+        print(f"# {args.env_id}: VMBRL3's defaults, then zoo_configs/vmbrl3.yml's group and own entry"
+              + (f", size {args.size}" if args.size else ""))
+        defaults = agent_defaults()
+        merged = {k: v for k, v in defaults.items() if k not in NOT_HYPERPARAMS and k != "policy_kwargs"}
+        merged.update(zoo.zoo_arguments(args.env_id, explicit, defaults))
+        print(yaml.safe_dump(merged, sort_keys=False), end="")
         return
     if args.zoo_command == "show":
         entry = _entry(args.name)
@@ -229,7 +238,7 @@ def _run_zoo(args: argparse.Namespace) -> None:
     for name, entry in entries.items():
         present = "yes" if zoo.locate(name) is not None else "no"
         rows.append((name, str(entry.get("size", "")), present, str(entry.get("file", "")),
-                     str(entry.get("description", "")).strip().replace("\n", " ")))  # fmt: skip
+                     str(entry.get("description", "")).strip().replace("\n", " ")))
     widths = [max(len(row[i]) for row in rows) for i in range(4)]
     for row in rows:
         print("  ".join(cell.ljust(width) for cell, width in zip(row[:4], widths, strict=True)) + "  " + row[4])
@@ -310,7 +319,7 @@ COMMANDS: tuple[Command, ...] = (
         "vmbrl3 zoo push runs/DMC-cheetah-run_vmbrl3_s0/final_model.zip --repo-id me/vmbrl3-cheetah",
         "vmbrl3 zoo pull me/vmbrl3-cheetah final_model.zip --out cheetah.zip",
         "vmbrl3 zoo pull metaworld-small")),
-)  # fmt: skip
+)
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -323,7 +332,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                          "vmbrl3 train --env DMC-cheetah-run --pretrained mw.safetensors",
                          "vmbrl3 eval --model runs/DMC-cheetah-run_vmbrl3_s0 --video cheetah.mp4",
                          "vmbrl3 plot runs/* --out curves.png --table", "vmbrl3 <command> --help"),
-    )  # fmt: skip
+    )
     parser.add_argument("--debug", action="store_true", default=False, help="show tracebacks of errors")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="<command>")
     for name, add, run, (help_, *examples) in COMMANDS:
@@ -360,7 +369,7 @@ def _on_sigterm(signum: int, frame: Any) -> None:
 
 
 def _format_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
-                    line: str | None = None) -> str:  # fmt: skip
+                    line: str | None = None) -> str:
     """The package's own user warnings as one line ``vmbrl3: warning: ...``; any other warning as Python shows it."""
     if issubclass(category, UserWarning) and f"{os.sep}vmbrl3_sb3{os.sep}" in filename:
         return f"vmbrl3: warning: {message}\n"

@@ -22,10 +22,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from vmbrl3_sb3.agent.world_model import VARIANTS
 from vmbrl3_sb3.app.aggregate import BAND_LABEL, bootstrap_band, interquartile_mean, iqm_with_ci, performance_profile
-from vmbrl3_sb3.app.training import CONFIG, read_config
+from vmbrl3_sb3.app.run import Run
+from vmbrl3_sb3.app.run_folder import CONFIG
 from vmbrl3_sb3.common.io import atomic_write_bytes
+from vmbrl3_sb3.common.presets import VARIANTS
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -56,9 +57,8 @@ class Curve:
 def load_curve(run_dir: str | Path, metric: str | None = None) -> Curve:
     """The curve of a ``vmbrl3 train`` run folder: its success rate where the env reports successes (Meta-world),
     else its return; ``metric="return"`` or ``"success rate"`` picks one."""
-    run_dir = Path(run_dir)
-    config = read_config(run_dir)
-    path = run_dir / "evaluations.npz"
+    run = Run(Path(run_dir))
+    config, path, run_dir = run.config(), run.evaluations, run.path
     if not path.is_file():
         raise FileNotFoundError(f"{run_dir} has no evaluations.npz yet (it is written at each --eval-freq)")
     if metric not in (None, "return", "success rate"):
@@ -118,7 +118,7 @@ def figure(curves: list[Curve]) -> Figure:
             low, high = bootstrap_band(values)
             color = colors[variant]
             ax.plot(grid, values.mean(0), color=color,
-                    label=f"{variant} (mean of {len(runs)} seed{'s' * (len(runs) > 1)})")  # fmt: skip
+                    label=f"{variant} (mean of {len(runs)} seed{'s' * (len(runs) > 1)})")
             ax.fill_between(grid, low, high, color=color, alpha=0.25, linewidth=0)
         ax.fill_between([], [], color="0.6", alpha=0.4, linewidth=0, label=BAND_LABEL)
         ax.set_title(env)
@@ -192,17 +192,17 @@ def find_runs(paths: Sequence[str | Path]) -> list[Path]:
     inside it (the folder ``--log-dir`` fills), in name order."""
     runs: list[Path] = []
     for path in map(Path, paths):
-        if (path / CONFIG).is_file() or not path.is_dir():
+        if Run(path).exists() or not path.is_dir():
             runs.append(path)
             continue
         inside = sorted(c.parent for c in path.rglob(CONFIG) if "checkpoints" not in c.relative_to(path).parts)
-        found = [run for run in inside if (run / "evaluations.npz").is_file()]
+        found = [run for run in inside if Run(run).evaluations.is_file()]
         if len(found) < len(inside):
             skipped = ", ".join(str(r) for r in inside if r not in found)
             print(f"vmbrl3 plot: skipped run folders without evaluations.npz yet: {skipped}", file=sys.stderr)
         if not found:
             raise FileNotFoundError(f"{path} is not a vmbrl3 train run folder (no {CONFIG} in it) and holds none "
-                                    "with evaluations; give run folders or the --log-dir of vmbrl3 train")  # fmt: skip
+                                    "with evaluations; give run folders or the --log-dir of vmbrl3 train")
         runs.extend(found)
     return runs
 
@@ -213,14 +213,14 @@ def _image_bytes(fig: Figure, out: Path) -> bytes:
     supported = fig.canvas.get_supported_filetypes()
     if kind not in supported:
         raise ValueError(f"--out {out}: {kind or 'no suffix'} is not an image format matplotlib writes; "
-                         f"end it in one of {', '.join('.' + k for k in sorted(supported))}")  # fmt: skip
+                         f"end it in one of {', '.join('.' + k for k in sorted(supported))}")
     buffer = io.BytesIO()
     fig.savefig(buffer, format=kind, dpi=DPI)
     return buffer.getvalue()
 
 
 def plot_runs(run_dirs: Sequence[str | Path], out: str | Path, table: bool = False,
-              profile: bool = False) -> dict[str, Path]:  # fmt: skip
+              profile: bool = False) -> dict[str, Path]:
     """``vmbrl3 plot``: write the curves (format from ``out``'s suffix), with ``table`` a markdown table beside it
     (``OUT.md``), with ``profile`` the performance profile (``OUT_profile.SUFFIX``); returns the paths."""
     if not run_dirs:

@@ -29,8 +29,29 @@ from typing import Any
 
 import yaml
 
+RUN_FORMAT = "vmbrl3-run-1"
 CONFIG = "config.yml"
 LOCK = ".vmbrl3.lock"
+
+
+def read_config(run_dir: str | Path) -> dict[str, Any]:
+    """The ``config.yml`` of a run folder."""
+    path = Path(run_dir) / CONFIG
+    if not path.is_file():
+        raise FileNotFoundError(f"{run_dir} is not a vmbrl3 train run folder (no {CONFIG} in it)")
+    try:
+        with open(path) as f:
+            config = yaml.safe_load(f)
+    except (yaml.YAMLError, UnicodeDecodeError) as err:
+        detail = " ".join(str(err).split())
+        raise ValueError(f"{path} is not valid YAML ({detail}); restore it (every run writes it atomically, so "
+                         "someone edited it) or start another run") from err
+    if not isinstance(config, dict) or config.get("format") != RUN_FORMAT:
+        raise ValueError(f"{path} is not a vmbrl3 run config (format {RUN_FORMAT})")
+    resumed = config.setdefault("resumed", [])
+    if "env" not in config or not isinstance(config.get("settings"), dict) or not isinstance(resumed, list):
+        raise ValueError(f"{path} lacks its env, settings or resume list: restore it or start another run")
+    return config
 
 
 def run_name(env_id: str, variant: str, seed: int) -> str:
@@ -155,5 +176,5 @@ def holding(run_dir: Path, config_name: str = CONFIG) -> Iterator[RunLock]:
         lock.release()
 
 
-__all__ = ["LOCK", "RunFolderBusy", "RunLock", "holding", "next_run_dir", "resume_command", "run_env", "run_name",
-           "run_number"]
+__all__ = ["CONFIG", "LOCK", "RUN_FORMAT", "RunFolderBusy", "RunLock", "holding",
+           "next_run_dir", "read_config", "resume_command", "run_env", "run_name", "run_number"]
