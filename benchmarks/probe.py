@@ -335,6 +335,7 @@ def main() -> None:
     a("--work", type=Path, default=ROOT / "data" / "transfer", help="datasets (shared with benchmarks.transfer) "
       "and the cached runs")
     a("--out", type=Path, default=RESULTS / "probe.json", help="the JSON report (the PNG goes beside it)")
+    a("--cached-only", action="store_true", help="run nothing: report the runs already cached in --work")
     args = parser.parse_args()
     args.checkpoints = _checkpoints(args.checkpoints)
     unknown = set(args.settings) - set(SETTINGS) - set(args.checkpoints)
@@ -348,7 +349,7 @@ def main() -> None:
     runs, start = [], time.perf_counter()
     with StealMeter() as steal:
         for task in args.tasks:
-            data = load_data(task, args)
+            data = None
             for seed in args.seeds:
                 for setting in args.settings:
                     values = [getattr(args, k) for k in tag_keys] + [args.checkpoints.get(setting)]
@@ -356,9 +357,14 @@ def main() -> None:
                     if (cache / key).is_file():
                         runs.append(json.loads((cache / key).read_text()))
                         continue
-                    result = run(task, setting, seed, data, args)
+                    if args.cached_only:
+                        continue
+                    data = data or load_data(task, args)
+                    result = {**run(task, setting, seed, data, args), "commit": git_commit()}
                     atomic_write_bytes(cache / key, json.dumps(result).encode())
                     runs.append(result)
+    if not runs:
+        parser.error(f"no probe runs in {cache} for these settings")
     summary = summarize(runs)
     write_json(args.out, {
         "benchmark": "probe",

@@ -71,3 +71,12 @@ def test_one_run_per_setting(cheetah, tiny_checkpoint):
     assert warm["evals"][0]["token_drift"] > 0  # the warm-up ran before the first probe
     summary = probe.summarize([default, fixed])
     assert summary[TASK]["default"]["curve"][-1]["seeds"] == 1
+
+
+def test_cached_only_runs_nothing(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr("sys.argv", ["probe", "--cached-only", "--work", str(tmp_path), "--out",
+                                     str(tmp_path / "probe.json")])
+    with pytest.raises(SystemExit):
+        probe.main()
+    assert "no probe runs" in capsys.readouterr().err
+    assert not (tmp_path / "probe.json").exists() and not (tmp_path / "DMC-cheetah-run").exists()
