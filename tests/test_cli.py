@@ -1,6 +1,7 @@
 """The ``vmbrl3`` command end to end on tiny settings, in-process, with DotEnv (tests/envs.py, no MuJoCo)."""
 
 import csv
+import functools
 import json
 import shutil
 import subprocess
@@ -167,6 +168,48 @@ def test_another_run_of_the_same_flags_gets_a_numbered_folder(run, tmp_path, cap
     assert main([*same, "--resume", "--steps", "150"]) == 0  # --resume still means the flags' own folder
     assert "has already run 150 of 150 steps" in capsys.readouterr().err
     assert len(list(log_dir.iterdir())) == 3
+
+
+def test_train_merges_the_zoo_once_and_resolves_the_checkpoint_once(zoo, tmp_path, monkeypatch):
+    """One ``agent_arguments`` (it names the run folder and builds the agent), one resolution of the zoo name (the
+    agent gets its file): counted, and the merged arguments are the ones the agent and config.yml got."""
+    from vmbrl3_sb3.agent import vmbrl3 as agent_module
+    from vmbrl3_sb3.app import training
+    from vmbrl3_sb3.common import zoo as zoo_module
+
+    merges, resolved, built = [], [], []
+    merge, resolve = training.agent_arguments, zoo_module.resolve_pretrained
+
+    def counted_merge(env_id, settings):
+        merges.append(merge(env_id, settings))
+        return merges[-1]
+
+    def counted_resolve(name):
+        resolved.append(str(name))
+        return resolve(name)
+
+    original_init = agent_module.VMBRL3.__init__
+
+    @functools.wraps(original_init)  # the signature stays the agent's: -p checks against it
+    def built_with(self, *args, **kwargs):
+        built.append(kwargs)
+        original_init(self, *args, **kwargs)
+
+    monkeypatch.setattr(training, "agent_arguments", counted_merge)
+    monkeypatch.setattr(zoo_module, "resolve_pretrained", counted_resolve)
+    monkeypatch.setattr(agent_module, "resolve_pretrained", counted_resolve)
+    monkeypatch.setattr(agent_module.VMBRL3, "__init__", built_with)
+    args = ["train", "--env", DOT, "--pretrained", "tiny-test", *TINY, "-p", "gamma=0.9", "--steps", "10",
+            "--eval-freq", "0", "--checkpoint-freq", "0", "--log-dir", str(tmp_path)]
+    assert main(args) == 0
+
+    assert len(merges) == 1 and merges[0]["gamma"] == 0.9 and merges[0]["size"] == "tiny"
+    file = str(zoo / "pretrained" / "tiny-test.safetensors")
+    assert resolved == ["tiny-test", file]  # the name by the CLI (recorded with its sha256), its file by the agent
+    assert len(built) == 1 and built[0]["gamma"] == 0.9 and built[0]["pretrained"] == file
+    agent = yaml.safe_load((tmp_path / RUN / "config.yml").read_text())["agent"]
+    assert {key: agent[key] for key in merges[0] if key != "pretrained"} == {
+        key: value for key, value in merges[0].items() if key != "pretrained"}
 
 
 def test_env_kwargs_and_tensorboard_log(zoo, tmp_path, capsys):

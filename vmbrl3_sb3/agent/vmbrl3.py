@@ -302,11 +302,13 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
         self._rollout_starts: np.ndarray | None = None
         self.guard = NumericalGuard()
         if _init_setup_model:
-            if self.pretrained is not None:  # before the replay buffer is allocated
-                check_pretrained_fits(self.pretrained, size, encoder, self.observation_space.shape[-1])
+            file = None
+            if self.pretrained is not None:  # resolved once (a zoo name's sha256 checked), before the replay buffer
+                file = resolve_pretrained(self.pretrained)
+                check_pretrained_fits(self.pretrained, size, encoder, self.observation_space.shape[-1], file=file)
             self._setup_model()
-            if self.pretrained is not None:
-                self.load_pretrained(self.pretrained)
+            if file is not None:
+                self.load_pretrained(self.pretrained, file=file)
 
     def _setup_model(self) -> None:
         # agents saved before the stage-3 choices existed train neither the embedding nor a bonus
@@ -333,9 +335,13 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
         return cls(env, **zoo_arguments(env_id, overrides, cls.defaults()))
 
     # -- set-up ---------------------------------------------------------------------------------------
-    def load_pretrained(self, path: str | Path) -> None:
-        """Load a stage-1+2 checkpoint into the encoder and the (task-agnostic part of the) world model."""
-        ckpt = load_pretrained(resolve_pretrained(path))
+    def load_pretrained(self, path: str | Path, file: Path | None = None) -> None:
+        """Load a stage-1+2 checkpoint into the encoder and the (task-agnostic part of the) world model.
+
+        :param path: a path or a zoo name (``zoo_configs/pretrained.yml``), named in the messages.
+        :param file: the file ``path`` resolves to, when the caller has resolved it already (it is not again).
+        """
+        ckpt = load_pretrained(file if file is not None else resolve_pretrained(path))
         wm = self.policy.world_model
         task_agnostic = wm.task_agnostic
         expected = model_config(self.size, self.policy.encoder, task_agnostic)

@@ -108,6 +108,11 @@ def parse_hyperparams(items: Sequence[str]) -> dict[str, Any]:
     return out
 
 
+def agent_inputs(settings: TrainConfig) -> tuple[Any, ...]:
+    """What :func:`agent_arguments` reads of ``settings``: equal inputs merge to equal arguments."""
+    return (settings.env, settings.hyperparams, *(getattr(settings, key) for key in SHORTCUT_FLAGS))
+
+
 def agent_arguments(env_id: str, settings: TrainConfig) -> dict[str, Any]:
     """The agent's arguments: the zoo's, then ``-p`` overrides, then the shortcut flags (``--size`` etc.).
 
@@ -132,4 +137,5 @@ def agent_arguments(env_id: str, settings: TrainConfig) -> dict[str, Any]:
             for key, value in merged.items()}
 
 
-__all__ = ["agent_arguments", "agent_defaults", "agent_parameters", "check_hyperparam", "parse_hyperparams"]
+__all__ = ["agent_arguments", "agent_defaults", "agent_inputs", "agent_parameters", "check_hyperparam",
+           "parse_hyperparams"]

@@ -9,6 +9,7 @@ at once).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime
 import functools
 import platform
@@ -25,7 +26,7 @@ from stable_baselines3.common.logger import TensorBoardOutputFormat
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecTransposeImage
 
 from vmbrl3_sb3.app.envs import action_repeat_of, make_env, make_vec_env, monitored_env
-from vmbrl3_sb3.app.hyperparams import NOT_HYPERPARAMS, agent_arguments, agent_defaults
+from vmbrl3_sb3.app.hyperparams import NOT_HYPERPARAMS, agent_arguments, agent_defaults, agent_inputs
 from vmbrl3_sb3.app.resume import CheckpointEveryCallback, restore_newest, set_pending_logs
 from vmbrl3_sb3.app.run import Run
 from vmbrl3_sb3.app.run_folder import RUN_FORMAT, next_run_dir, run_name
@@ -182,27 +183,37 @@ class ImaginationCallback(BaseCallback):
 # ------------------------------------------------------------------------------------------ the run
 
 
-def locate_run(options: dict[str, Any], resume: str | bool | None) -> Run:
-    """The run these options (or ``resume``, a run folder) name; its config is checked when it exists.
+@dataclasses.dataclass
+class Planned:
+    """The settings and agent arguments (the zoo merged with the flags) of a new run, computed once: they name
+    the run folder (:func:`locate_run`) and, under its lock, build the agent (:func:`train`)."""
+
+    settings: TrainConfig
+    agent: dict[str, Any]
+
+
+def locate_run(options: dict[str, Any], resume: str | bool | None) -> tuple[Run, Planned | None]:
+    """The run these options (or ``resume``, a run folder) name, and what was planned from the options to name it
+    (None for ``resume`` a folder); the run's config is checked when it exists.
 
     Without ``resume``, a run of flags whose run folder exists starts in the next numbered one (``..._2``).
     """
     if isinstance(resume, str):
         run = Run(Path(resume))
         run.config()
-        return run
+        return run, None
     settings = TrainConfig.from_options(options)
-    variant = agent_arguments(settings.env, settings).get("variant", "vmbrl3")
-    name = run_name(settings.env, variant, settings.seed)
+    planned = Planned(settings, agent_arguments(settings.env, settings))
+    name = run_name(settings.env, planned.agent.get("variant", "vmbrl3"), settings.seed)
     run = Run(Path(settings.log_dir) / name)
     if not run.exists():
-        return run
+        return run, planned
     if resume:
         run.config()
-        return run
+        return run, planned
     new = next_run_dir(settings.log_dir, name)
     print(f"{run.path} exists: this run goes to {new} (--resume continues {run.path})", file=sys.stderr)
-    return Run(new)
+    return Run(new), planned
 
 
 def train(
@@ -216,12 +227,12 @@ def train(
     :param progress: show a progress bar (default: when stdout is a terminal).
     :param command: the command line, recorded in config.yml.
     """
-    run = locate_run(options, resume)
+    run, planned = locate_run(options, resume)
     if "device" in options:
         resolve_device(options["device"], "--device")
     with run.lock():
         try:
-            return _train(run, options, progress, command)
+            return _train(run, options, planned, progress, command)
         except OSError as err:
             full = run.disk_full(err)
             if full is None:
@@ -229,8 +240,14 @@ def train(
             raise full from err
 
 
-def _train(run: Run, options: dict[str, Any], progress: bool | None, command: str | None) -> Path:
-    """:func:`train` in ``run``, once it is locked (its config is read under the lock)."""
+def _train(run: Run, options: dict[str, Any], planned: Planned | None, progress: bool | None,
+           command: str | None) -> Path:
+    """:func:`train` in ``run``, once it is locked (its config is read under the lock).
+
+    :param planned: what :func:`locate_run` computed from the options; a resumed run's settings come from its
+        ``config.yml``, and its agent arguments are merged anew only when it starts over from settings
+        that merge differently (:func:`~vmbrl3_sb3.app.hyperparams.agent_inputs`).
+    """
     config = run.config() if run.exists() else None
     candidates, problem = run.checkpoints() if config is not None else ([], None)
     if config is not None:
@@ -246,8 +263,11 @@ def _train(run: Run, options: dict[str, Any], progress: bool | None, command: st
             print(f"{run.path} has no complete checkpoint yet: starting it over", file=sys.stderr)
             run.clear_outputs()
     else:
-        settings = TrainConfig.from_options(options)
-    agent = agent_arguments(settings.env, settings)
+        settings = planned.settings if planned is not None else TrainConfig.from_options(options)
+    agent: dict[str, Any] = {}  # a resumed run's agent comes from its checkpoint
+    if not candidates:
+        same = planned is not None and agent_inputs(planned.settings) == agent_inputs(settings)
+        agent = planned.agent if same else agent_arguments(settings.env, settings)
     env_kwargs = settings.env_kwargs
     probe = make_env(settings.env, env_kwargs=env_kwargs)
     try:
@@ -373,4 +393,4 @@ def _learn(model: Any, run: Run, steps: int, callback: BaseCallback, resumed: bo
                        f"{run.resume_hint()}") from err
 
 
-__all__ = ["ImaginationCallback", "RunEvalCallback", "locate_run", "train"]
+__all__ = ["ImaginationCallback", "Planned", "RunEvalCallback", "locate_run", "train"]

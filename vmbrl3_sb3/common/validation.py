@@ -115,13 +115,18 @@ def resolve_device(device: torch.device | str, flag: str = "device") -> torch.de
     return dev
 
 
-def check_pretrained_fits(pretrained: str | Path, size: str, encoder: str, image_size: int) -> None:
+def check_pretrained_fits(pretrained: str | Path, size: str, encoder: str, image_size: int,
+                          file: Path | None = None) -> None:
     """Whether a stage-1+2 checkpoint fits an agent of ``size``/``encoder`` on ``image_size`` frames, from the
-    checkpoint's header alone: before the agent's networks and replay buffer exist."""
+    checkpoint's header alone: before the agent's networks and replay buffer exist.
+
+    :param pretrained: the checkpoint as the user named it (a zoo name or a path), for the messages.
+    :param file: the file ``pretrained`` resolves to, when the caller has resolved it already (it is not again).
+    """
     from vmbrl3_sb3.common.checkpoint import check_config, read_pretrained_config
     from vmbrl3_sb3.common.zoo import resolve_pretrained
 
-    config = read_pretrained_config(resolve_pretrained(pretrained))
+    config = read_pretrained_config(file if file is not None else resolve_pretrained(pretrained))
     check_config(config, {"size": size, "encoder": encoder, "image_size": image_size}, str(pretrained))
 
 
