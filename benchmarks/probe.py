@@ -111,8 +111,8 @@ def representations(agent: VMBRL3, episode: dict[str, np.ndarray]) -> dict[str, 
     prev[0, 1:] = torch.as_tensor(episode["actions"])
     obs = policy.world_model.observe(tokens[None], prev, frozen=True)
     out = {"tokens": tokens.flatten(1), "embed": obs.embed[0], "task_conditional": obs.states.feat()[0]}
-    if obs.tf_states is not None:
-        out["task_agnostic"] = obs.tf_states.feat()[0]
+    if obs.task_agnostic_states is not None:
+        out["task_agnostic"] = obs.task_agnostic_states.feat()[0]
     policy.set_training_mode(True)
     return {k: v.float().numpy() for k, v in out.items()}
 

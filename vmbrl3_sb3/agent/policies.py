@@ -144,10 +144,11 @@ class VMBRL3Policy(BasePolicy):
 
     def initial_state(self, n_envs: int) -> RecurrentState:
         """Zero recurrent state for ``n_envs`` environments."""
-        tf, tc = self.world_model.initial(n_envs, "cpu")
-        tf = tf or State(torch.zeros(n_envs, 0), torch.zeros(n_envs, 0, 0))
+        task_agnostic, task_conditional = self.world_model.initial(n_envs, "cpu")
+        task_agnostic = task_agnostic or State(torch.zeros(n_envs, 0), torch.zeros(n_envs, 0, 0))
         action = np.zeros((n_envs, *self.action_space.shape), dtype=np.float32)
-        return (tf.deter.numpy(), tf.stoch.numpy(), tc.deter.numpy(), tc.stoch.numpy(), action)
+        return (task_agnostic.deter.numpy(), task_agnostic.stoch.numpy(), task_conditional.deter.numpy(),
+                task_conditional.stoch.numpy(), action)
 
     def _predict(self, observation: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
         raise NotImplementedError("VMBRL3Policy is recurrent: call predict(obs, state, episode_start).")
@@ -186,14 +187,18 @@ class VMBRL3Policy(BasePolicy):
             value = torch.as_tensor(array, device=device, dtype=torch.float32)
             return torch.where(mask, value, torch.zeros((), device=device))
 
-        tf_deter, tf_stoch, tc_deter, tc_stoch, prev_action = map(to_torch, state)
-        tf = State(tf_deter, tf_stoch) if self.world_model.stacked else None
+        task_agnostic_deter, task_agnostic_stoch, task_conditional_deter, task_conditional_stoch, prev_action = map(
+            to_torch, state)
+        task_agnostic = State(task_agnostic_deter, task_agnostic_stoch) if self.world_model.stacked else None
         tokens = self.encoder.features(obs)
-        tf, tc = self.world_model.filter_step(tokens, prev_action, tf, State(tc_deter, tc_stoch), deterministic)
-        action = self.behavior.act(tc.feat(), deterministic)
-        new_tf = (tf.deter.cpu().numpy(), tf.stoch.cpu().numpy()) if tf is not None else state[:2]
+        task_agnostic, task_conditional = self.world_model.filter_step(
+            tokens, prev_action, task_agnostic, State(task_conditional_deter, task_conditional_stoch), deterministic)
+        action = self.behavior.act(task_conditional.feat(), deterministic)
+        new_task_agnostic = (state[:2] if task_agnostic is None else
+                             (task_agnostic.deter.cpu().numpy(), task_agnostic.stoch.cpu().numpy()))
         action_np = action.cpu().numpy()
-        new_state = (*new_tf, tc.deter.cpu().numpy(), tc.stoch.cpu().numpy(), action_np)
+        new_state = (*new_task_agnostic, task_conditional.deter.cpu().numpy(), task_conditional.stoch.cpu().numpy(),
+                     action_np)
         actions = self.unscale_action(action_np.reshape((-1, *self.action_space.shape)))
         if not vectorized:
             actions = actions.squeeze(axis=0)

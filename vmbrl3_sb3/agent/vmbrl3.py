@@ -444,13 +444,13 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
             batch = self.replay_buffer.sample(batch_size, self.batch_length)
         metrics, obs = self.update_world_model(batch)
         wm = self.policy.world_model
-        tc = wm.task_conditional
+        task_conditional = wm.task_conditional
         with record_function("behavior_update"):
             behavior_metrics = self.policy.behavior.train_step(
                 obs.states.flatten().detach(),
                 wm.imagine,
-                tc.predict_reward,
-                tc.predict_continuation if tc.continuation is not None else None,
+                task_conditional.predict_reward,
+                task_conditional.predict_continuation if task_conditional.continuation is not None else None,
                 guard=self.guard,
                 autocast_dtype=self.autocast_dtype,
             )

@@ -6,6 +6,9 @@
 - :class:`WorldModel`: the stack of the two with the loss of eq. 6, and the paper's ablations
   (``scratch``: the stack without pre-trained weights; ``naive_finetune``: one action-conditional model
   initialised from the task-agnostic one, no stack).
+
+The paper's subscript ``tf`` (task-free) marks the task-agnostic model: its symbols h_tf, z_tf and the logged
+``train/tf_*`` losses keep it; names in the code spell ``task_agnostic`` and ``task_conditional`` out.
 """
 
 from __future__ import annotations
@@ -166,9 +169,9 @@ class Observation(NamedTuple):
     states: State
     post: torch.Tensor
     prior: torch.Tensor
-    tf_states: State | None
-    tf_post: torch.Tensor | None
-    tf_prior: torch.Tensor | None
+    task_agnostic_states: State | None
+    task_agnostic_post: torch.Tensor | None
+    task_agnostic_prior: torch.Tensor | None
     embed: torch.Tensor
 
 
@@ -229,11 +232,12 @@ class WorldModel(nn.Module):
         encoder = self.task_agnostic.token_encoder if self.stacked else self.token_encoder
         return encoder(tokens)
 
-    def posterior_input(self, embed: torch.Tensor, tf_states: State | None) -> torch.Tensor:
-        """What the task-conditional posterior sees: (h_tf, z_tf[, embed]), or embed alone when not stacked."""
+    def posterior_input(self, embed: torch.Tensor, task_agnostic_states: State | None) -> torch.Tensor:
+        """What the task-conditional posterior sees: the task-agnostic feature (h_tf, z_tf) (and the embedding
+        with ``concat_embed``), or the embedding alone when not stacked."""
         if not self.stacked:
             return embed
-        feat = tf_states.feat()
+        feat = task_agnostic_states.feat()
         return torch.cat([feat, embed], -1) if self.concat_embed else feat
 
     def observe(self, tokens: torch.Tensor, actions: torch.Tensor, frozen: bool = False) -> Observation:
@@ -241,17 +245,18 @@ class WorldModel(nn.Module):
 
         With ``frozen`` the task-agnostic model runs without autograd (it is not trained).
         """
-        tf_states = tf_post = tf_prior = None
+        task_agnostic_states = task_agnostic_post = task_agnostic_prior = None
         if self.stacked:
             with torch.set_grad_enabled(torch.is_grad_enabled() and not frozen), record_function("task_agnostic"):
-                tf_states, tf_post, tf_prior, embed = self.task_agnostic.observe(tokens)
+                task_agnostic_states, task_agnostic_post, task_agnostic_prior, embed = self.task_agnostic.observe(
+                    tokens)
         else:
             embed = self.embed(tokens)
         rssm = self.task_conditional.rssm
-        x_proj = rssm.project_posterior_input(self.posterior_input(embed, tf_states))
+        x_proj = rssm.project_posterior_input(self.posterior_input(embed, task_agnostic_states))
         with record_function("task_conditional_scan"):
             states, post, prior = rssm.observe(x_proj, actions)
-        return Observation(states, post, prior, tf_states, tf_post, tf_prior, embed)
+        return Observation(states, post, prior, task_agnostic_states, task_agnostic_post, task_agnostic_prior, embed)
 
     def loss(
         self,
@@ -275,15 +280,15 @@ class WorldModel(nn.Module):
         first T - window + 1 steps (the bonus averages a window of task-agnostic states).
         """
         obs = self.observe(tokens, actions, frozen=frozen)
-        tc = self.task_conditional
+        task_conditional = self.task_conditional
         feat = obs.states.feat()
-        rep = tc.representation.nll(feat, tokens)
+        rep = task_conditional.representation.nll(feat, tokens)
         metrics: dict[str, float] = {}
-        predicted = tc.predict_reward(feat).float()
+        predicted = task_conditional.predict_reward(feat).float()
         if intrinsic_beta > 0:
             if self.intrinsic is None:
                 raise ValueError("intrinsic_beta > 0 needs a world model built with intrinsic_bonus=True")
-            bonus = self.intrinsic(obs.tf_states.feat().detach())
+            bonus = self.intrinsic(obs.task_agnostic_states.feat().detach())
             steps = bonus.shape[1]
             rewards, predicted = rewards[:, :steps] + intrinsic_beta * bonus, predicted[:, :steps]
             metrics["intrinsic_bonus"] = bonus.mean().item()
@@ -291,17 +296,18 @@ class WorldModel(nn.Module):
         kl_loss, kl = kl_balance_loss(obs.post, obs.prior, kl_balance, free_nats)
         loss = rep + reward + kl_scale * kl_loss
         metrics.update(rep_loss=rep.item(), reward_loss=reward.item(), kl=kl.item())
-        if tc.continuation is not None:
+        if task_conditional.continuation is not None:
             cont = F.binary_cross_entropy_with_logits(
-                tc.continuation(feat).squeeze(-1).float(), 1.0 - is_terminal.float()
+                task_conditional.continuation(feat).squeeze(-1).float(), 1.0 - is_terminal.float()
             )
             loss = loss + cont
             metrics["cont_loss"] = cont.item()
         if self.stacked and not frozen and beta_pre > 0:
-            tf_rep = self.task_agnostic.representation.nll(obs.tf_states.feat(), tokens)
-            tf_kl_loss, tf_kl = kl_balance_loss(obs.tf_post, obs.tf_prior, kl_balance, free_nats)
-            loss = loss + beta_pre * (tf_rep + kl_scale * tf_kl_loss)
-            metrics.update(tf_rep_loss=tf_rep.item(), tf_kl=tf_kl.item())
+            task_agnostic_rep = self.task_agnostic.representation.nll(obs.task_agnostic_states.feat(), tokens)
+            task_agnostic_kl_loss, task_agnostic_kl = kl_balance_loss(
+                obs.task_agnostic_post, obs.task_agnostic_prior, kl_balance, free_nats)
+            loss = loss + beta_pre * (task_agnostic_rep + kl_scale * task_agnostic_kl_loss)
+            metrics.update(tf_rep_loss=task_agnostic_rep.item(), tf_kl=task_agnostic_kl.item())  # train/tf_*: kept
         metrics["model_loss"] = loss.item()
         return loss, metrics, obs
 
@@ -335,49 +341,51 @@ class WorldModel(nn.Module):
         if not 1 <= context < tokens.shape[1]:
             raise ValueError(f"context must be in [1, {tokens.shape[1] - 1}], got {context}")
         obs = self.observe(tokens[:, :context], actions[:, :context], frozen=True)
-        rssm, tc = self.task_conditional.rssm, self.task_conditional
+        task_conditional = self.task_conditional
+        rssm = task_conditional.rssm
         state = State(obs.states.deter[:, -1], obs.states.stoch[:, -1])
         feats = []
         for t in range(context, tokens.shape[1]):
             state = rssm.imagine_step(state, actions[:, t], deterministic)
             feats.append(state.feat())
         feat = torch.stack(feats, 1)
-        return tc.representation(feat), tc.predict_reward(feat)
+        return task_conditional.representation(feat), task_conditional.predict_reward(feat)
 
     def initial(self, batch: int, device: torch.device | str) -> tuple[State | None, State]:
         """Zero states of (task-agnostic, task-conditional) for acting."""
-        tf = self.task_agnostic.rssm.initial(batch, device) if self.stacked else None
-        return tf, self.task_conditional.rssm.initial(batch, device)
+        task_agnostic = self.task_agnostic.rssm.initial(batch, device) if self.stacked else None
+        return task_agnostic, self.task_conditional.rssm.initial(batch, device)
 
     def filter_step(
         self,
         tokens: torch.Tensor,
         prev_action: torch.Tensor,
-        tf_state: State | None,
+        task_agnostic_state: State | None,
         state: State,
         deterministic: bool = False,
     ) -> tuple[State | None, State]:
         """One online step for acting: tokens (N, L, D) of the new frame and the previous action (N, A)."""
         embed = self.embed(tokens)
         if self.stacked:
-            tf_rssm = self.task_agnostic.rssm
-            tf_state, _ = tf_rssm.obs_step(tf_state, None, tf_rssm.project_posterior_input(embed), deterministic)
+            task_agnostic_rssm = self.task_agnostic.rssm
+            embed_proj = task_agnostic_rssm.project_posterior_input(embed)
+            task_agnostic_state, _ = task_agnostic_rssm.obs_step(task_agnostic_state, None, embed_proj, deterministic)
         rssm = self.task_conditional.rssm
-        x_proj = rssm.project_posterior_input(self.posterior_input(embed, tf_state))
+        x_proj = rssm.project_posterior_input(self.posterior_input(embed, task_agnostic_state))
         state, _ = rssm.obs_step(state, prev_action, x_proj, deterministic)
-        return tf_state, state
+        return task_agnostic_state, state
 
     def load_task_agnostic(self, pretrained: TaskAgnosticModel) -> None:
         """Take stage-2 weights: the stack copies them (and initialises the task-conditional
         representation predictor from the task-agnostic one); the naive ablation initialises its
         single model from them, the action columns of the sequence model's input starting at zero."""
-        tc = self.task_conditional
-        tc.representation.load_state_dict(pretrained.representation.state_dict())
+        task_conditional = self.task_conditional
+        task_conditional.representation.load_state_dict(pretrained.representation.state_dict())
         if self.stacked:
             self.task_agnostic.load_state_dict(pretrained.state_dict())
             return
         self.token_encoder.load_state_dict(pretrained.token_encoder.state_dict())
-        src, dst = pretrained.rssm.state_dict(), tc.rssm.state_dict()
+        src, dst = pretrained.rssm.state_dict(), task_conditional.rssm.state_dict()
         for key, value in src.items():
             if key == "img_in.0.weight":
                 dst[key].zero_()
@@ -386,4 +394,4 @@ class WorldModel(nn.Module):
                 dst[key] = value.clone()
             else:
                 raise ValueError(f"pre-trained task-agnostic model does not fit: {key} {tuple(value.shape)}")
-        tc.rssm.load_state_dict(dst)
+        task_conditional.rssm.load_state_dict(dst)

@@ -682,7 +682,7 @@ def add_pretrain_arguments(parser: argparse.ArgumentParser) -> None:
     a("--interleave", action="store_true", help="train both stages together, one step of each per iteration")
     a("--kl-balance", type=float, default=d.kl_balance)
     a("--free-nats", type=float, default=d.free_nats)
-    a("--kl-scale", type=float, default=d.kl_scale, help="beta_tf of eq. 4")
+    a("--kl-scale", type=float, default=d.kl_scale, help="beta_tf of eq. 4: the weight of the task-agnostic KL")
     a("--log-dir", default=None, help="tensorboard logs and PNGs (default runs/pretrain/<out stem>)")
     a("--log-every", type=int, default=d.log_every, help="log training losses every K steps")
     a("--eval-every", type=int, default=d.eval_every, help="validate every K steps (0: only at the end)")
