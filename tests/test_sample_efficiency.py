@@ -1,4 +1,4 @@
-"""``benchmarks.sample_efficiency`` and its runner ``benchmarks.study_runner``: the aggregation on hand-made
+"""``benchmarks.study.sample_efficiency`` and its runner ``benchmarks.study.runner``: the aggregation on hand-made
 runs, bad input, the scheduler on stand-in runs, and a tiny study end to end."""
 
 import datetime
@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 import yaml
 
-import benchmarks.sample_efficiency as se
-import benchmarks.study_runner as study_runner
-from benchmarks.sample_efficiency import StudyLock, StudyLocked, main, pace, planned_runs
+import benchmarks.study.runner as study_runner
+import benchmarks.study.sample_efficiency as se
+from benchmarks.study.sample_efficiency import StudyLock, StudyLocked, main, pace, planned_runs
 
 pytestmark = pytest.mark.slow  # a benchmark
 

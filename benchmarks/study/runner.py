@@ -9,7 +9,8 @@ checkpoint, and gets SIGKILL on a second Ctrl-C / SIGTERM or ``STOP_GRACE_S`` af
 keeps each subprocess' wall time, exit code and why it stopped, ``RUNS_DIR/logs/<run>.log`` its output, and
 ``RUNS_DIR/.study.lock`` (:class:`StudyLock`) keeps two studies out of one runs dir.
 
-What the runs mean (variants, aggregation) is the study's own: ``benchmarks/sample_efficiency.py``.
+What the runs mean (arms, aggregation) is the study's own: :mod:`benchmarks.study.sample_efficiency`.
+``benchmarks/study/README.md`` describes both, the ledger's format and how a study resumes.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from typing import IO, Any
 from benchmarks.common import StealMeter, write_json
 from vmbrl3_sb3.app.run import Run
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]  # the repository (on the runs' PYTHONPATH)
 LEDGER = "ledger.json"
 LOGS = "logs"
 LOCK = ".study.lock"

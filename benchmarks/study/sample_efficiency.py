@@ -9,7 +9,7 @@ study can stop (``--time-limit``, Ctrl-C, SIGTERM) and go on later by running th
 ``--workers N`` trains up to N runs at the same time, each with ``OMP_NUM_THREADS=--threads``, starting the next
 unfinished run of the plan whenever one ends. With ``--workers 2 --threads 1`` two runs share a 2-core machine;
 each run's wall time then includes the contention, and the ledger's session records workers and threads. The runs are
-trained by ``benchmarks/study_runner.py``: how a stop reaches them (each trains on to its next episode boundary
+trained by :mod:`benchmarks.study.runner`: how a stop reaches them (each trains on to its next episode boundary
 to write an exact checkpoint), the ledger, the logs, and the runs-dir lock that keeps two studies apart.
 
 After every run and at the end, all run folders under ``RUNS_DIR`` are aggregated into ``--out`` (JSON) and a
@@ -27,8 +27,8 @@ for 2 tasks x 3 variants x 3 seeds (``--workers 2 --threads 1`` runs two at a ti
 ``drawer-open`` at 100% success by 30k steps, ``paper`` preset, a GPU) is far beyond that; the JSON reports what
 this budget gave. Run from the repository root::
 
-    python -m benchmarks.sample_efficiency --tasks DMC-cheetah-run MW-drawer-open --seeds 0 1 2 --time-limit 600
-    python -m benchmarks.sample_efficiency --aggregate-only    # rebuild the JSON and PNG from the runs
+    python -m benchmarks.study.sample_efficiency --tasks DMC-cheetah-run MW-drawer-open --seeds 0 1 2 --time-limit 600
+    python -m benchmarks.study.sample_efficiency --aggregate-only    # rebuild the JSON and PNG from the runs
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.common import ENV_VARS, command_line, machine_info, write_json
-from benchmarks.study_runner import (
+from benchmarks.study.runner import (
     LOGS,
     PlannedRun,
     Study,
@@ -64,8 +64,9 @@ from vmbrl3_sb3.app.plotting import Curve, bootstrap_band, figure, group_curves,
 from vmbrl3_sb3.app.run import Run
 from vmbrl3_sb3.app.run_folder import run_name
 
-RESULTS = Path(__file__).resolve().parent / "results"
-RUNS = Path(__file__).resolve().parent / "runs" / "sample_efficiency"
+BENCHMARKS = Path(__file__).resolve().parents[1]
+RESULTS = BENCHMARKS / "results"
+RUNS = BENCHMARKS / "runs" / "sample_efficiency"
 VARIANTS = ("vmbrl3", "scratch", "naive_finetune")
 TARGET_VARIANT = "scratch"
 DEFAULT_TASKS = ("DMC-cheetah-run", "MW-drawer-open")
@@ -460,7 +461,7 @@ def _check_hyperparams(parser: argparse.ArgumentParser, items: list[str]) -> Non
 
 def build_parser() -> argparse.ArgumentParser:
     """The script's argument parser."""
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.sample_efficiency", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.study.sample_efficiency", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     a = parser.add_argument
     a("--tasks", nargs="+", default=list(DEFAULT_TASKS), metavar="ENV_ID",
@@ -534,7 +535,7 @@ def _command(argv: list[str] | None) -> str:
     if argv is None:
         return command_line()
     env = " ".join(f"{name}={shlex.quote(os.environ[name])}" for name in ENV_VARS if name in os.environ)
-    return " ".join(p for p in (env, "python -m benchmarks.sample_efficiency", shlex.join(argv)) if p)
+    return " ".join(p for p in (env, "python -m benchmarks.study.sample_efficiency", shlex.join(argv)) if p)
 
 
 def main(argv: list[str] | None = None) -> int:
