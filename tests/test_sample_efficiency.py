@@ -515,3 +515,24 @@ def test_separate_from_compares_only_the_shared_frames():
     assert se.separate_from(other, curve) == [4000]
     below = {"frames": [2000], "ci95_low": [-3.0], "ci95_high": [-0.1]}
     assert se.separate_from(below, curve) == [2000]
+
+
+def test_the_old_command_and_the_study_paths_stay(tmp_path):
+    """``python -m benchmarks.sample_efficiency`` still runs the study (an alias), and the default runs dir and
+    report stay where a study started before the move left them, so that it resumes there."""
+    import benchmarks.sample_efficiency as alias
+
+    assert se.RUNS == ROOT / "benchmarks" / "runs" / "sample_efficiency"
+    assert se.RESULTS == ROOT / "benchmarks" / "results" and study_runner.ROOT == ROOT
+    assert alias.main is se.main and alias.write_report is se.write_report and alias.TARGET_VARIANT == "scratch"
+    runs, out = tmp_path / "runs", tmp_path / "se.json"
+    _run(runs, "DMC-cheetah-run", "scratch", 0, [1.0, 2.0], True, False, steps=2000)
+    _run(runs, "DMC-cheetah-run", "vmbrl3", 0, [2.0, 3.0], True, False, steps=2000)
+    argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", "DMC-cheetah-run",
+            "--variants", "vmbrl3", "scratch", "--seeds", "0", "--steps", "2000", "--eval-freq", "1000"]
+    done = subprocess.run([sys.executable, "-m", "benchmarks.sample_efficiency", *argv], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "sample_efficiency: 2/2 runs complete" in done.stdout
+    task = json.loads(out.read_text())["tasks"]["DMC-cheetah-run"]
+    assert task["variants"]["vmbrl3"]["frames_to_target"] == 2000  # scratch's target 2.0 at 1000 steps x repeat 2
