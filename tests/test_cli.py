@@ -212,6 +212,22 @@ def test_train_merges_the_zoo_once_and_resolves_the_checkpoint_once(zoo, tmp_pat
         key: value for key, value in merges[0].items() if key != "pretrained"}
 
 
+def test_run_name_names_the_run_folder_and_resumes_there(zoo, tmp_path, capsys):
+    """``--run-name`` (a study's arm): the run goes to LOG_DIR/NAME, recorded in its settings, and ``--resume``
+    with the same flags continues that folder."""
+    args = ["train", "--env", DOT, "--pretrained", "none", *TINY, "--eval-freq", "0", "--checkpoint-freq", "10",
+            "--run-name", "dot_fixed_s0", "--log-dir", str(tmp_path)]
+    assert main([*args, "--steps", "10"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dot_fixed_s0"]
+    config = yaml.safe_load((tmp_path / "dot_fixed_s0" / "config.yml").read_text())
+    assert config["settings"]["run_name"] == "dot_fixed_s0" and config["variant"] == "scratch"
+    assert main([*args, "--steps", "20", "--resume"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dot_fixed_s0"]
+    assert json.loads((tmp_path / "dot_fixed_s0" / "checkpoints" / "latest.json").read_text())["num_timesteps"] == 20
+    capsys.readouterr()
+    _error(capsys, [*args[:-4], "--run-name", "a/b", "--log-dir", str(tmp_path)], "--run-name 'a/b': a folder name")
+
+
 def test_env_kwargs_and_tensorboard_log(zoo, tmp_path, capsys):
     log_dir, tensorboard = tmp_path / "runs", tmp_path / "tb"
     args = ["train", "--env", DOT, "--env-kwargs", "episode_length:30", "--pretrained", "tiny-test", *TINY,

@@ -29,10 +29,11 @@ DOT = "tests.envs:DotEnv"
 
 
 def _run(runs_dir: Path, env: str, variant: str, seed: int, scores: list[float], complete: bool,
-         success: bool, steps: int = 4000, episodes: int = 5, returns: list[float] | None = None) -> None:
+         success: bool, steps: int = 4000, episodes: int = 5, returns: list[float] | None = None,
+         arm: str | None = None) -> None:
     """A run folder as ``vmbrl3 train`` leaves it: evaluations every 1000 steps with these mean scores (success
-    rates if ``success``, with ``returns`` as the returns, else returns)."""
-    name = f"{env}_{variant}_s{seed}"
+    rates if ``success``, with ``returns`` as the returns, else returns); named by ``arm`` when given."""
+    name = f"{env}_{arm or variant}_s{seed}"
     run_dir = runs_dir / name
     (run_dir / "checkpoints").mkdir(parents=True)
     config = {"format": "vmbrl3-run-1", "env": env, "variant": variant, "seed": seed, "action_repeat": 2,
@@ -536,3 +537,105 @@ def test_the_old_command_and_the_study_paths_stay(tmp_path):
     assert "sample_efficiency: 2/2 runs complete" in done.stdout
     task = json.loads(out.read_text())["tasks"]["DMC-cheetah-run"]
     assert task["variants"]["vmbrl3"]["frames_to_target"] == 2000  # scratch's target 2.0 at 1000 steps x repeat 2
+
+
+# ---------------------------------------------------------------------------------------------- named arms
+
+ARMS = ["vmbrl3_fixed=vmbrl3:finetune_encoder=false,beta_pre=0.5", "vmbrl3_tuned=vmbrl3", "scratch=scratch"]
+
+
+def test_arms_plan_folders_and_commands(tmp_path):
+    runs = tmp_path / "runs"
+    args = se.parse_args(["--tasks", "DMC-cheetah-run", "--arms", *ARMS, "--seeds", "0", "1", "-p", "gamma=0.9",
+                          "--runs-dir", str(runs)])
+    plan = se.study_plan(args)
+    assert [(r.task, r.arm, r.variant, r.seed) for r in plan[:3]] == [
+        ("DMC-cheetah-run", "vmbrl3_fixed", "vmbrl3", 0), ("DMC-cheetah-run", "vmbrl3_tuned", "vmbrl3", 0),
+        ("DMC-cheetah-run", "scratch", "scratch", 0)]  # seed-major, arms in the order given
+    assert [r.run_dir.name for r in plan] == [f"DMC-cheetah-run_{arm}_s{seed}" for seed in (0, 1)
+                                              for arm in ("vmbrl3_fixed", "vmbrl3_tuned", "scratch")]
+    fixed, tuned, scratch = plan[:3]
+
+    def flags(command, flag):
+        return [command[i + 1] for i, item in enumerate(command) if item == flag]
+
+    assert flags(fixed.command, "--variant") == ["vmbrl3"]
+    assert flags(fixed.command, "-p") == ["gamma=0.9", "finetune_encoder=false", "beta_pre=0.5"]  # the arm's last
+    # vmbrl3 train puts the run in LOG_DIR/RUN_NAME: the folder the plan expects (else it would never finish)
+    assert flags(fixed.command, "--run-name") == [fixed.run_dir.name]
+    assert Path(flags(fixed.command, "--log-dir")[0]) == runs.resolve() and fixed.command[-1] == "--resume"
+    assert flags(tuned.command, "-p") == ["gamma=0.9"] and flags(tuned.command, "--run-name") == [tuned.run_dir.name]
+    # an arm named as its variant: vmbrl3 train's own folder name, as a study of --variants has always had
+    assert flags(scratch.command, "--run-name") == [] and flags(scratch.command, "--variant") == ["scratch"]
+    legacy = se.study_plan(se.parse_args(["--tasks", "DMC-cheetah-run", "--seeds", "0", "--runs-dir", str(runs)]))
+    assert [(r.run_dir.name, r.arm) for r in legacy] == [(f"DMC-cheetah-run_{v}_s0", v) for v in se.VARIANTS]
+    assert all("--run-name" not in r.command for r in legacy)
+
+
+def test_aggregation_groups_by_arm_with_a_target_arm(tmp_path, capsys):
+    runs, out = tmp_path / "runs", tmp_path / "se.json"
+    dmc = "DMC-cheetah-run"
+    for seed in (0, 1):  # two arms of the same variant, told apart by their folders' names
+        _run(runs, dmc, "vmbrl3", seed, [20.0, 40.0, 60.0, 80.0], True, False, arm="vmbrl3_fixed")
+        _run(runs, dmc, "vmbrl3", seed, [10.0, 20.0, 30.0, 40.0], True, False, arm="vmbrl3_tuned")
+        _run(runs, dmc, "scratch", seed, [10.0, 10.0, 20.0, 40.0], True, False)
+    argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", dmc, "--arms", *ARMS,
+            "--seeds", "0", "1", "--steps", "4000", "--eval-freq", "1000"]
+    assert main(argv) == 0
+    assert "6/6 runs complete" in capsys.readouterr().out
+    report = json.loads(out.read_text())
+    task = report["tasks"][dmc]
+    assert list(task["variants"]) == ["vmbrl3_fixed", "vmbrl3_tuned", "scratch"]  # by arm, in the --arms order
+    assert task["target"]["variant"] == "scratch" and task["target"]["score"] == 40.0
+    fixed, tuned = task["variants"]["vmbrl3_fixed"], task["variants"]["vmbrl3_tuned"]
+    assert fixed["final_score_mean"] == 80.0 and tuned["final_score_mean"] == 40.0
+    assert fixed["frames_to_target"] == 4000 and fixed["sample_efficiency_ratio"] == pytest.approx(2.0)
+    assert tuned["frames_to_target"] == 8000 and tuned["seeds_complete"] == 2
+    runs_by_name = {r["run"]: r for r in report["runs"]}
+    assert runs_by_name[f"{dmc}_vmbrl3_fixed_s1"]["arm"] == "vmbrl3_fixed"
+    assert runs_by_name[f"{dmc}_vmbrl3_fixed_s1"]["variant"] == "vmbrl3"
+    assert report["settings"]["arms"]["vmbrl3_fixed"] == {"variant": "vmbrl3",
+                                                          "hyperparams": ["finetune_encoder=false", "beta_pre=0.5"]}
+
+    assert main([*argv, "--target", "vmbrl3_tuned"]) == 0  # another arm as the target
+    task = json.loads(out.read_text())["tasks"][dmc]
+    assert task["target"] == {**task["target"], "variant": "vmbrl3_tuned", "score": 40.0}
+    assert task["variants"]["scratch"]["frames_to_target"] == 8000
+    assert task["variants"]["vmbrl3_tuned"]["sample_efficiency_ratio"] == pytest.approx(1.0)
+    assert task["variants"]["vmbrl3_fixed"]["sample_efficiency_ratio"] == pytest.approx(2.0)
+
+
+def test_arms_ledger_records_the_arm_only_where_it_is_not_the_variant(tmp_path, monkeypatch):
+    runs, notes = tmp_path / "runs", tmp_path / "notes"
+    _stand_in_runs(monkeypatch, notes, runs, {"vmbrl3_fixed": 0.2, "scratch": 0.2})
+    argv = ["--tasks", DOT, "--arms", "vmbrl3_fixed=vmbrl3:finetune_encoder=false", "scratch=scratch", "--seeds", "0",
+            "--steps", "200", "--eval-freq", "100", "--runs-dir", str(runs), "--out", str(tmp_path / "se.json")]
+    assert main(argv) == 0
+    assert all("end" in _notes(notes / arm) for arm in ("vmbrl3_fixed", "scratch"))
+    entries = _ledger(runs)["runs"]
+    fixed, scratch = entries["tests.envs-DotEnv_vmbrl3_fixed_s0"], entries["tests.envs-DotEnv_scratch_s0"]
+    assert {k: v for k, v in fixed.items() if k != "invocations"} == {"task": DOT, "variant": "vmbrl3", "seed": 0,
+                                                                       "arm": "vmbrl3_fixed"}
+    assert {k: v for k, v in scratch.items() if k != "invocations"} == {"task": DOT, "variant": "scratch", "seed": 0}
+
+
+@pytest.mark.parametrize(("arms", "more", "message"), [
+    (["vmbrl3_fixed", "scratch=scratch"], [], "expected NAME=VARIANT[:key=value,...]"),
+    (["fixed=vmbrl", "scratch=scratch"], [], "unknown variant 'vmbrl' (did you mean vmbrl3?)"),
+    (["fixed=vmbrl3:finetune_encoder=false,,gamma=1", "scratch=scratch"], [], "an empty key=value item"),
+    (["fixed=vmbrl3:finetune_encodr=false", "scratch=scratch"], [], "--arms fixed: -p finetune_encodr: unknown"),
+    (["fixed=vmbrl3:gamma=high", "scratch=scratch"], [], "--arms fixed: -p gamma: expected float"),
+    (["fixed=vmbrl3:size=tiny", "scratch=scratch"], [], "--arms fixed: size=... is set by --size"),
+    (["fixed=vmbrl3:gamma=0.9", "scratch=scratch"], ["-p", "gamma=0.9"], "gamma is set for every arm by -p"),
+    (["a/b=vmbrl3", "scratch=scratch"], [], "the name 'a/b' must be letters"),
+    (["fixed_s1=vmbrl3", "scratch=scratch"], [], "not ending in _s<digits>"),
+    (["fixed=vmbrl3", "fixed=scratch", "scratch=scratch"], [], "--arms: duplicate values in fixed fixed scratch"),
+    (["fixed=vmbrl3"], [], "--arms must include scratch"),
+    (["fixed=vmbrl3", "scratch=scratch"], ["--target", "tuned"], "--arms must include tuned"),
+    (["fixed=vmbrl3", "scratch=scratch"], ["--variants", "scratch"], "not allowed with argument"),
+])
+def test_bad_arms(arms, more, message, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--tasks", "DMC-cheetah-run", "--arms", *arms, *more])
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err

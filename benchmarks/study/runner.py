@@ -50,13 +50,17 @@ STOP_GRACE_S = 900.0
 @dataclass(frozen=True)
 class PlannedRun:
     """One run of a study: its labels in the ledger, its folder, and the ``vmbrl3 train --resume`` command
-    (argv) that trains it there."""
+    (argv) that trains it there.
+
+    :param arm: the study's label of the run when it is not the variant's (the ledger then records it too).
+    """
 
     task: str
     variant: str
     seed: int
     run_dir: Path
     command: list[str]
+    arm: str | None = None
 
 
 def steps_done(run_dir: Path) -> int:
@@ -324,8 +328,10 @@ class Study:
         record = {"started": run.started, "command": run.shown, "wall_seconds": round(wall, 1), "exit_code": code,
                   "stopped_by": stopped_by, "steps_before": run.steps_before, "steps_after": done,
                   "error_tail": _log_tail(run.log, run.offset) if failed else None}
-        entry = self.ledger["runs"].setdefault(name, {"task": planned.task, "variant": planned.variant,
-                                                         "seed": planned.seed})
+        labels = {"task": planned.task, "variant": planned.variant, "seed": planned.seed}
+        if planned.arm is not None and planned.arm != planned.variant:
+            labels["arm"] = planned.arm  # only then: a study of variants keeps the ledger entries it always had
+        entry = self.ledger["runs"].setdefault(name, labels)
         entry.setdefault("invocations", [])
         entry["invocations"].append(record)
         status = "failed" if failed else "stopped" if stopped_by else "done"

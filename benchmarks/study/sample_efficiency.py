@@ -1,10 +1,13 @@
 """Sample efficiency: ``vmbrl3`` (pre-trained) against ``scratch`` and ``naive_finetune``, per task and seed.
 
-Every (seed, task, variant) is one ``vmbrl3 train --resume`` subprocess writing into
-``RUNS_DIR/<task>_<variant>_s<seed>/``, evaluated every ``--eval-freq`` agent steps, with a checkpoint at the
-same frequency. Runs go seed-major (for seed: for task: for variant), so a partial study has every variant of
-the first seeds. A finished run is skipped; an unfinished one goes on from its newest checkpoint, so a long
-study can stop (``--time-limit``, Ctrl-C, SIGTERM) and go on later by running the same command again.
+The study compares arms: by default the variants (``--variants``), each an arm of its name; ``--arms
+NAME=VARIANT[:key=value,...]`` names arms of its own, each a variant with ``-p`` hyperparameters of ``vmbrl3
+train`` (``--arms vmbrl3_fixed=vmbrl3:finetune_encoder=false scratch=scratch``). Every (seed, task, arm) is one
+``vmbrl3 train --resume`` subprocess writing into ``RUNS_DIR/<task>_<arm>_s<seed>/``, evaluated every
+``--eval-freq`` agent steps, with a checkpoint at the same frequency. Runs go seed-major (for seed: for task: for
+arm), so a partial study has every arm of the first seeds. A finished run is skipped; an unfinished one goes on
+from its newest checkpoint, so a long study can stop (``--time-limit``, Ctrl-C, SIGTERM) and go on later by
+running the same command again.
 
 ``--workers N`` trains up to N runs at the same time, each with ``OMP_NUM_THREADS=--threads``, starting the next
 unfinished run of the plan whenever one ends. With ``--workers 2 --threads 1`` two runs share a 2-core machine;
@@ -13,10 +16,11 @@ trained by :mod:`benchmarks.study.runner`: how a stop reaches them (each trains 
 to write an exact checkpoint), the ledger, the logs, and the runs-dir lock that keeps two studies apart.
 
 After every run and at the end, all run folders under ``RUNS_DIR`` are aggregated into ``--out`` (JSON) and a
-PNG beside it: per task and variant the mean curve over seeds on a common frame grid (frames = agent steps x
-action repeat) with a 95% bootstrap band, per-seed and mean final scores, the ``scratch`` variant's final mean
-score as the target, the frames at which each variant's mean curve first reaches it, and the sample-efficiency
-ratio (scratch's frames to target / the variant's). ``RUNS_DIR/ledger.json`` keeps each subprocess' wall time,
+PNG beside it: per task and arm the mean curve over seeds on a common frame grid (frames = agent steps x
+action repeat) with a 95% bootstrap band, per-seed and mean final scores, the target arm's (``--target``, default
+``scratch``) final mean score as the target, the frames at which each arm's mean curve first reaches it, and the
+sample-efficiency ratio (the target's frames to target / the arm's). The report keeps its keys: ``variants``
+holds the arms. ``RUNS_DIR/ledger.json`` keeps each subprocess' wall time,
 exit code and why it stopped; ``RUNS_DIR/logs/<run>.log`` its output.
 
 Default budget, for a 2-core CPU: 10,000 agent steps (20,000 frames at action repeat 2) per run, evaluated every
@@ -69,6 +73,9 @@ RESULTS = BENCHMARKS / "results"
 RUNS = BENCHMARKS / "runs" / "sample_efficiency"
 VARIANTS = ("vmbrl3", "scratch", "naive_finetune")
 TARGET_VARIANT = "scratch"
+ARM_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9.-]*(_[A-Za-z0-9.-]+)*")
+"""An arm's name: a folder-name part (letters, digits, ``.``, ``-``, single ``_`` between them)."""
+SET_BY_THE_STUDY = ("variant", "size", "pretrained")
 DEFAULT_TASKS = ("DMC-cheetah-run", "MW-drawer-open")
 DEFAULT_STEPS = 10_000
 DEFAULT_EVAL_FREQ = 2_000
@@ -95,31 +102,89 @@ BUDGET_NOTE = (
 # ------------------------------------------------------------------------------------------ the plan
 
 
-def planned_runs(tasks: list[str], variants: list[str], seeds: list[int]) -> list[tuple[str, str, int]]:
-    """(task, variant, seed) of every run, seed-major: every variant of a seed before the next seed."""
-    return [(task, variant, seed) for seed in seeds for task in tasks for variant in variants]
+@dataclasses.dataclass(frozen=True)
+class Arm:
+    """One arm of the study: a variant of ``vmbrl3 train`` and the ``-p key=value`` items it adds.
+
+    :param name: the arm's label: its runs' folders are ``<task>_<name>_s<seed>`` and the report groups by it.
+    :param variant: the ``--variant`` of its runs.
+    :param hyperparams: its ``-p`` items, after the study's own ``-p``.
+    """
+
+    name: str
+    variant: str
+    hyperparams: tuple[str, ...] = ()
 
 
-def train_command(task: str, variant: str, seed: int, args: argparse.Namespace) -> list[str]:
-    """The ``vmbrl3 train --resume`` command of one run."""
-    cmd = [sys.executable, "-m", "vmbrl3_sb3.app.cli", "train", "--env", task, "--variant", variant,
+def parse_arm(item: str) -> Arm:
+    """``NAME=VARIANT[:key=value,...]`` -> :class:`Arm`; a ValueError says what is wrong and how to write it."""
+    name, sep, rest = item.partition("=")
+    variant, _, params = rest.partition(":")
+    example = "e.g. --arms vmbrl3_fixed=vmbrl3:finetune_encoder=false scratch=scratch"
+    if not sep or not name or not variant:
+        raise ValueError(f"--arms {item!r}: expected NAME=VARIANT[:key=value,...], {example}")
+    if not ARM_NAME.fullmatch(name) or re.search(r"_s\d+$", name):
+        raise ValueError(f"--arms {item!r}: the name {name!r} must be letters, digits, '.', '-' and single '_' "
+                         "between them, not ending in _s<digits> (it names run folders <task>_<name>_s<seed>)")
+    if variant not in VARIANTS:
+        nearest = difflib.get_close_matches(variant, VARIANTS, n=1)
+        hint = f" (did you mean {nearest[0]}?)" if nearest else ""
+        raise ValueError(f"--arms {item!r}: unknown variant {variant!r}{hint}; one of {', '.join(VARIANTS)}")
+    items = tuple(p.strip() for p in params.split(",")) if params else ()
+    if any(not p for p in items):
+        raise ValueError(f"--arms {item!r}: an empty key=value item; separate them with single commas, {example}")
+    return Arm(name, variant, items)
+
+
+def study_arms(args: argparse.Namespace) -> list[Arm]:
+    """The arms of the study: ``--arms``, or each of ``--variants`` as an arm of its name."""
+    if args.arms is not None:
+        return [parse_arm(item) for item in args.arms]
+    return [Arm(variant, variant) for variant in args.variants]
+
+
+def planned_runs(tasks: list[str], arms: list[str], seeds: list[int]) -> list[tuple[str, str, int]]:
+    """(task, arm, seed) of every run, seed-major: every arm of a seed before the next seed."""
+    return [(task, arm, seed) for seed in seeds for task in tasks for arm in arms]
+
+
+def train_command(task: str, arm: str, seed: int, args: argparse.Namespace) -> list[str]:
+    """The ``vmbrl3 train --resume`` command of one run of the arm named ``arm`` (of ``args.arm_table``).
+
+    An arm named as its variant trains in ``vmbrl3 train``'s own folder name (``<task>_<variant>_s<seed>``, as
+    before arms existed, so such runs resume as they were); another arm names its folder (``--run-name``).
+    """
+    spec = args.arm_table[arm]
+    cmd = [sys.executable, "-m", "vmbrl3_sb3.app.cli", "train", "--env", task, "--variant", spec.variant,
            "--seed", str(seed),
            "--size", args.size, "--steps", str(args.steps), "--log-dir", str(Path(args.runs_dir).resolve()),
            "--eval-freq", str(args.eval_freq), "--eval-episodes", str(args.eval_episodes),
            "--checkpoint-freq", str(args.eval_freq), "--device", "cpu", "--no-progress"]
     if args.pretrained is not None:
         cmd += ["--pretrained", args.pretrained]
-    for item in args.hyperparams:
+    for item in (*args.hyperparams, *spec.hyperparams):
         cmd += ["-p", item]
+    if spec.name != spec.variant:
+        cmd += ["--run-name", run_name(task, spec.name, seed)]
     return [*cmd, "--resume"]
 
 
 def study_plan(args: argparse.Namespace) -> list[PlannedRun]:
     """The runs of the study, in :func:`planned_runs` order, each with its folder and :func:`train_command`."""
     runs_dir = Path(args.runs_dir)
-    return [PlannedRun(task, variant, seed, runs_dir / run_name(task, variant, seed),
-                       train_command(task, variant, seed, args))
-            for task, variant, seed in planned_runs(args.tasks, args.variants, args.seeds)]
+    return [PlannedRun(task, args.arm_table[arm].variant, seed, runs_dir / run_name(task, arm, seed),
+                       train_command(task, arm, seed, args), arm=arm)
+            for task, arm, seed in planned_runs(args.tasks, list(args.arm_table), args.seeds)]
+
+
+def arm_of(folder: Path, config: dict[str, Any]) -> str:
+    """The arm of a run folder: the ``<arm>`` of its name ``<task>_<arm>_s<seed>``, else its config's variant."""
+    suffix = f"_s{int(config['seed'])}"
+    prefix = run_name(str(config["env"]), "", int(config["seed"]))[:-len(suffix)]  # "<task>_"
+    name = folder.name
+    if name.startswith(prefix) and name.endswith(suffix) and len(name) > len(prefix) + len(suffix):
+        return name[len(prefix):-len(suffix)]
+    return str(config["variant"])
 
 
 # ------------------------------------------------------------------------------------------ aggregation
@@ -153,10 +218,11 @@ def pace(invocations: list[dict[str, Any]], steps: int) -> list[dict[str, Any]]:
     return rows
 
 
-def _run_statuses(runs_dir: Path, plan: list[tuple[str, str, int]], steps: int,
-                  ledger: dict[str, Any]) -> tuple[list[dict[str, Any]], dict[str, Path]]:
-    """Per-run status of the plan and of every other run folder found; also the folders that have a config."""
-    found: dict[str, Path] = {}
+def _run_statuses(runs_dir: Path, plan: list[tuple[str, str, int]], steps: int, ledger: dict[str, Any],
+                  arm_table: dict[str, Arm]) -> tuple[list[dict[str, Any]], dict[str, tuple[Path, str]]]:
+    """Per-run status of the plan (task, arm, seed) and of every other run folder found; also the folders that
+    have a config, each with its arm (:func:`arm_of`)."""
+    found: dict[str, tuple[Path, str]] = {}
     configs: dict[str, dict[str, Any]] = {}
     if runs_dir.is_dir():
         for folder in sorted(runs_dir.iterdir()):
@@ -165,16 +231,16 @@ def _run_statuses(runs_dir: Path, plan: list[tuple[str, str, int]], steps: int,
                     configs[folder.name] = Run(folder).config()
                 except (OSError, ValueError):
                     continue
-                found[folder.name] = folder
-    rows: list[tuple[str, str, int, int]] = [(t, v, s, steps) for t, v, s in plan]
-    names = {run_name(t, v, s) for t, v, s in plan}
+                found[folder.name] = (folder, arm_of(folder, configs[folder.name]))
+    rows = [(t, a, arm_table[a].variant, s, steps) for t, a, s in plan]
+    names = {run_name(t, a, s) for t, a, s in plan}
     for name, config in configs.items():
         if name not in names:
-            rows.append((str(config["env"]), str(config["variant"]), int(config["seed"]),
+            rows.append((str(config["env"]), found[name][1], str(config["variant"]), int(config["seed"]),
                          int(config.get("settings", {}).get("steps", 0))))
     statuses = []
-    for task, variant, seed, target in rows:
-        name = run_name(task, variant, seed)
+    for task, arm, variant, seed, target in rows:
+        name = run_name(task, arm, seed)
         run_dir = runs_dir / name
         invocations = ledger["runs"].get(name, {}).get("invocations", [])
         last = invocations[-1] if invocations else {}
@@ -190,7 +256,7 @@ def _run_statuses(runs_dir: Path, plan: list[tuple[str, str, int]], steps: int,
         else:
             status = "not started"
         statuses.append({
-            "run": name, "task": task, "variant": variant, "seed": seed, "run_dir": str(run_dir),
+            "run": name, "task": task, "arm": arm, "variant": variant, "seed": seed, "run_dir": str(run_dir),
             "log": str(runs_dir / LOGS / f"{name}.log") if invocations else None,
             "status": status, "complete": complete, "steps_done": steps_done(run_dir), "steps_target": target,
             "wall_seconds": round(sum(i["wall_seconds"] for i in invocations), 1) if invocations else None,
@@ -259,17 +325,18 @@ def separate_from(curve: dict[str, list[float]], other: dict[str, list[float]]) 
 
 
 def _task_summary(variants: dict[str, list[Curve]], complete: dict[tuple[str, int], bool], steps: dict[str, int],
-                  variant_order: list[str], action_repeat: int) -> dict[str, Any]:
-    """One task's curves of one metric: each variant's summary, the scratch target, frames to it, the ratios."""
+                  variant_order: list[str], action_repeat: int, target_arm: str = TARGET_VARIANT) -> dict[str, Any]:
+    """One task's curves of one metric: each arm's summary (``variants``: by arm), the target arm's final score
+    as the target, frames to it, the ratios."""
     order = {v: i for i, v in enumerate(variant_order)}
     ordered = sorted(variants.items(), key=lambda kv: (order.get(kv[0], len(order)), kv[0]))
     summaries = {v: _variant_summary(sorted(runs, key=lambda c: c.seed), complete, steps.get(v, 0) * action_repeat)
                  for v, runs in ordered}
-    scratch = summaries.get(TARGET_VARIANT)
+    scratch = summaries.get(target_arm)
     target = None
     if scratch is not None:
         seeds = len(scratch["seeds"])
-        target = {"variant": TARGET_VARIANT, "score": scratch["final_score_mean"], "frames": scratch["final_frames"],
+        target = {"variant": target_arm, "score": scratch["final_score_mean"], "frames": scratch["final_frames"],
                   "seeds": seeds, "complete": scratch["seeds_complete"] == seeds}
         for summary in summaries.values():
             curve = summary["curve"]
@@ -290,32 +357,38 @@ def _task_summary(variants: dict[str, list[Curve]], complete: dict[tuple[str, in
 
 
 def summarize_tasks(curves: list[Curve], statuses: list[dict[str, Any]], variant_order: list[str],
-                    return_curves: Sequence[Curve] = ()) -> dict[str, dict[str, Any]]:
+                    return_curves: Sequence[Curve] = (), target: str = TARGET_VARIANT) -> dict[str, dict[str, Any]]:
     """Per task: each variant's mean curve and final scores, the scratch target, frames to it and the ratios, of
     ``curves``' metric; where that is the success rate, the same of the return (``return_curves``) under
-    ``"return"``, since a success rate that stays 0 for every variant says nothing about which learns faster."""
+    ``"return"``, since a success rate that stays 0 for every variant says nothing about which learns faster.
+
+    The curves are grouped by their ``variant`` field, which holds the arm (:func:`_load_curves`); ``target`` is the
+    arm whose final mean score is the target.
+    """
     returns = group_curves(return_curves)
     tasks: dict[str, dict[str, Any]] = {}
     for task, variants in group_curves(curves).items():
-        complete = {(s["variant"], s["seed"]): s["complete"] for s in statuses if s["task"] == task}
-        steps = {s["variant"]: s["steps_target"] for s in statuses if s["task"] == task}
+        complete = {(s.get("arm", s["variant"]), s["seed"]): s["complete"] for s in statuses if s["task"] == task}
+        steps = {s.get("arm", s["variant"]): s["steps_target"] for s in statuses if s["task"] == task}
         any_run = next(iter(variants.values()))[0]
         action_repeat = int(Run(any_run.run_dir).config().get("action_repeat", 1))
         tasks[task] = {"action_repeat": action_repeat,
-                       **_task_summary(variants, complete, steps, variant_order, action_repeat)}
+                       **_task_summary(variants, complete, steps, variant_order, action_repeat, target)}
         if any_run.metric != "return" and task in returns:
-            tasks[task]["return"] = _task_summary(returns[task], complete, steps, variant_order, action_repeat)
+            tasks[task]["return"] = _task_summary(returns[task], complete, steps, variant_order, action_repeat,
+                                                  target)
     return tasks
 
 
-def _load_curves(found: dict[str, Path]) -> tuple[list[Curve], list[Curve]]:
-    """Each run's curve of its main metric, and, for the runs whose main metric is not the return, of the return."""
+def _load_curves(found: dict[str, tuple[Path, str]]) -> tuple[list[Curve], list[Curve]]:
+    """Each run's curve of its main metric, and, for the runs whose main metric is not the return, of the return;
+    each labelled by its arm (in ``Curve.variant``, which the grouping and the figure's legend read)."""
     curves, returns = [], []
-    for folder in found.values():
+    for folder, arm in found.values():
         try:
-            curve = load_curve(folder)
+            curve = dataclasses.replace(load_curve(folder), variant=arm)
             if curve.metric != "return":
-                returns.append(load_curve(folder, metric="return"))
+                returns.append(dataclasses.replace(load_curve(folder, metric="return"), variant=arm))
         except (OSError, ValueError, KeyError):
             continue  # no evaluation yet
         curves.append(curve)
@@ -328,7 +401,7 @@ def _return_panels(returns: list[Curve]) -> list[Curve]:
 
 
 def write_png(curves: list[Curve], tasks: dict[str, dict[str, Any]], path: Path,
-              returns: Sequence[Curve] = ()) -> Path | None:
+              returns: Sequence[Curve] = (), target: str = TARGET_VARIANT) -> Path | None:
     """The curves (plotting.figure), then the ``returns`` in panels of their own, with each panel's target as a
     dashed line; None without curves."""
     from vmbrl3_sb3.common.io import atomic_write_bytes
@@ -341,7 +414,7 @@ def write_png(curves: list[Curve], tasks: dict[str, dict[str, Any]], path: Path,
         task = targets.get(ax.get_title())
         if task is None or task["target"] is None:
             continue
-        ax.axhline(task["target"]["score"], color="0.4", linestyle="--", linewidth=1, label="target: scratch final")
+        ax.axhline(task["target"]["score"], color="0.4", linestyle="--", linewidth=1, label=f"target: {target} final")
         ax.legend(loc="best", fontsize="small")
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png")
@@ -349,7 +422,7 @@ def write_png(curves: list[Curve], tasks: dict[str, dict[str, Any]], path: Path,
 
 
 def summary_line(report: dict[str, Any]) -> str:
-    """One line: runs complete, and per task the target and each variant's frames to it (ratio)."""
+    """One line: runs complete, and per task the target and each arm's frames to it (ratio)."""
     status = report["status"]
     parts = [f"sample_efficiency: {status['complete']}/{status['total']} runs complete "
              f"({report['budget']['steps']} steps, {report['budget']['size']})"]
@@ -363,13 +436,14 @@ def summary_line(report: dict[str, Any]) -> str:
 def _metric_line(task: str, summary: dict[str, Any]) -> str:
     target = summary["target"]
     if target is None:
-        return f"{task}: no scratch run, no target"
+        return f"{task}: no target run"
     items = []
+    target_arm = target["variant"]
     for variant, v in summary["variants"].items():
         reach = "never" if v["frames_to_target"] is None else f"{v['frames_to_target']:.0f} frames"
         ratio = "" if v["sample_efficiency_ratio"] is None else f" (ratio {v['sample_efficiency_ratio']:.2f})"
-        if variant != TARGET_VARIANT and v["separate_from_target_at"] == []:
-            ratio += f", 95% bands overlap {TARGET_VARIANT}'s everywhere"
+        if variant != target_arm and v["separate_from_target_at"] == []:
+            ratio += f", 95% bands overlap {target_arm}'s everywhere"
         items.append(f"{variant} final {v['final_score_mean']:.3g}, target at {reach}{ratio}")
     trivial = " [trivial target]" if summary["target_trivial"] else ""
     return f"{task} {summary['metric']}: target {target['score']:.3g}{trivial}; " + "; ".join(items)
@@ -380,10 +454,10 @@ def aggregate(args: argparse.Namespace,
     """Status of every run, the per-task summaries of the run folders' evaluations, and their curves (the main
     metric's, and the return's where that is another)."""
     runs_dir = Path(args.runs_dir)
-    plan = planned_runs(args.tasks, args.variants, args.seeds)
-    statuses, found = _run_statuses(runs_dir, plan, args.steps, ledger)
+    plan = planned_runs(args.tasks, list(args.arm_table), args.seeds)
+    statuses, found = _run_statuses(runs_dir, plan, args.steps, ledger, args.arm_table)
     curves, returns = _load_curves(found)
-    tasks = summarize_tasks(curves, statuses, list(args.variants), returns)
+    tasks = summarize_tasks(curves, statuses, list(args.arm_table), returns, args.target)
     counts = {key: sum(s["status"] == key for s in statuses) for key in ("complete", "partial", "failed")}
     counts["not_started"] = sum(s["status"] == "not started" for s in statuses)
     walls = [s["wall_seconds"] for s in statuses if s["wall_seconds"] is not None]
@@ -407,23 +481,27 @@ def write_report(args: argparse.Namespace, command: str, machine: dict[str, Any]
         "it, and the sample-efficiency ratio = scratch's frames to target / the variant's (> 1: fewer frames); "
         "separate_from_target_at: the frames where a variant's 95% band and scratch's do not overlap (empty: the "
         "difference is within the spread over seeds); final_train: the last logged training metrics, mean over "
-        "seeds",
+        "seeds; with --arms, \"variants\" holds the arms (settings.arms: each arm's variant and -p items) and "
+        "the target is settings.target's",
         "machine": machine,
         "budget": {"steps": args.steps, "frames": frames, "eval_freq_steps": args.eval_freq,
                    "eval_every_frames": {t: args.eval_freq * s["action_repeat"] for t, s in parts["tasks"].items()},
                    "eval_episodes": args.eval_episodes, "checkpoint_freq_steps": args.eval_freq, "size": args.size,
                    "device": "cpu", "threads": args.threads, "why": BUDGET_WHY, "note": BUDGET_NOTE},
-        "settings": {"tasks": args.tasks, "variants": args.variants, "seeds": args.seeds,
+        "settings": {"tasks": args.tasks, "variants": list(args.arm_table), "seeds": args.seeds,
+                     "arms": {a.name: {"variant": a.variant, "hyperparams": list(a.hyperparams)}
+                              for a in args.arm_table.values()},
+                     "target": args.target,
                      "pretrained": args.pretrained or "the zoo's default (zoo_configs/vmbrl3.yml)",
                      "hyperparams": args.hyperparams, "runs_dir": str(args.runs_dir),
-                     "time_limit_minutes": args.time_limit, "order": "seed-major: for seed, for task, for variant"},
+                     "time_limit_minutes": args.time_limit, "order": "seed-major: for seed, for task, for arm"},
         "final": final,
         **parts,
         "sessions": ledger["sessions"],
     }
     report["summary"] = summary_line(report)
     write_json(out, report)
-    write_png(curves, parts["tasks"], out.with_suffix(".png"), returns)
+    write_png(curves, parts["tasks"], out.with_suffix(".png"), returns, args.target)
     return report
 
 
@@ -445,8 +523,10 @@ def _check_tasks(parser: argparse.ArgumentParser, tasks: list[str]) -> None:
                          f"package.module:EnvClass){hint}")
 
 
-def _check_hyperparams(parser: argparse.ArgumentParser, items: list[str]) -> None:
-    if not items:
+def _check_hyperparams(parser: argparse.ArgumentParser, items: list[str], arms: Sequence[Arm] = ()) -> None:
+    """The study's ``-p`` items and each arm's, checked against the agent's signature; none may set what the
+    study sets (variant, size, pretrained), nor an arm a key the study's ``-p`` sets."""
+    if not items and not any(arm.hyperparams for arm in arms):
         return
     from vmbrl3_sb3.app.hyperparams import parse_hyperparams
 
@@ -454,9 +534,20 @@ def _check_hyperparams(parser: argparse.ArgumentParser, items: list[str]) -> Non
         parsed = parse_hyperparams(items)
     except ValueError as err:
         parser.error(str(err))
-    for key in ("variant", "size", "pretrained"):
+    for key in SET_BY_THE_STUDY:
         if key in parsed:
             parser.error(f"-p {key}=...: set by --{'variants' if key == 'variant' else key} of this script")
+    for arm in arms:
+        try:
+            own = parse_hyperparams(arm.hyperparams)
+        except ValueError as err:
+            parser.error(f"--arms {arm.name}: {err}")
+        for key in own:
+            if key in SET_BY_THE_STUDY:
+                parser.error(f"--arms {arm.name}: {key}=... is set by "
+                             f"{'the arm (NAME=VARIANT)' if key == 'variant' else f'--{key}'}, not by an arm's items")
+            if key in parsed:
+                parser.error(f"--arms {arm.name}: {key} is set for every arm by -p {key}=...; give it in one place")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -467,8 +558,16 @@ def build_parser() -> argparse.ArgumentParser:
     a("--tasks", nargs="+", default=list(DEFAULT_TASKS), metavar="ENV_ID",
       help=f"env ids of vmbrl3 train (default: {' '.join(DEFAULT_TASKS)}; drawer-open is held out of "
       "pre-training)")
-    a("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS, metavar="VARIANT",
-      help=f"from {', '.join(VARIANTS)}; scratch is needed (its final score is the target) (default: all)")
+    arms = parser.add_mutually_exclusive_group()
+    arms.add_argument("--variants", nargs="+", default=None, choices=VARIANTS, metavar="VARIANT",
+                      help=f"from {', '.join(VARIANTS)}, each an arm of its name; the target arm (scratch) is needed "
+                      "(its final score is the target) (default: all)")
+    arms.add_argument("--arms", nargs="+", default=None, metavar="NAME=VARIANT[:key=value,...]",
+                      help="named arms, each a variant and -p items of vmbrl3 train (YAML values, comma-separated), "
+                      "its runs in <task>_<NAME>_s<seed>, e.g. --arms vmbrl3_fixed=vmbrl3:finetune_encoder=false "
+                      "scratch=scratch")
+    a("--target", default=TARGET_VARIANT, metavar="ARM",
+      help=f"the arm whose final mean score is the target of the ratios (default {TARGET_VARIANT})")
     a("--seeds", nargs="+", type=int, default=[0, 1, 2], help="default: 0 1 2")
     a("--steps", type=int, default=DEFAULT_STEPS,
       help=f"agent steps per run (default {DEFAULT_STEPS}: 2x that in frames at action repeat 2; ~2 h a run of "
@@ -501,11 +600,21 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     """Parsed and checked arguments (``parser.error`` on bad input)."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    for flag, values in (("--tasks", args.tasks), ("--variants", args.variants), ("--seeds", args.seeds)):
+    if args.arms is None and args.variants is None:
+        args.variants = list(VARIANTS)
+    try:
+        arms = study_arms(args)
+    except ValueError as err:
+        parser.error(str(err))
+    names = [arm.name for arm in arms]
+    flag = "--arms" if args.arms is not None else "--variants"
+    for option, values in (("--tasks", args.tasks), (flag, names), ("--seeds", args.seeds)):
         if len(set(values)) != len(values):
-            parser.error(f"{flag}: duplicate values in {' '.join(map(str, values))}")
-    if TARGET_VARIANT not in args.variants:
-        parser.error(f"--variants must include {TARGET_VARIANT}: its final score is the target of the ratio")
+            parser.error(f"{option}: duplicate values in {' '.join(map(str, values))}")
+    if args.target not in names:
+        parser.error(f"{flag} must include {args.target}: its final score is the target of the ratio "
+                     f"(--target {args.target}; the arms: {', '.join(names)})")
+    args.arm_table = {arm.name: arm for arm in arms}
     if any(seed < 0 for seed in args.seeds):
         parser.error("--seeds must be >= 0")
     if args.steps <= 0:
@@ -527,7 +636,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
             parser.error(f"--aggregate-only: --runs-dir {args.runs_dir} does not exist")
         return args
     _check_tasks(parser, args.tasks)
-    _check_hyperparams(parser, args.hyperparams)
+    _check_hyperparams(parser, args.hyperparams, arms)
     return args
 
 

@@ -71,6 +71,8 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     a("--log-dir", default=from_cfg,
       help="runs go to LOG_DIR/<env>_<variant>_s<seed>/, another run of the same flags to ..._2/, ..._3/ "
       f"(default {D.log_dir})")
+    a("--run-name", default=from_cfg, metavar="NAME",
+      help="the run folder's name under LOG_DIR instead of <env>_<variant>_s<seed> (a study's arm, e.g.)")
     a("--tensorboard-log", default=from_cfg, metavar="DIR",
       help="write the tensorboard events to DIR/<run folder name>/ (default: the run folder)")
     a("--eval-freq", type=int, default=from_cfg, help=f"evaluate every F env steps, 0: never (default {D.eval_freq})")

@@ -37,6 +37,7 @@ class TrainConfig:
     device: str = "auto"
     tensorboard_log: str | None = None
     hyperparams: dict[str, Any] = field(default_factory=dict)
+    run_name: str | None = None
 
     def __post_init__(self) -> None:
         for key in _INTS:
@@ -61,6 +62,10 @@ class TrainConfig:
         for key in ("eval_freq", "checkpoint_freq"):
             if getattr(config, key) < 0:
                 raise ValueError(f"--{key.replace('_', '-')} must be 0 (off) or positive, got {getattr(config, key)}")
+        if config.run_name is not None and (not config.run_name.strip(".") or Path(config.run_name).name
+                                            != config.run_name):
+            raise ValueError(f"--run-name {config.run_name!r}: a folder name, without '/' (e.g. --run-name "
+                             "cheetah_fixed_s0)")
         return config
 
     @classmethod

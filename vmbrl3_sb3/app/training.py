@@ -196,7 +196,8 @@ def locate_run(options: dict[str, Any], resume: str | bool | None) -> tuple[Run,
     """The run these options (or ``resume``, a run folder) name, and what was planned from the options to name it
     (None for ``resume`` a folder); the run's config is checked when it exists.
 
-    Without ``resume``, a run of flags whose run folder exists starts in the next numbered one (``..._2``).
+    The folder is ``LOG_DIR/<env>_<variant>_s<seed>``, or ``LOG_DIR/<run_name>`` when the options name it. Without
+    ``resume``, a run of flags whose run folder exists starts in the next numbered one (``..._2``).
     """
     if isinstance(resume, str):
         run = Run(Path(resume))
@@ -204,7 +205,7 @@ def locate_run(options: dict[str, Any], resume: str | bool | None) -> tuple[Run,
         return run, None
     settings = TrainConfig.from_options(options)
     planned = Planned(settings, agent_arguments(settings.env, settings))
-    name = run_name(settings.env, planned.agent.get("variant", "vmbrl3"), settings.seed)
+    name = settings.run_name or run_name(settings.env, planned.agent.get("variant", "vmbrl3"), settings.seed)
     run = Run(Path(settings.log_dir) / name)
     if not run.exists():
         return run, planned
