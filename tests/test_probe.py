@@ -9,6 +9,8 @@ from benchmarks import probe
 from benchmarks.transfer import episodes, fill
 from vmbrl3_sb3.pretraining.collect import collect_dmc
 
+pytestmark = pytest.mark.slow  # a benchmark
+
 TASK = "DMC-cheetah-run"
 
 

@@ -1,0 +1,99 @@
+"""Open-loop prediction of a pre-trained checkpoint against copying the last frame, per data source.
+
+``vmbrl3 pretrain`` validates one sampled 15-step rollout of the task-agnostic prior. A sample of a
+stochastic model is not its best point prediction: its squared error carries the prior's spread twice over
+(the sample's and the future's). This benchmark reports, on the pre-training run's own validation rollouts
+(the same split: ``--val-fraction`` and ``--seed`` of the run), the token-space MSE of 15 steps after 5
+context frames for: a sample of the prior (averaged over ``--samples`` samples), the prior's mode, the mean
+of the samples (the model's predictive mean), and copying the last context frame, per data source (the top
+folder of ``--data``: e.g. DMC random-action videos, Meta-world experts)::
+
+    OMP_NUM_THREADS=1 python -m benchmarks.open_loop --checkpoint CKPT --data DATA \
+        --out benchmarks/results/open_loop.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from benchmarks.common import command_line, git_commit, machine_info, write_json
+from vmbrl3_sb3.agent.world_model import TaskAgnosticModel
+from vmbrl3_sb3.common.checkpoint import load_pretrained
+from vmbrl3_sb3.common.presets import get_preset
+from vmbrl3_sb3.nets import make_encoder
+from vmbrl3_sb3.pretraining.data import SequenceDataset, VideoFolder
+
+CONTEXT, HORIZON = 5, 15
+
+
+@torch.no_grad()
+def errors(model: TaskAgnosticModel, tokens: torch.Tensor, samples: int) -> dict[str, float]:
+    """Token MSE of each point prediction on windows (B, CONTEXT + HORIZON, L, D)."""
+    target = tokens[:, CONTEXT:]
+    draws = torch.stack([model.open_loop(tokens, CONTEXT) for _ in range(samples)])
+    mode = model.open_loop(tokens, CONTEXT, deterministic=True)
+    copy = tokens[:, CONTEXT - 1 : CONTEXT]
+    return {
+        "sample": (draws - target).pow(2).mean().item(),  # the average over the samples
+        "mode": (mode - target).pow(2).mean().item(),
+        f"mean_of_{samples}": (draws.mean(0) - target).pow(2).mean().item(),
+        "copy_last": (copy - target).pow(2).mean().item(),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    a = parser.add_argument
+    a("--checkpoint", required=True, help="a stage-1+2 checkpoint (vmbrl3 pretrain)")
+    a("--data", required=True, help="the folder it was pre-trained on")
+    a("--val-fraction", type=float, default=0.05, help="the pre-training run's --val-fraction")
+    a("--seed", type=int, default=0, help="the pre-training run's --seed (it fixes the validation split)")
+    a("--windows", type=int, default=64, help="validation windows per source")
+    a("--samples", type=int, default=8, help="prior samples averaged into the predictive mean")
+    a("--out", type=Path, required=True, help="the JSON report")
+    args = parser.parse_args()
+    start = time.perf_counter()
+    ckpt = load_pretrained(args.checkpoint)
+    preset = get_preset(ckpt.config["size"])
+    encoder = make_encoder(ckpt.config["encoder"], preset)
+    encoder.load_state_dict(ckpt.encoder)
+    model = TaskAgnosticModel(encoder.num_tokens, encoder.token_dim, preset)
+    model.load_state_dict(ckpt.task_agnostic)
+    encoder.eval(), model.eval()
+    folder = VideoFolder(args.data)
+    _, val = folder.split(args.val_fraction, args.seed)
+    sources: dict[str, list[int]] = {}
+    for index in val:
+        source = folder.videos[index].path.relative_to(folder.root).parts[0]
+        sources.setdefault(source, []).append(index)
+    torch.manual_seed(0)
+    results: dict[str, Any] = {}
+    for source, ids in sorted(sources.items()):
+        windows = SequenceDataset(folder, CONTEXT + HORIZON, ids)
+        picks = np.random.default_rng(0).choice(len(windows), min(args.windows, len(windows)), replace=False)
+        frames = torch.stack([windows[int(i)] for i in np.sort(picks)])
+        tokens = torch.cat([encoder.features(chunk) for chunk in frames.split(8)])
+        results[source] = {"windows": len(picks), "videos": len(ids), **errors(model, tokens, args.samples)}
+        print(source, {k: round(v, 5) if isinstance(v, float) else v for k, v in results[source].items()})
+    write_json(args.out, {
+        "benchmark": "open_loop",
+        "command": command_line(),
+        "commit": git_commit(),
+        "description": __doc__.split("\n\n")[1].replace("\n", " "),
+        "machine": machine_info(),
+        "checkpoint": str(args.checkpoint),
+        "checkpoint_stages": ckpt.info.get("stages", {}).get("2", {}).get("steps"),
+        "context": CONTEXT, "horizon": HORIZON,
+        "seconds": round(time.perf_counter() - start, 1),
+        "results": results,
+    })
+
+
+if __name__ == "__main__":
+    main()
