@@ -39,7 +39,7 @@ import torch
 
 import wrappers
 from benchmarks.common import StealMeter, command_line, git_commit, machine_info, write_json
-from benchmarks.transfer import collect, episodes, evaluate, fill
+from benchmarks.transfer import collect, episodes, evaluate, fill, fine_tune
 from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer
 from vmbrl3_sb3.common.io import atomic_write_bytes
@@ -184,16 +184,12 @@ def run(task: str, setting: str, seed: int, data: dict[str, Any], args: argparse
         start = time.perf_counter()
         agent.warm_up_encoder()
         warm_up_seconds = time.perf_counter() - start
-    evals, done, seconds, metrics = [], 0, 0.0, {}
-    for k in sorted(set(args.evals)):
-        start = time.perf_counter()
-        for _ in range(k - done):
-            metrics, _ = agent.update_world_model(agent.replay_buffer.sample(args.batch_size, args.batch_length))
-        seconds += time.perf_counter() - start
-        done = k
+    evals, k, seconds = [], 0, 0.0
+    for k, metrics, seconds in fine_tune(agent, args.evals, args.batch_size, args.batch_length):
         tokens = representations(agent, data["test"][0])["tokens"]
         result = {
             "updates": k,
+            "update_seconds": seconds,
             **probe(agent, task, data["probe_train"], data["test"]),
             **evaluate(agent, data["windows"], args.context, mean_reward),
             "token_drift": float(np.linalg.norm(tokens - reference) / np.linalg.norm(reference)),
@@ -207,7 +203,7 @@ def run(task: str, setting: str, seed: int, data: dict[str, Any], args: argparse
               + f" reward_mse {result['reward_mse']:.3g} drift {result['token_drift']:.3f}", flush=True)
     agent.env.close()
     return {"task": task, "setting": setting, "seed": seed, "arguments": {k: str(v) for k, v in kwargs.items()},
-            "evals": evals, "update_seconds": seconds / max(1, done), "warm_up_seconds": warm_up_seconds}
+            "evals": evals, "update_seconds": seconds / max(1, k), "warm_up_seconds": warm_up_seconds}
 
 
 def datasets(task: str, root: Path) -> list[Path]:

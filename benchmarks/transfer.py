@@ -36,6 +36,7 @@ import json
 import statistics
 import time
 import zlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -136,6 +137,21 @@ def evaluate(agent: VMBRL3, batch: SequenceBatch, context: int, mean_reward: flo
     }
 
 
+def fine_tune(
+    agent: VMBRL3, ks: list[int], batch_size: int, batch_length: int
+) -> Iterator[tuple[int, dict[str, float], float]]:
+    """Update ``agent``'s encoder and world model on its replay buffer up to each K of ``ks`` in turn, as during
+    RL; yields (K, the last update's metrics, seconds spent updating so far)."""
+    done, seconds, metrics = 0, 0.0, {}
+    for k in sorted(set(ks)):
+        start = time.perf_counter()
+        for _ in range(k - done):
+            metrics, _ = agent.update_world_model(agent.replay_buffer.sample(batch_size, batch_length))
+        seconds += time.perf_counter() - start
+        done = k
+        yield k, metrics, seconds
+
+
 def run(
     task: str,
     encoder: str,
@@ -155,14 +171,9 @@ def run(
     fill(agent.replay_buffer, train)
     mean_reward = float(np.mean(np.concatenate([e["rewards"] for e in train])))
     context = args.context
-    evals, done, seconds = [], 0, 0.0
-    for k in sorted(set(args.evals)):
-        start = time.perf_counter()
-        for _ in range(k - done):
-            metrics, _ = agent.update_world_model(agent.replay_buffer.sample(args.batch_size, args.batch_length))
-        seconds += time.perf_counter() - start
-        done = k
-        result = {"updates": k, **evaluate(agent, held_out, context, mean_reward)}
+    evals, k, seconds = [], 0, 0.0
+    for k, metrics, seconds in fine_tune(agent, args.evals, args.batch_size, args.batch_length):
+        result = {"updates": k, "update_seconds": seconds, **evaluate(agent, held_out, context, mean_reward)}
         if k:
             result.update(train_rep_loss=metrics["rep_loss"], train_reward_loss=metrics["reward_loss"])
         evals.append(result)
@@ -170,7 +181,7 @@ def run(
               + " ".join(f"{m} {result[m]:.4g}" for m in METRICS), flush=True)
     agent.env.close()
     return {"task": task, "encoder": encoder, "variant": variant, "seed": seed, "pretrained": pretrained,
-            "autocast": args.autocast, "evals": evals, "update_seconds": seconds / max(1, done)}
+            "autocast": args.autocast, "evals": evals, "update_seconds": seconds / max(1, k)}
 
 
 # ------------------------------------------------------------------------------------------------ report
