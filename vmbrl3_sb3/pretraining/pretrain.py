@@ -647,10 +647,14 @@ def resolve_config(cfg: PretrainConfig) -> PretrainConfig:
 def pretrain(config: PretrainConfig) -> Path | None:
     """Run (or resume) pre-training; returns the written checkpoint, or None when stopped before the end."""
     trainer = Pretrainer(resolve_config(config))
+    distributed = trainer.dist.world > 1
     try:
-        return trainer.run()
+        out = trainer.run()
+        if distributed:  # every rank leaves together: rank 0 may still be writing the checkpoint
+            dist.barrier()
+        return out
     finally:
-        if trainer.dist.world > 1 and dist.is_initialized():
+        if distributed and dist.is_initialized():
             dist.destroy_process_group()
 
 
