@@ -33,15 +33,13 @@ import zlib
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch
 
 import wrappers
 from benchmarks.common import StealMeter, command_line, git_commit, machine_info, write_json
-from benchmarks.transfer import collect, episodes, evaluate, fill, fine_tune
+from benchmarks.transfer import collect, episodes, evaluate, fill, fine_tune, held_out_windows
 from vmbrl3_sb3 import VMBRL3
-from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer
 from vmbrl3_sb3.common.io import atomic_write_bytes
 from vmbrl3_sb3.pretraining.collect import collect_dmc
 
@@ -221,15 +219,9 @@ def load_data(task: str, args: argparse.Namespace) -> dict[str, Any]:
     train, test = episodes(datasets(task, args.work), args.held_out)
     for episode in (*train, *test):
         episode["states"] = replay_states(task, episode)
-    env = wrappers.make(task)
-    obs_space = gym.spaces.Box(0, 255, env.observation_space.shape[::-1], np.uint8)  # channel-first
-    buffer = SequenceReplayBuffer(sum(len(e["actions"]) + 1 for e in test), obs_space, env.action_space,
-                                  device="cpu", seed=0)
-    env.close()
-    fill(buffer, test)
     picks = np.random.default_rng(0).permutation(len(train))[: args.probe_episodes]
     return {"train": train, "test": test, "probe_train": [train[i] for i in sorted(picks)],
-            "windows": buffer.sample(args.windows, args.context + 15)}
+            "windows": held_out_windows(task, test, args.windows, args.context + 15)}
 
 
 # ------------------------------------------------------------------------------------------------ report

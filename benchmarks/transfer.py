@@ -111,6 +111,17 @@ def fill(buffer: SequenceReplayBuffer, data: list[dict[str, np.ndarray]]) -> Non
                        [{"TimeLimit.truncated": last}])
 
 
+def held_out_windows(task: str, test: list[dict[str, np.ndarray]], windows: int, length: int) -> SequenceBatch:
+    """``windows`` fixed windows of ``length`` frames from the held-out episodes (seed 0: the same every run)."""
+    env = wrappers.make(task)
+    obs_space = gym.spaces.Box(0, 255, env.observation_space.shape[::-1], np.uint8)  # channel-first
+    buffer = SequenceReplayBuffer(sum(len(e["actions"]) + 1 for e in test), obs_space, env.action_space,
+                                  device="cpu", seed=0)
+    env.close()
+    fill(buffer, test)
+    return buffer.sample(windows, length)
+
+
 # ----------------------------------------------------------------------------------------------- one run
 
 
@@ -302,13 +313,7 @@ def main() -> None:
     with StealMeter() as steal:
         for task in args.tasks:
             train, test = episodes(collect(task, args.work), args.held_out)
-            env = wrappers.make(task)
-            obs_space = gym.spaces.Box(0, 255, env.observation_space.shape[::-1], np.uint8)  # channel-first
-            buffer = SequenceReplayBuffer(sum(len(e["actions"]) + 1 for e in test), obs_space, env.action_space,
-                                          device="cpu", seed=0)
-            env.close()
-            fill(buffer, test)
-            held_out = buffer.sample(args.windows, args.context + args.horizon)
+            held_out = held_out_windows(task, test, args.windows, args.context + args.horizon)
             for encoder in args.encoders:
                 for seed in args.seeds:
                     for variant in args.variants:
