@@ -6,7 +6,10 @@ matmuls, convolutions, attention; forward and backward), and this machine's fp32
 ``flop_efficiency = FLOPs / seconds / matmul peak``. Also the per-step ``predict`` latency (batch 1).
 The replay buffer holds random frames: speed does not depend on the pixels.
 
-``--compare`` times the ``small`` preset against its earlier shape (8x8 patches: 64 tokens, 32x32
+``--compare REV`` times the current code against the code at git revision ``REV`` (a detached worktree):
+fresh processes of each alternate, per preset, and the JSON gives the ratio; the same run checks that both
+codes' fixed-seed updates give the same losses and weights (:data:`SAME_TOLERANCE`).
+``--shape-compare`` times the ``small`` preset against its earlier shape (8x8 patches: 64 tokens, 32x32
 latents), alternating updates in one run. ``--thp-compare`` times fresh processes with PyTorch's
 transparent-huge-page allocation off and on (``THP_MEM_ALLOC_ENABLE``; nothing turns it on), alternating;
 ``--autocast-compare`` alternates updates of one agent in float32 and under bf16 autocast (opt-in on the
@@ -15,8 +18,8 @@ the agent keeps freed memory, so updates stop page-faulting their activations in
 replay bytes per stored frame against the raw 64x64x3 frame, and the peak RSS of a ``small`` agent whose
 100k-frame buffer is full, while it updates (in a fresh process, so that nothing else counts).
 
-    OMP_NUM_THREADS=2 python -m benchmarks.train_throughput --presets tiny small paper --compare --memory \
-        --malloc-compare small paper
+    OMP_NUM_THREADS=2 python -m benchmarks.train_throughput --presets tiny small paper --compare 53002e1 \
+        --memory --malloc-compare small paper
 """
 
 from __future__ import annotations
@@ -299,6 +302,87 @@ def env_compare(name: str, size: str, reps: int, rounds: int = 2) -> dict:
             "probes": probes, **steal.as_dict()}
 
 
+SAME_TOLERANCE = {"metrics": 1e-3, "weights": 1e-3}
+"""``--compare``: the largest relative differences between the two codes' fixed-seed runs (the metrics of the
+first two updates; each weight tensor's ``||new - old|| / ||old||`` after them) that count as the same results.
+Float32 rounding (a reordered sum, ``exp(x) - 1`` for ``expm1``) moves them by ~1e-6; Adam's first steps
+(``m / sqrt(v)``, +-lr for any gradient) lift a weight's change to ~1e-4 at most."""
+
+_CODE_PROBE = r"""
+import json, os, sys, time
+import torch
+torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+import vmbrl3_sb3
+from benchmarks.train_throughput import make_agent
+size, reps, weights = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+model = make_agent(size)
+metrics = [model._update(model.batch_size) for _ in range(2)]
+torch.save(model.policy.state_dict(), weights)
+seconds = []
+for _ in range(reps):
+    start = time.perf_counter()
+    model._update(model.batch_size)
+    seconds.append(time.perf_counter() - start)
+print(json.dumps({"package": vmbrl3_sb3.__file__, "metrics": metrics, "seconds": seconds}))
+"""
+"""The child of ``--compare``, the same text for both codes: it uses only ``make_agent`` and ``_update``, which
+the code at any compared revision has."""
+
+
+def _worktree(rev: str, root: Path) -> tuple[Path, str]:
+    """A detached worktree of ``rev`` (made once, under ``$TMPDIR``), and its full commit."""
+    commit = subprocess.run(["git", "rev-parse", rev], cwd=root, capture_output=True, text=True,
+                            check=True).stdout.strip()
+    path = Path(os.environ.get("TMPDIR", "/tmp")) / f"vmbrl3-compare-{commit[:12]}"
+    if not (path / ".git").exists():
+        subprocess.run(["git", "worktree", "add", "--detach", str(path), commit], cwd=root, check=True,
+                       capture_output=True)
+    return path, commit
+
+
+def _relative(new: float, old: float) -> float:
+    return abs(new - old) / max(abs(new), abs(old), 1e-8)
+
+
+def _relative_norm(new: torch.Tensor, old: torch.Tensor) -> float:
+    return float((new.float() - old.float()).norm() / old.float().norm().clamp_min(1e-12))
+
+
+def code_compare(rev: str, size: str, reps: int, rounds: int = 3) -> dict:
+    """Seconds per update of the code at ``rev`` ("baseline") and of this checkout ("current"), in fresh
+    processes alternating ``rounds`` times, and how far their fixed-seed results differ."""
+    root = Path(__file__).resolve().parent.parent
+    base, commit = _worktree(rev, root)
+    trees = {"baseline": base, "current": root}
+    probes: dict[str, list[dict]] = {name: [] for name in trees}
+    weights: dict[str, dict[str, torch.Tensor]] = {}
+    with StealMeter() as steal:
+        for index in range(rounds):
+            for name, tree in trees.items():
+                path = Path(os.environ.get("TMPDIR", "/tmp")) / f"vmbrl3-compare-{os.getpid()}-{name}.pt"
+                child = subprocess.run([sys.executable, "-c", _CODE_PROBE, size, str(reps), str(path)],
+                                       capture_output=True, text=True, check=True, cwd=tree)
+                probe = json.loads(child.stdout.strip().splitlines()[-1])
+                if not Path(probe["package"]).resolve().is_relative_to(tree.resolve()):
+                    raise RuntimeError(f"the {name} probe imported {probe['package']}, not the code in {tree}")
+                probes[name].append(probe)
+                if index == 0:
+                    weights[name] = torch.load(path)
+                path.unlink()
+    seconds = {name: float(np.median([x for p in runs for x in p["seconds"]])) for name, runs in probes.items()}
+    pairs = zip(probes["current"][0]["metrics"], probes["baseline"][0]["metrics"], strict=True)
+    metric_diff = max(_relative(new[key], old[key]) for new, old in pairs for key in old.keys() & new.keys())
+    weight_diff = max(_relative_norm(weights["current"][key], old)
+                      for key, old in weights["baseline"].items() if torch.is_tensor(old) and old.is_floating_point())
+    same = {"metrics_max_relative_diff": metric_diff, "weights_max_relative_diff": weight_diff,
+            "tolerance": SAME_TOLERANCE,
+            "met": metric_diff <= SAME_TOLERANCE["metrics"] and weight_diff <= SAME_TOLERANCE["weights"]}
+    return {"baseline_rev": rev, "baseline_commit": commit, "preset": size,
+            "seconds_per_update": seconds, "speedup": seconds["baseline"] / seconds["current"],
+            "same_results": same, "seconds_all": {name: [p["seconds"] for p in runs] for name, runs in probes.items()},
+            **steal.as_dict()}
+
+
 def time_probe(size: str, reps: int) -> dict:
     """The child of ``--*-compare``: per-update seconds, minor faults and system seconds after one warm-up."""
     model = make_agent(size)
@@ -344,7 +428,11 @@ def main() -> None:
     parser.add_argument("--presets", nargs="+", default=["tiny", "small", "paper"])
     parser.add_argument("--reps", type=int, default=5, help="timed updates per preset (paper: min(reps, 3))")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "train_throughput.json"))
-    parser.add_argument("--compare", action="store_true", help="small against its earlier shape, interleaved")
+    parser.add_argument("--compare", metavar="REV", help="this code against the code at git revision REV, per "
+                        "preset of --presets: fresh processes alternating, and whether their results are the same")
+    parser.add_argument("--compare-only", action="store_true", help="skip the per-preset profiles")
+    parser.add_argument("--rounds", type=int, default=3, help="--compare: fresh processes of each code per preset")
+    parser.add_argument("--shape-compare", action="store_true", help="small against its earlier shape, interleaved")
     parser.add_argument("--memory", action="store_true", help="replay bytes per frame; peak RSS, 100k-frame buffer")
     parser.add_argument("--thp-compare", nargs="*", metavar="PRESET", help="THP allocation off vs on (processes)")
     parser.add_argument("--autocast-compare", nargs="*", metavar="PRESET",
@@ -368,8 +456,15 @@ def main() -> None:
         print(f"autocast_compare: {({k: v['seconds_per_update'] for k, v in report['autocast_compare'].items()})}",
               flush=True)
     if args.compare:
-        report["compare"] = compare(("small", EARLIER_SMALL.name), args.reps)
-        print(f"compare: {report['compare']['seconds_per_update']}", flush=True)
+        report["compare"] = {}
+        for size in args.presets:
+            result = code_compare(args.compare, size, min(args.reps, 3) if size == "paper" else args.reps, args.rounds)
+            report["compare"][size] = result
+            print(f"compare {size} against {args.compare}: {result['seconds_per_update']}, "
+                  f"speedup {result['speedup']:.2f}x, same results {result['same_results']}", flush=True)
+    if args.shape_compare:
+        report["shape_compare"] = compare(("small", EARLIER_SMALL.name), args.reps)
+        print(f"shape_compare: {report['shape_compare']['seconds_per_update']}", flush=True)
     for name in ENV_COMPARES:
         sizes = getattr(args, f"{name}_compare")
         if sizes is not None:
@@ -384,7 +479,7 @@ def main() -> None:
         report["memory"] = json.loads(child.stdout.strip().splitlines()[-1])
         print(f"memory: {report['memory']}", flush=True)
     results = []
-    for size in args.presets:
+    for size in [] if args.compare_only else args.presets:
         res = bench(size, min(args.reps, 3) if size == "paper" else args.reps)
         print(f"{size}: {res['seconds_per_update']:.3f} s/update, {res['flops_per_update'] / 1e9:.1f} GFLOP, "
               f"efficiency {res['flop_efficiency']:.2f}, predict {res['predict_ms']:.2f} ms, "
@@ -392,7 +487,8 @@ def main() -> None:
         results.append(res)
     out = Path(args.out)
     write_json(out, {**report, "results": results})
-    plot(results, out.with_suffix(".png"))
+    if results:
+        plot(results, out.with_suffix(".png"))
     print(f"wrote {out} and {out.with_suffix('.png')}")
 
 

@@ -18,6 +18,7 @@ from torch.profiler import record_function
 from vmbrl3_sb3.agent.health import NumericalGuard
 from vmbrl3_sb3.nets.common import autocast, mlp
 from vmbrl3_sb3.nets.distributions import ACTION_DISTS, ActionDistribution, make_action_dist
+from vmbrl3_sb3.nets.optim import adam
 
 PolicyFn = Callable[[Tensor], Tensor]
 ImagineFn = Callable[[PolicyFn, Any, int], Tensor]
@@ -100,8 +101,8 @@ class ActorCritic(nn.Module):
         self.actor = mlp(feat_dim, 2 * action_dim, units, layers, norm=norm)
         self.critic = mlp(feat_dim, 1, units, layers, norm=norm)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=actor_lr, eps=eps)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=critic_lr, eps=eps)
+        self.actor_optimizer = adam(self.actor.parameters(), lr=actor_lr, eps=eps)
+        self.critic_optimizer = adam(self.critic.parameters(), lr=critic_lr, eps=eps)
         self.updates = 0
         self._guard = NumericalGuard()
 

@@ -19,6 +19,7 @@ from vmbrl3_sb3.agent.behavior import ActorCritic
 from vmbrl3_sb3.agent.world_model import WorldModel
 from vmbrl3_sb3.common.presets import get_preset
 from vmbrl3_sb3.nets import make_encoder
+from vmbrl3_sb3.nets.optim import adam
 from vmbrl3_sb3.nets.rssm import State
 
 #: The recurrent state handed back by :meth:`VMBRL3Policy.predict`, numpy arrays with a leading env dim:
@@ -114,10 +115,8 @@ class VMBRL3Policy(BasePolicy):
         if freeze_task_agnostic and self.world_model.stacked:
             self.world_model.task_agnostic.requires_grad_(False)
             self.world_model.task_agnostic.token_encoder.requires_grad_(train_embedding)
-        self.encoder_optimizer = torch.optim.Adam(self.encoder.parameters(), lr=encoder_lr, eps=adam_eps)
-        self.model_optimizer = torch.optim.Adam(
-            self.model_parameters(), lr=lr_schedule(1), eps=adam_eps
-        )
+        self.encoder_optimizer = adam(self.encoder.parameters(), lr=encoder_lr, eps=adam_eps)
+        self.model_optimizer = adam(self.model_parameters(), lr=lr_schedule(1), eps=adam_eps)
 
     def model_parameters(self) -> list[torch.nn.Parameter]:
         """World-model parameters that learn (the frozen task-agnostic model excluded)."""

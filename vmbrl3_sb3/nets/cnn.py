@@ -12,6 +12,7 @@ import torch
 from torch import Tensor, nn
 
 from vmbrl3_sb3.common.presets import SizePreset
+from vmbrl3_sb3.nets.elu import ELU
 from vmbrl3_sb3.nets.encoders import Encoder, check_mask_ratio
 
 STRIDE = 16  # 4 stride-2 layers
@@ -40,7 +41,7 @@ class ConvAutoencoder(Encoder):
         enc: list[nn.Module] = []
         in_ch = 3
         for ch in channels:
-            enc += [nn.Conv2d(in_ch, ch, kernel_size=4, stride=2, padding=1), nn.ELU()]
+            enc += [nn.Conv2d(in_ch, ch, kernel_size=4, stride=2, padding=1), ELU()]
             in_ch = ch
         self.convs = nn.Sequential(*enc)
         self.proj = nn.Linear(channels[-1], self.token_dim)
@@ -52,7 +53,7 @@ class ConvAutoencoder(Encoder):
         for i, ch in enumerate(outs):
             dec.append(nn.ConvTranspose2d(in_ch, ch, kernel_size=4, stride=2, padding=1))
             if i < len(outs) - 1:
-                dec.append(nn.ELU())
+                dec.append(ELU())
             in_ch = ch
         self.deconvs = nn.Sequential(*dec)
 

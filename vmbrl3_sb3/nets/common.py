@@ -5,6 +5,9 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.attention import SDPBackend, sdpa_kernel
+
+from vmbrl3_sb3.nets.elu import ELU
 
 
 def mlp(in_dim: int, out_dim: int, units: int, layers: int, norm: bool = True) -> nn.Sequential:
@@ -15,7 +18,7 @@ def mlp(in_dim: int, out_dim: int, units: int, layers: int, norm: bool = True) -
         mods.append(nn.Linear(dim, units, bias=not norm))
         if norm:
             mods.append(nn.LayerNorm(units))
-        mods.append(nn.ELU())
+        mods.append(ELU())
         dim = units
     mods.append(nn.Linear(dim, out_dim))
     return nn.Sequential(*mods)
@@ -34,6 +37,15 @@ def sincos_2d(grid: int, dim: int) -> torch.Tensor:
     return torch.cat([out_y.sin(), out_y.cos(), out_x.sin(), out_x.cos()], dim=1)
 
 
+def _attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``scaled_dot_product_attention`` over (N, heads, L, d); on the CPU under bf16 autocast by its math
+    backend, since the CPU's bf16 flash kernel is about 2x slower than it at these short sequences (L <= 64)."""
+    if q.device.type == "cpu" and q.dtype == torch.bfloat16:
+        with sdpa_kernel(SDPBackend.MATH):
+            return F.scaled_dot_product_attention(q, k, v)
+    return F.scaled_dot_product_attention(q, k, v)
+
+
 class Transformer(nn.TransformerEncoder):
     """Pre-norm transformer blocks (MHSA + GELU MLP of ratio 4) over (N, L, width), batch first.
 
@@ -50,7 +62,7 @@ class Transformer(nn.TransformerEncoder):
             heads = attn.num_heads
             qkv = F.linear(layer.norm1(x), attn.in_proj_weight, attn.in_proj_bias)
             q, k, v = qkv.view(n, length, 3, heads, width // heads).permute(2, 0, 3, 1, 4)
-            out = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(n, length, width)
+            out = _attention(q, k, v).transpose(1, 2).reshape(n, length, width)
             x = x + attn.out_proj(out)
             x = x + layer.linear2(F.gelu(layer.linear1(layer.norm2(x))))
         return x

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from vmbrl3_sb3.nets.common import mlp
+from vmbrl3_sb3.nets.elu import ELU
 
 
 class State(NamedTuple):
@@ -86,13 +87,13 @@ class RSSM(nn.Module):
         self.deter_dim, self.stoch, self.classes = deter, stoch, classes
         self.action_dim, self.post_in_dim, self.unimix = action_dim, post_in_dim, unimix
         self.img_in = nn.Sequential(
-            nn.Linear(stoch * classes + action_dim, hidden, bias=False), nn.LayerNorm(hidden), nn.ELU()
+            nn.Linear(stoch * classes + action_dim, hidden, bias=False), nn.LayerNorm(hidden), ELU()
         )
         self.gru = nn.GRUCell(hidden, deter)
         self.prior_net = mlp(deter, stoch * classes, hidden, 1)
         self.post_h = nn.Linear(deter, hidden, bias=False)
         self.post_x = nn.Linear(post_in_dim, hidden, bias=False)
-        self.post_out = nn.Sequential(nn.LayerNorm(hidden), nn.ELU(), nn.Linear(hidden, stoch * classes))
+        self.post_out = nn.Sequential(nn.LayerNorm(hidden), ELU(), nn.Linear(hidden, stoch * classes))
 
     @property
     def feat_dim(self) -> int:
