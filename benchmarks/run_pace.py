@@ -2,10 +2,10 @@
 
 Each code (this checkout, and with ``--compare REV`` the code at git revision ``REV`` in a detached worktree)
 runs ``python -m vmbrl3_sb3.cli train`` for ``--steps`` agent steps on the real env, one after the other with
-the same threads. The pace is taken from its ``progress.csv`` over the steps after ``--from-step`` (past the
-random prefill and the first block of updates), evaluations and checkpoints included at the run's
-``--eval-freq``; the 100k-frame figure is the measured time to ``--from-step`` plus the rest of the
-``--target-frames`` at that pace.
+the same threads. The pace is the time between the run's checkpoints (one per ``--eval-freq`` steps, after that
+step's evaluation), from the first at or after ``--from-step`` (past the random prefill and the first block of
+updates) to the run's end, evaluations and checkpoints included; the 100k-frame figure is the measured time to
+that checkpoint plus the rest of the ``--target-frames`` at that pace.
 
     OMP_NUM_THREADS=2 python -m benchmarks.run_pace --env DMC-cheetah-run --compare 53002e1
 """
@@ -13,7 +13,7 @@ random prefill and the first block of updates), evaluations and checkpoints incl
 from __future__ import annotations
 
 import argparse
-import csv
+import json
 import os
 import subprocess
 import sys
@@ -21,52 +21,54 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.common import command_line, machine_info, write_json
+from benchmarks.common import command_line, git_commit, machine_info, write_json
 from benchmarks.train_throughput import _worktree
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def progress(run_dir: Path) -> list[tuple[int, float]]:
-    """(total agent steps, seconds elapsed) of every ``progress.csv`` row that has both."""
-    rows = []
-    with open(run_dir / "progress.csv", newline="") as handle:
-        for row in csv.DictReader(handle):
-            steps, seconds = row.get("time/total_timesteps"), row.get("time/time_elapsed")
-            if steps and seconds:
-                rows.append((int(float(steps)), float(seconds)))
-    return rows
-
-
-def pace(rows: list[tuple[int, float]], from_step: int) -> dict[str, float]:
-    """Seconds per 1,000 steps from the first row at or after ``from_step`` to the last row."""
-    later = [row for row in rows if row[0] >= from_step]
-    if len(later) < 2 or later[-1][0] == later[0][0]:
-        raise RuntimeError(f"progress.csv has too few rows after step {from_step}: {rows}")
-    (step0, sec0), (step1, sec1) = later[0], later[-1]
-    return {"from_step": step0, "to_step": step1, "seconds_at_from_step": sec0,
-            "seconds_per_1000_steps": 1000 * (sec1 - sec0) / (step1 - step0)}
+def _latest_step(run_dir: Path) -> int | None:
+    """The step of the run's newest complete checkpoint (``checkpoints/latest.json``), or None yet."""
+    try:
+        pointer = json.loads((run_dir / "checkpoints" / "latest.json").read_text())
+    except (OSError, ValueError):
+        return None
+    name = str(pointer.get("dir") or "")
+    digits = "".join(ch for ch in Path(name).name if ch.isdigit())
+    return int(digits) if digits else None
 
 
 def measure(tree: Path, args: argparse.Namespace, work: Path, name: str) -> dict:
-    """One training run of the code in ``tree``; its pace and the extrapolated ``--target-frames`` wall time."""
+    """One training run of the code in ``tree``, watched: the time each checkpoint (one per ``--eval-freq``
+    steps, after its evaluation) appears; the pace between the first at or after ``--from-step`` and the end."""
     command = [sys.executable, "-m", "vmbrl3_sb3.cli", "train", "--env", args.env, "--seed", "0", "--size",
                args.size, "--steps", str(args.steps), "--log-dir", str(work), "--run-name", name,
                "--eval-freq", str(args.eval_freq), "--eval-episodes", str(args.eval_episodes),
                "--checkpoint-freq", str(args.eval_freq), "--device", "cpu", "--no-progress"]
     start = time.perf_counter()
-    child = subprocess.run(command, cwd=tree, capture_output=True, text=True)
+    child = subprocess.Popen(command, cwd=tree, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    seen: dict[int, float] = {}
+    while child.poll() is None:
+        run_dir = next((p for p in work.glob(f"{name}*") if p.is_dir()), None)
+        step = None if run_dir is None else _latest_step(run_dir)
+        if step is not None and step not in seen:
+            seen[step] = time.perf_counter() - start
+        time.sleep(0.5)
     wall = time.perf_counter() - start
     if child.returncode:
-        raise RuntimeError(f"training in {tree} failed:\n{child.stderr[-3000:]}")
-    run_dir = next(p for p in work.iterdir() if p.is_dir() and p.name.startswith(name))
-    result = pace(progress(run_dir), args.from_step)
+        raise RuntimeError(f"training in {tree} failed:\n{child.stderr.read()[-3000:]}")
+    seen[args.steps] = wall
+    marks = sorted((step, sec) for step, sec in seen.items() if step >= args.from_step)
+    if len(marks) < 2:
+        raise RuntimeError(f"no checkpoint at or after step {args.from_step} before the end: {seen}")
+    (step0, sec0), (step1, sec1) = marks[0], marks[-1]
+    per_1000 = 1000 * (sec1 - sec0) / (step1 - step0)
     steps_total = args.target_frames // args.action_repeat
-    result.update(wall_seconds=wall, target_frames=args.target_frames,
-                  target_run_seconds=result["seconds_at_from_step"]
-                  + (steps_total - result["from_step"]) * result["seconds_per_1000_steps"] / 1000)
-    result["target_run_hours"] = result["target_run_seconds"] / 3600
-    return result
+    run_seconds = sec0 + (steps_total - step0) * per_1000 / 1000
+    return {"checkpoint_seconds": {str(k): round(v, 1) for k, v in sorted(seen.items())}, "from_step": step0,
+            "to_step": step1, "seconds_at_from_step": sec0, "seconds_per_1000_steps": per_1000, "wall_seconds": wall,
+            "target_frames": args.target_frames, "target_run_seconds": run_seconds,
+            "target_run_hours": run_seconds / 3600}
 
 
 def main() -> None:
@@ -87,7 +89,8 @@ def main() -> None:
         base, commit = _worktree(args.compare, ROOT)
         trees[f"baseline {commit[:12]}"] = base
     trees["current"] = ROOT
-    report: dict = {"command": command_line(), "machine": machine_info(), "settings": vars(args), "runs": {}}
+    report: dict = {"command": command_line(), "commit": git_commit(), "machine": machine_info(),
+                    "settings": vars(args), "runs": {}}
     with tempfile.TemporaryDirectory() as work:
         for index, (label, tree) in enumerate(trees.items()):
             result = measure(tree, args, Path(work), f"pace{index}")

@@ -45,7 +45,7 @@ from gymnasium import spaces  # noqa: E402
 from torch.profiler import ProfilerActivity, profile  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
-from benchmarks.common import StealMeter, command_line, machine_info, write_json  # noqa: E402
+from benchmarks.common import StealMeter, command_line, git_commit, machine_info, write_json  # noqa: E402
 from vmbrl3_sb3 import VMBRL3, presets  # noqa: E402
 
 PARTS = ("sample", "encoder_update", "features", "world_model_update", "task_agnostic", "task_conditional_scan",
@@ -449,7 +449,7 @@ def main() -> None:
     if args.time_probe:  # the child of --thp-compare / --malloc-compare
         print(json.dumps(time_probe(args.time_probe[0], int(args.time_probe[1]))))
         return
-    report: dict = {"command": command_line(), "machine": machine_info(), "batch": [16, 50]}
+    report: dict = {"command": command_line(), "commit": git_commit(), "machine": machine_info(), "batch": [16, 50]}
     if args.autocast_compare is not None:
         report["autocast_compare"] = {size: autocast_compare(size, min(args.reps, 3) if size == "paper" else args.reps)
                                       for size in args.autocast_compare or ["small"]}
