@@ -291,7 +291,8 @@ def main() -> None:
     a("--held-out", type=int, default=1, help="episodes held out per dataset folder")
     a("--work", type=Path, default=ROOT / "data" / "transfer", help="datasets and cached per-run results")
     a("--autocast", default="auto", choices=("auto", "off", "bf16"),
-      help="the agent's autocast (auto: float32 on the CPU); bf16 checks mixed precision against float32")
+      help="the agent's autocast (auto: bf16 where the device multiplies it natively, else float32); off and bf16 "
+           "compare the two precisions")
     a("--out", type=Path, default=RESULTS / "transfer.json", help="the JSON report (the PNG goes beside it)")
     args = parser.parse_args()
     args.pretrained = _pretrained_map([*DEFAULT_PRETRAINED, *args.pretrained])

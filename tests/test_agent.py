@@ -12,7 +12,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from vmbrl3_sb3 import VMBRL3
-from vmbrl3_sb3.nets.common import param_count
+from vmbrl3_sb3.nets.common import native_bf16, param_count
 
 FAST = dict(size="tiny", learning_starts=100, batch_size=4, batch_length=16, pretrain_gradient_steps=2,
             buffer_size=5_000, mae_batch_size=32)
@@ -187,7 +187,9 @@ def test_parameter_counts_of_the_presets():
 
 
 def test_bf16_autocast_trains_in_bfloat16_with_float32_losses():
-    assert VMBRL3(DotEnv(), **FAST).autocast_dtype is None  # "auto" on the CPU: float32
+    native = native_bf16(torch.device("cpu"))
+    assert VMBRL3(DotEnv(), **FAST).autocast_dtype is (torch.bfloat16 if native else None)  # "auto"
+    assert VMBRL3(DotEnv(), autocast="off", **FAST).autocast_dtype is None
     with pytest.raises(ValueError, match="autocast must be one of"):
         VMBRL3(DotEnv(), autocast="fp8", **FAST)
     model = VMBRL3(DotEnv(), seed=0, autocast="bf16", **FAST)

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from vmbrl3_sb3.nets.common import _attention, mlp
+from vmbrl3_sb3.nets.common import _attention, mlp, native_bf16
 from vmbrl3_sb3.nets.elu import ELU, elu
 from vmbrl3_sb3.nets.optim import adam
 
@@ -61,3 +61,13 @@ def test_cpu_bf16_attention_matches_the_float32_kernel():
     assert low.dtype == torch.bfloat16
     assert (low.float() - reference).abs().max() < 0.05
     assert torch.equal(_attention(q, k, v), reference)
+
+
+def test_native_bf16_follows_the_cpu_features(monkeypatch):
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    assert not native_bf16(cpu)  # emulated bf16 is slower than float32: "auto" stays float32
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
+    assert native_bf16(cpu)
+    assert native_bf16(torch.device("cuda")) and not native_bf16(torch.device("meta"))

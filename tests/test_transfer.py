@@ -34,7 +34,8 @@ def test_fine_tuning_lowers_open_loop_errors_and_summaries_average_seeds(tiny_ch
     assert buffer.num_frames == 61
     held_out = buffer.sample(8, 12)
     args = argparse.Namespace(pretrained={"conv_mae": str(tiny_checkpoint)}, size="tiny", batch_size=8,
-                              batch_length=16, context=4, evals=[0, 40], autocast="auto")
+                              batch_length=16, context=4, evals=[0, 40], autocast="off")  # float32: the
+    # thresholds below were set for it; bf16 against float32 is the benchmark's own comparison (--autocast)
     runs = [transfer.run(TASK, "conv_mae", "vmbrl3", seed, train, held_out, args) for seed in (0, 1)]
     for result in runs:
         first, last = result["evals"]

@@ -59,7 +59,7 @@ from vmbrl3_sb3.common.checkpoint import check_config, load_pretrained, model_co
 from vmbrl3_sb3.common.presets import get_preset
 from vmbrl3_sb3.common.validation import check_env_spaces, check_pretrained_fits, check_settings, resolve_device
 from vmbrl3_sb3.common.zoo import no_pretrained_warning, resolve_pretrained, zoo_arguments
-from vmbrl3_sb3.nets.common import autocast
+from vmbrl3_sb3.nets.common import autocast, native_bf16
 
 SelfVMBRL3 = TypeVar("SelfVMBRL3", bound="VMBRL3")
 AUTOCAST = ("auto", "bf16", "off")
@@ -141,8 +141,10 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
     :param actor_dist: ``"trunc_normal"`` (DreamerV2 DMC) or ``"tanh_normal"``.
     :param mask_ratio: mask ratio of the MAE fine-tuning on replay (0 for the ``cnn`` encoder).
     :param mae_batch_size: frames of each batch used for the MAE fine-tuning step.
-    :param autocast: ``"auto"`` runs the updates' forward passes in bfloat16 autocast on CUDA and in float32
-        on the CPU; ``"bf16"`` forces autocast (also on the CPU; README, Benchmarks: its speed), ``"off"`` never.
+    :param autocast: ``"auto"`` runs the updates' forward passes in bfloat16 autocast where the device has native
+        bf16 matmuls (CUDA; CPUs with AVX512-BF16 or AMX: 1.28x per update on a 2-core EPYC, and the transfer
+        benchmark learns the same, README: Benchmarks), else in float32; ``"bf16"`` forces autocast, ``"off"``
+        never (float32 everywhere). Losses, returns and the categorical and action distributions stay float32.
     :param policy_kwargs: extra arguments of :class:`~vmbrl3_sb3.agent.policies.VMBRL3Policy`.
     :param tensorboard_log: tensorboard log folder.
     :param verbose: 0 silent, 1 info, 2 debug.
@@ -459,8 +461,8 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
 
     @property
     def autocast_dtype(self) -> torch.dtype | None:
-        """bfloat16 where the updates run under autocast (``autocast``: bf16, or auto on CUDA), else None."""
-        on = self.autocast == "bf16" or (self.autocast == "auto" and self.device.type == "cuda")
+        """bfloat16 where the updates run under autocast (``autocast``: bf16, or auto with native bf16), else None."""
+        on = self.autocast == "bf16" or (self.autocast == "auto" and native_bf16(self.device))
         return torch.bfloat16 if on else None
 
     def _amp(self) -> torch.autocast:

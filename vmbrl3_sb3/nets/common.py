@@ -82,6 +82,17 @@ def transformer(width: int, heads: int, depth: int) -> Transformer:
     return Transformer(layer, num_layers=depth, enable_nested_tensor=False)
 
 
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` runs bfloat16 matmuls natively: CUDA, or a CPU with AVX512-BF16 or AMX (where they are
+    2x or more the float32 ones; elsewhere bf16 is emulated and slower)."""
+    if device.type == "cuda":
+        return True
+    if device.type != "cpu":
+        return False
+    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")  # torch.cpu's (private) CPU-feature probes
+    return any(getattr(torch.cpu, name, lambda: False)() for name in probes)
+
+
 def autocast(device_type: str, dtype: torch.dtype | None) -> torch.autocast:
     """``torch.autocast`` to ``dtype`` on ``device_type``, or a disabled one when ``dtype`` is None."""
     return torch.autocast(device_type, dtype=dtype or torch.bfloat16, enabled=dtype is not None)
@@ -101,4 +112,4 @@ def param_count(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-__all__ = ["Transformer", "autocast", "mlp", "sincos_2d", "transformer", "init_linear", "param_count"]
+__all__ = ["Transformer", "autocast", "mlp", "native_bf16", "sincos_2d", "transformer", "init_linear", "param_count"]
