@@ -473,3 +473,30 @@ def test_a_run_without_pre_trained_weights_warns_once_in_one_line(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     lines = [line for line in done.stderr.splitlines() if "no pre-trained checkpoint" in line]
     assert len(lines) == 1 and lines[0].startswith("vmbrl3: warning: no pre-trained checkpoint for tests.envs:DotEnv")
+
+
+def test_a_sigterm_during_start_up_imports_exits_143(capsys):
+    """A SIGTERM whose handler fires inside a class body's ``__set_name__`` (torch's compiler imports at start-up)
+    reaches ``_run`` wrapped in a RuntimeError: it still ends as a stop (143), not as a failure."""
+    import argparse
+
+    from vmbrl3_sb3.app.cli import Terminated, _run
+
+    class Field:
+        def __set_name__(self, owner, name):
+            raise Terminated  # what cli._on_sigterm raises, at this moment
+
+    def start_up(args):
+        type("VecISA", (), {"field": Field()})
+
+    with pytest.raises(RuntimeError) as wrapped:
+        start_up(None)
+    assert isinstance(wrapped.value.__cause__, Terminated)
+    assert _run(argparse.Namespace(func=start_up, debug=False)) == 143
+    assert "terminated (SIGTERM)" in capsys.readouterr().err
+
+    def broken(args):
+        raise RuntimeError("a real failure")
+
+    with pytest.raises(RuntimeError, match="a real failure"):
+        _run(argparse.Namespace(func=broken, debug=False))

@@ -413,13 +413,27 @@ def _run(args: argparse.Namespace) -> int:
             raise
         print(f"vmbrl3: error: {_os_message(err)}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt as err:
-        if args.debug:
+    except (KeyboardInterrupt, RuntimeError) as err:
+        interrupt = _interrupt_of(err)
+        if args.debug or interrupt is None:
             raise
-        terminated = isinstance(err, Terminated)
+        terminated = isinstance(interrupt, Terminated)
         print(f"vmbrl3: {'terminated (SIGTERM)' if terminated else 'interrupted'}", file=sys.stderr)
         return 143 if terminated else 130
     return 0
+
+
+def _interrupt_of(err: BaseException) -> KeyboardInterrupt | None:
+    """The Ctrl-C or SIGTERM (:class:`Terminated`) behind ``err``: itself, or the cause of an error that wraps it
+    (Python wraps what a signal handler raises inside a class body's ``__set_name__`` in a RuntimeError, e.g. while
+    torch imports its compiler at start-up)."""
+    seen: set[int] = set()
+    while err is not None and id(err) not in seen:
+        if isinstance(err, KeyboardInterrupt):
+            return err
+        seen.add(id(err))
+        err = err.__cause__ or err.__context__
+    return None
 
 
 if __name__ == "__main__":
