@@ -500,3 +500,22 @@ def test_a_sigterm_during_start_up_imports_exits_143(capsys):
 
     with pytest.raises(RuntimeError, match="a real failure"):
         _run(argparse.Namespace(func=broken, debug=False))
+
+
+def test_a_swallowed_sigterm_still_stops_at_the_next_checkpoint():
+    """A SIGTERM whose exception some library swallowed during start-up (a bare ``except`` while importing) is not
+    lost: the training's StopRequest starts out requested, so the run checkpoints and stops at its next episode end."""
+    import signal
+
+    from vmbrl3_sb3.common.stopping import StopRequest, Terminated, stop_now
+
+    try:
+        stop_now(signal.SIGTERM, None)
+    except BaseException as err:  # what the swallowing library does
+        assert isinstance(err, Terminated)
+    with StopRequest(lambda name: name) as request:
+        assert request.requested and request.signum == signal.SIGTERM
+        with pytest.raises(Terminated):
+            request.stop()
+    with StopRequest(lambda name: name) as later:  # taken over once: the next request starts clean
+        assert not later.requested

@@ -19,7 +19,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from vmbrl3_sb3.common.stopping import Terminated
+from vmbrl3_sb3.common.stopping import Terminated, stop_now
 
 
 class UnknownName(KeyError):
@@ -366,8 +366,7 @@ def _os_message(err: OSError) -> str:
             "or fix its permissions")
 
 
-def _on_sigterm(signum: int, frame: Any) -> None:
-    raise Terminated
+_on_sigterm = stop_now  # raises Terminated; a StopRequest entered later still sees a stop that was swallowed
 
 
 def _format_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,

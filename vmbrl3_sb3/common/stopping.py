@@ -26,6 +26,18 @@ def interrupt(signum: int) -> KeyboardInterrupt:
     return Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
 
 
+_RECEIVED: list[int] = []
+"""Signals :func:`stop_now` handled that no :class:`StopRequest` has taken over yet."""
+
+
+def stop_now(signum: int, frame: FrameType | None) -> None:
+    """A handler that stops where the program is (raises :func:`interrupt`) and records the signal: a library that
+    swallows the exception (a bare ``except`` while torch imports its compiler at start-up) cannot lose the stop,
+    since the next :class:`StopRequest` starts out requested."""
+    _RECEIVED.append(signum)
+    raise interrupt(signum)
+
+
 class StopRequest:
     """Within ``with StopRequest(notice):`` the first SIGINT/SIGTERM sets :attr:`signum` and writes ``notice()`` to
     stderr; a second one raises :func:`interrupt` at once. Outside the main thread it installs nothing (Python
@@ -57,6 +69,9 @@ class StopRequest:
         os.write(2, f"\n{self.notice(signal.Signals(signum).name)}\n".encode())
 
     def __enter__(self) -> StopRequest:
+        if _RECEIVED and self.signum is None:  # a stop came before and was swallowed: honour it at the next point
+            self.signum = _RECEIVED[-1]
+            _RECEIVED.clear()
         if threading.current_thread() is threading.main_thread():
             self._previous = {sig: signal.signal(sig, self._handle) for sig in STOP_SIGNALS}
         return self
@@ -67,4 +82,4 @@ class StopRequest:
         self._previous = {}
 
 
-__all__ = ["STOP_SIGNALS", "StopRequest", "Terminated", "interrupt"]
+__all__ = ["STOP_SIGNALS", "StopRequest", "Terminated", "interrupt", "stop_now"]
