@@ -142,8 +142,8 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
     :param mask_ratio: mask ratio of the MAE fine-tuning on replay (0 for the ``cnn`` encoder).
     :param mae_batch_size: frames of each batch used for the MAE fine-tuning step.
     :param autocast: ``"auto"`` runs the updates' forward passes in bfloat16 autocast where the device has native
-        bf16 matmuls (CUDA; CPUs with AVX512-BF16 or AMX: 1.28x per update on a 2-core EPYC, and the transfer
-        benchmark learns the same, README: Benchmarks), else in float32; ``"bf16"`` forces autocast, ``"off"``
+        bf16 matmuls (CUDA; CPUs with AVX512-BF16 or AMX: faster, and the transfer benchmark learns the same,
+        README: Benchmarks), else in float32; ``"bf16"`` forces autocast, ``"off"``
         never (float32 everywhere). Losses, returns and the categorical and action distributions stay float32.
     :param policy_kwargs: extra arguments of :class:`~vmbrl3_sb3.agent.policies.VMBRL3Policy`.
     :param tensorboard_log: tensorboard log folder.

@@ -1,9 +1,9 @@
 """ELU (alpha 1) as ``max(x, exp(min(x, 0)) - 1)``: the same function as ``torch.nn.ELU``, faster on CPUs.
 
-``torch.nn.functional.elu`` computes ``expm1``, which some CPU builds run unvectorised: on an AVX-512 AMD EPYC
-with torch 2.14 it took 4x longer than ``exp`` and was a tenth of a ``small`` update
-(``benchmarks/results/train_throughput.json``). ``exp(x) - 1`` differs from ``expm1(x)`` by at most 6e-8 in
-float32 (near 0); the gradient is ELU's own, from the output (``exp(x) = y + 1`` where x <= 0).
+``torch.nn.functional.elu`` computes ``expm1``, which some CPU builds run unvectorised (its cost:
+``benchmarks/results/train_throughput_compare.json`` and the README's Benchmarks). ``exp(x) - 1`` differs from
+``expm1(x)`` by at most 6e-8 in float32 (near 0); the gradient is ELU's own, from the output (``exp(x) = y + 1``
+where x <= 0).
 """
 
 from __future__ import annotations
