@@ -639,3 +639,35 @@ def test_bad_arms(arms, more, message, capsys):
         main(["--tasks", "DMC-cheetah-run", "--arms", *arms, *more])
     assert exit_info.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_every_run_records_its_commit_and_a_task_is_not_resumed_by_another(tmp_path, monkeypatch, capsys):
+    runs, notes = tmp_path / "runs", tmp_path / "notes"
+    _stand_in_runs(monkeypatch, notes, runs, {"vmbrl3": 0.1, "scratch": 0.1})
+    argv = ["--tasks", DOT, "--variants", "vmbrl3", "scratch", "--seeds", "0", "--steps", "200", "--eval-freq", "100",
+            "--runs-dir", str(runs), "--out", str(tmp_path / "se.json")]
+
+    def checkout(commit: str) -> None:
+        monkeypatch.setattr(study_runner, "git_commit", lambda: commit)
+        monkeypatch.setattr(se, "git_commit", lambda: commit)
+
+    checkout("aaaa")
+    assert main(argv) == 0
+    ledger = _ledger(runs)
+    assert ledger["sessions"][-1]["commit"] == "aaaa"
+    assert {i["commit"] for e in ledger["runs"].values() for i in e["invocations"]} == {"aaaa"}
+    report = json.loads((tmp_path / "se.json").read_text())
+    assert report["commits"] == {DOT: ["aaaa"]} and report["status"]["mixed_commits"] == []
+    assert all(r["commits"] == ["aaaa"] for r in report["runs"])
+    capsys.readouterr()
+
+    checkout("bbbb+dirty")  # the stand-in runs never finish, so this would train them on
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"runs of {DOT} in this runs dir were trained by commit aaaa" in err and "git worktree add" in err
+    assert len(_notes(notes / "vmbrl3")["start threads=1 lock=held inherited=True"]) == 1  # nothing ran
+
+    assert main([*argv, "--allow-mixed-commits"]) == 0
+    report = json.loads((tmp_path / "se.json").read_text())
+    assert report["commits"] == {DOT: ["aaaa", "bbbb+dirty"]} and report["status"]["mixed_commits"] == [DOT]
+    assert "mixed commits" in report["summary"]

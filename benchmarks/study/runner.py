@@ -6,7 +6,7 @@ A study is a plan of runs (:class:`PlannedRun`: a run folder and the command tha
 goes on from its newest checkpoint (``--resume``). A stop (a time limit, Ctrl-C, SIGTERM) reaches every running
 run once (SIGINT for Ctrl-C, SIGTERM otherwise); each trains on to its next episode boundary to write an exact
 checkpoint, and gets SIGKILL on a second Ctrl-C / SIGTERM or ``STOP_GRACE_S`` after. ``RUNS_DIR/ledger.json``
-keeps each subprocess' wall time, exit code and why it stopped, ``RUNS_DIR/logs/<run>.log`` its output, and
+keeps each subprocess' commit (the code that ran it), wall time, exit code and why it stopped, ``RUNS_DIR/logs/<run>.log`` its output, and
 ``RUNS_DIR/.study.lock`` (:class:`StudyLock`) keeps two studies out of one runs dir.
 
 What the runs mean (arms, aggregation) is the study's own: :mod:`benchmarks.study.sample_efficiency`.
@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from benchmarks.common import StealMeter, write_json
+from benchmarks.common import StealMeter, git_commit, write_json
 from vmbrl3_sb3.app.run import Run
 
 ROOT = Path(__file__).resolve().parents[2]  # the repository (on the runs' PYTHONPATH)
@@ -85,6 +85,17 @@ def failed_exit(code: int | None, stopped_by: str | None) -> bool:
     if code is None:
         return False
     return not (code == 0 or code in STOPPED_CODES or (stopped_by is not None and code == -signal.SIGKILL))
+
+
+def run_commits(entry: dict[str, Any]) -> list[str]:
+    """The distinct commits (in order) of the code that trained a run: its ledger entry's invocations' (those
+    recorded before invocations carried a commit count as ``"unknown"``)."""
+    commits: list[str] = []
+    for invocation in entry.get("invocations", []):
+        commit = invocation.get("commit") or "unknown"
+        if commit not in commits:
+            commits.append(commit)
+    return commits
 
 
 def read_ledger(runs_dir: Path) -> dict[str, Any]:
@@ -232,7 +243,7 @@ class Study:
                                         "cpu_count": machine["cpu_count"],
                                         "torch": machine["packages"].get("torch"), "threads": threads,
                                         "workers": workers, "seconds": None, "stopped_by": None,
-                                        "runs_started": 0}
+                                        "runs_started": 0, "commit": git_commit()}
         self._libc = _libc()
 
     def _on_signal(self, signum: int, frame: Any) -> None:
@@ -325,7 +336,8 @@ class Study:
         planned, stopped_by = run.planned, run.stopped_by
         name, done = planned.run_dir.name, steps_done(planned.run_dir)
         failed = failed_exit(code, stopped_by)
-        record = {"started": run.started, "command": run.shown, "wall_seconds": round(wall, 1), "exit_code": code,
+        record = {"started": run.started, "command": run.shown, "commit": self.session["commit"],
+                  "wall_seconds": round(wall, 1), "exit_code": code,
                   "stopped_by": stopped_by, "steps_before": run.steps_before, "steps_after": done,
                   "error_tail": _log_tail(run.log, run.offset) if failed else None}
         labels = {"task": planned.task, "variant": planned.variant, "seed": planned.seed}

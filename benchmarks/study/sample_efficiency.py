@@ -52,7 +52,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import ENV_VARS, command_line, machine_info, write_json
+from benchmarks.common import ENV_VARS, command_line, git_commit, machine_info, write_json
 from benchmarks.study.runner import (
     LOGS,
     PlannedRun,
@@ -61,6 +61,7 @@ from benchmarks.study.runner import (
     StudyLocked,
     failed_exit,
     read_ledger,
+    run_commits,
     run_finished,
     steps_done,
 )
@@ -242,7 +243,8 @@ def _run_statuses(runs_dir: Path, plan: list[tuple[str, str, int]], steps: int, 
     for task, arm, variant, seed, target in rows:
         name = run_name(task, arm, seed)
         run_dir = runs_dir / name
-        invocations = ledger["runs"].get(name, {}).get("invocations", [])
+        entry = ledger["runs"].get(name, {})
+        invocations = entry.get("invocations", [])
         last = invocations[-1] if invocations else {}
         complete = run_finished(run_dir, target)
         code = last.get("exit_code")
@@ -261,7 +263,7 @@ def _run_statuses(runs_dir: Path, plan: list[tuple[str, str, int]], steps: int, 
             "status": status, "complete": complete, "steps_done": steps_done(run_dir), "steps_target": target,
             "wall_seconds": round(sum(i["wall_seconds"] for i in invocations), 1) if invocations else None,
             "pace": pace(invocations, target),
-            "invocations": len(invocations), "last_exit_code": code, "stopped_by": last.get("stopped_by"),
+            "invocations": len(invocations), "commits": run_commits(entry), "last_exit_code": code, "stopped_by": last.get("stopped_by"),
             "error_tail": last.get("error_tail") if failed else None, "train_command": last.get("command"),
         })
     return statuses, found
@@ -426,6 +428,8 @@ def summary_line(report: dict[str, Any]) -> str:
     status = report["status"]
     parts = [f"sample_efficiency: {status['complete']}/{status['total']} runs complete "
              f"({report['budget']['steps']} steps, {report['budget']['size']})"]
+    if status["mixed_commits"]:
+        parts.append(f"mixed commits within {', '.join(status['mixed_commits'])} (report's commits)")
     for task, summary in report["tasks"].items():
         parts.append(_metric_line(task, summary))
         if "return" in summary:
@@ -463,7 +467,35 @@ def aggregate(args: argparse.Namespace,
     walls = [s["wall_seconds"] for s in statuses if s["wall_seconds"] is not None]
     status = {"total": len(statuses), **counts, "study_complete": counts["complete"] == len(statuses),
               "wall_hours_measured": round(sum(walls) / 3600, 3)}
-    return {"status": status, "tasks": tasks, "runs": statuses}, curves, returns
+    commits = task_commits(statuses)
+    status["mixed_commits"] = sorted(task for task, found in commits.items() if len(found) > 1)
+    return {"status": status, "commits": commits, "tasks": tasks, "runs": statuses}, curves, returns
+
+
+def task_commits(statuses: list[dict[str, Any]]) -> dict[str, list[str]]:
+    """Per task, the distinct commits whose code trained its runs (a task must come from one)."""
+    commits: dict[str, list[str]] = {}
+    for status in statuses:
+        found = commits.setdefault(status["task"], [])
+        found.extend(c for c in status["commits"] if c not in found)
+    return commits
+
+
+def mixed_commit_error(ledger: dict[str, Any], plan: list[PlannedRun], commit: str | None) -> str | None:
+    """Why training the plan's runs with the code at ``commit`` would mix code versions within a task (a run of
+    that task was trained by another commit), or None."""
+    by_task: dict[str, set[str]] = {}
+    for planned in plan:
+        entry = ledger["runs"].get(planned.run_dir.name, {})
+        by_task.setdefault(planned.task, set()).update(run_commits(entry))
+    for task, found in by_task.items():
+        other = sorted(found - {commit})
+        if other:
+            return (f"runs of {task} in this runs dir were trained by commit {', '.join(other)}, and this checkout is "
+                    f"{commit}: every run of a task must come from one commit. Run the study from a worktree of that "
+                    f"commit (git worktree add ../study {other[0].removesuffix('+dirty')}), use another --runs-dir, "
+                    "or pass --allow-mixed-commits")
+    return None
 
 
 def write_report(args: argparse.Namespace, command: str, machine: dict[str, Any], ledger: dict[str, Any],
@@ -593,6 +625,9 @@ def build_parser() -> argparse.ArgumentParser:
     a("--out", default=str(RESULTS / "sample_efficiency.json"),
       help="the JSON report; the PNG goes beside it (default %(default)s)")
     a("--aggregate-only", action="store_true", help="train nothing: rebuild the JSON and PNG from --runs-dir")
+    a("--allow-mixed-commits", action="store_true",
+      help="train a task's runs even though some were trained by the code of another commit (the ledger and the "
+      "report record each run's commits)")
     return parser
 
 
@@ -664,7 +699,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     machine = machine_info(packages=PACKAGES)
     with lock:  # the ledger is read and written under it
-        study = Study(study_plan(args), Path(args.runs_dir), args.steps, args.workers, args.threads, args.time_limit,
+        plan = study_plan(args)
+        mixed = None if args.allow_mixed_commits else mixed_commit_error(read_ledger(Path(args.runs_dir)), plan,
+                                                                          git_commit())
+        if mixed is not None:
+            print(f"{build_parser().prog}: error: {mixed}", file=sys.stderr)
+            return 2
+        study = Study(plan, Path(args.runs_dir), args.steps, args.workers, args.threads, args.time_limit,
                       command, machine, lambda ledger, final: write_report(args, command, machine, ledger, final),
                       lock)
         try:
