@@ -6,7 +6,8 @@ A study is a plan of runs (:class:`PlannedRun`: a run folder and the command tha
 goes on from its newest checkpoint (``--resume``). A stop (a time limit, Ctrl-C, SIGTERM) reaches every running
 run once (SIGINT for Ctrl-C, SIGTERM otherwise); each trains on to its next episode boundary to write an exact
 checkpoint, and gets SIGKILL on a second Ctrl-C / SIGTERM or ``STOP_GRACE_S`` after. ``RUNS_DIR/ledger.json``
-keeps each subprocess' commit (the code that ran it), wall time, exit code and why it stopped, ``RUNS_DIR/logs/<run>.log`` its output, and
+keeps each subprocess' commit (the code that ran it), wall time, exit code and why it stopped,
+``RUNS_DIR/logs/<run>.log`` its output, and
 ``RUNS_DIR/.study.lock`` (:class:`StudyLock`) keeps two studies out of one runs dir.
 
 What the runs mean (arms, aggregation) is the study's own: :mod:`benchmarks.study.sample_efficiency`.

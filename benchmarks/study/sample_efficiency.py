@@ -263,7 +263,8 @@ def _run_statuses(runs_dir: Path, plan: list[tuple[str, str, int]], steps: int, 
             "status": status, "complete": complete, "steps_done": steps_done(run_dir), "steps_target": target,
             "wall_seconds": round(sum(i["wall_seconds"] for i in invocations), 1) if invocations else None,
             "pace": pace(invocations, target),
-            "invocations": len(invocations), "commits": run_commits(entry), "last_exit_code": code, "stopped_by": last.get("stopped_by"),
+            "invocations": len(invocations), "commits": run_commits(entry), "last_exit_code": code,
+            "stopped_by": last.get("stopped_by"),
             "error_tail": last.get("error_tail") if failed else None, "train_command": last.get("command"),
         })
     return statuses, found
