@@ -30,16 +30,17 @@ DOT = "tests.envs:DotEnv"
 
 def _run(runs_dir: Path, env: str, variant: str, seed: int, scores: list[float], complete: bool,
          success: bool, steps: int = 4000, episodes: int = 5, returns: list[float] | None = None,
-         arm: str | None = None) -> None:
-    """A run folder as ``vmbrl3 train`` leaves it: evaluations every 1000 steps with these mean scores (success
-    rates if ``success``, with ``returns`` as the returns, else returns); named by ``arm`` when given."""
+         arm: str | None = None, first_step: int = 1000) -> None:
+    """A run folder as ``vmbrl3 train`` leaves it: evaluations every 1000 steps from ``first_step`` with these
+    mean scores (success rates if ``success``, with ``returns`` as the returns, else returns); named by ``arm``
+    when given."""
     name = f"{env}_{arm or variant}_s{seed}"
     run_dir = runs_dir / name
     (run_dir / "checkpoints").mkdir(parents=True)
     config = {"format": "vmbrl3-run-1", "env": env, "variant": variant, "seed": seed, "action_repeat": 2,
               "settings": {"env": env, "variant": variant, "seed": seed, "steps": steps}}
     (run_dir / "config.yml").write_text(yaml.safe_dump(config))
-    timesteps = np.arange(1, len(scores) + 1) * 1000
+    timesteps = first_step + np.arange(len(scores)) * 1000
     arrays = {"timesteps": timesteps, "ep_lengths": np.full((len(scores), episodes), 250)}
     if success:  # round(score * episodes) of the episodes succeed
         arrays["successes"] = np.array([[k < round(s * episodes) for k in range(episodes)] for s in scores])
@@ -671,3 +672,34 @@ def test_every_run_records_its_commit_and_a_task_is_not_resumed_by_another(tmp_p
     report = json.loads((tmp_path / "se.json").read_text())
     assert report["commits"] == {DOT: ["aaaa", "bbbb+dirty"]} and report["status"]["mixed_commits"] == [DOT]
     assert "mixed commits" in report["summary"]
+
+
+def test_no_ratio_when_the_target_arm_is_at_its_target_from_frame_0(tmp_path, capsys):
+    """scratch ends where its untrained policy began: it reaches the target at frame 0, so no arm has a ratio
+    (frames / 0 frames), and the summary prints none, not 0.00."""
+    runs, out = tmp_path / "runs", tmp_path / "se.json"
+    task_id = "DMC-cheetah-run"
+    _run(runs, task_id, "scratch", 0, [5.0, 1.0, 2.0, 5.0], True, False, first_step=0)
+    _run(runs, task_id, "vmbrl3", 0, [2.0, 1.0, 40.0, 90.0], True, False, first_step=0)
+    argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", task_id,
+            "--variants", "vmbrl3", "scratch", "--seeds", "0", "--steps", "3000", "--eval-freq", "1000"]
+    assert main(argv) == 0
+    task = json.loads(out.read_text())["tasks"][task_id]
+    assert task["target"]["score"] == 5.0 and task["variants"]["scratch"]["frames_to_target"] == 0
+    assert task["variants"]["vmbrl3"]["frames_to_target"] > 0
+    assert all(v["sample_efficiency_ratio"] is None for v in task["variants"].values())
+    assert "ratio" not in capsys.readouterr().out
+
+
+def test_runs_of_unknown_commit_are_not_resumed_without_allow_mixed_commits(tmp_path):
+    """A ledger from before commits were recorded: the study cannot tell, says so, and suggests no worktree."""
+    run_dir = tmp_path / "runs" / f"{DOT}_scratch_s0"
+    plan = [study_runner.PlannedRun(DOT, "scratch", 0, run_dir, [])]
+    old = {"runs": {run_dir.name: {"invocations": [{"exit_code": -15}]}}}
+    message = se.mixed_commit_error(old, plan, "cccc")
+    assert message is not None and "before the ledger recorded commits" in message
+    assert "git worktree add" not in message
+    same = {"runs": {run_dir.name: {"invocations": [{"commit": "cccc"}]}}}
+    assert se.mixed_commit_error(same, plan, "cccc") is None
+    both = {"runs": {run_dir.name: {"invocations": [{}, {"commit": "aaaa"}]}}}
+    assert "git worktree add ../study aaaa" in se.mixed_commit_error(both, plan, "cccc")

@@ -88,12 +88,16 @@ def failed_exit(code: int | None, stopped_by: str | None) -> bool:
     return not (code == 0 or code in STOPPED_CODES or (stopped_by is not None and code == -signal.SIGKILL))
 
 
+#: The commit of an invocation recorded before the ledger carried one.
+UNKNOWN_COMMIT = "unknown"
+
+
 def run_commits(entry: dict[str, Any]) -> list[str]:
     """The distinct commits (in order) of the code that trained a run: its ledger entry's invocations' (those
     recorded before invocations carried a commit count as ``"unknown"``)."""
     commits: list[str] = []
     for invocation in entry.get("invocations", []):
-        commit = invocation.get("commit") or "unknown"
+        commit = invocation.get("commit") or UNKNOWN_COMMIT
         if commit not in commits:
             commits.append(commit)
     return commits

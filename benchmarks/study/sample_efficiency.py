@@ -55,6 +55,7 @@ import numpy as np
 from benchmarks.common import ENV_VARS, command_line, git_commit, machine_info, write_json
 from benchmarks.study.runner import (
     LOGS,
+    UNKNOWN_COMMIT,
     PlannedRun,
     Study,
     StudyLock,
@@ -348,7 +349,7 @@ def _task_summary(variants: dict[str, list[Curve]], complete: dict[tuple[str, in
         base = scratch["frames_to_target"]
         for summary in summaries.values():
             own = summary["frames_to_target"]
-            summary["sample_efficiency_ratio"] = base / own if base is not None and own else None
+            summary["sample_efficiency_ratio"] = base / own if base and own else None  # undefined at frame 0
             summary["separate_from_target_at"] = separate_from(summary["curve"], scratch["curve"])
     first = [s["frames_to_target"] == s["curve"]["frames"][0] for s in summaries.values()]
     return {
@@ -490,12 +491,16 @@ def mixed_commit_error(ledger: dict[str, Any], plan: list[PlannedRun], commit: s
         entry = ledger["runs"].get(planned.run_dir.name, {})
         by_task.setdefault(planned.task, set()).update(run_commits(entry))
     for task, found in by_task.items():
-        other = sorted(found - {commit})
+        other = sorted(found - {commit, UNKNOWN_COMMIT})
         if other:
             return (f"runs of {task} in this runs dir were trained by commit {', '.join(other)}, and this checkout is "
                     f"{commit}: every run of a task must come from one commit. Run the study from a worktree of that "
                     f"commit (git worktree add ../study {other[0].removesuffix('+dirty')}), use another --runs-dir, "
                     "or pass --allow-mixed-commits")
+        if UNKNOWN_COMMIT in found:
+            return (f"runs of {task} in this runs dir were trained before the ledger recorded commits, so this "
+                    f"checkout ({commit}) cannot tell whether they came from its code: pass --allow-mixed-commits if "
+                    "they did, or use another --runs-dir")
     return None
 
 
