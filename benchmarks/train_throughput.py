@@ -372,11 +372,15 @@ def code_compare(rev: str, size: str, reps: int, rounds: int = 3) -> dict:
     seconds = {name: float(np.median([x for p in runs for x in p["seconds"]])) for name, runs in probes.items()}
     pairs = zip(probes["current"][0]["metrics"], probes["baseline"][0]["metrics"], strict=True)
     metric_diff = max(_relative(new[key], old[key]) for new, old in pairs for key in old.keys() & new.keys())
-    weight_diff = max(_relative_norm(weights["current"][key], old)
-                      for key, old in weights["baseline"].items() if torch.is_tensor(old) and old.is_floating_point())
+    floats = {key: old for key, old in weights["baseline"].items() if torch.is_tensor(old) and old.is_floating_point()}
+    other_shape = sorted(key for key, old in floats.items()  # a change of shape (e.g. a preset's) changes the math
+                         if key not in weights["current"] or weights["current"][key].shape != old.shape)
+    weight_diff = max((_relative_norm(weights["current"][key], old) for key, old in floats.items()
+                       if key not in other_shape), default=0.0)
     same = {"metrics_max_relative_diff": metric_diff, "weights_max_relative_diff": weight_diff,
-            "tolerance": SAME_TOLERANCE,
-            "met": metric_diff <= SAME_TOLERANCE["metrics"] and weight_diff <= SAME_TOLERANCE["weights"]}
+            "weights_of_another_shape": len(other_shape), "tolerance": SAME_TOLERANCE,
+            "met": not other_shape and metric_diff <= SAME_TOLERANCE["metrics"]
+            and weight_diff <= SAME_TOLERANCE["weights"]}
     return {"baseline_rev": rev, "baseline_commit": commit, "preset": size,
             "seconds_per_update": seconds, "speedup": seconds["baseline"] / seconds["current"],
             "same_results": same, "seconds_all": {name: [p["seconds"] for p in runs] for name, runs in probes.items()},

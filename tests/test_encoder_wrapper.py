@@ -36,7 +36,7 @@ def test_features_are_the_checkpoints_pooled_tokens(tiny_checkpoint):
             torch.as_tensor(frame).permute(2, 0, 1)[None]).mean(1)[0].numpy()
     np.testing.assert_allclose(obs, expected, rtol=1e-5, atol=1e-5)
     tokens = MAEFeatures(DotEnv(), tiny_checkpoint, output="tokens")
-    assert tokens.reset(seed=0)[0].shape == (64, 32)
+    assert tokens.reset(seed=0)[0].shape == (16, 32)  # the tiny preset's 4x4 grid of 32-wide tokens
 
 
 def test_sac_learns_steps_on_pretrained_features(tiny_checkpoint):

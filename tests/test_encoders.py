@@ -1,4 +1,5 @@
-"""Encoders (conv_mae, mae, cnn) at the tiny preset: shapes, gradients, learning, masking, errors."""
+"""Encoders (conv_mae, mae, cnn) at the tiny preset's widths: shapes, gradients, learning, masking, errors. Most
+tests use the paper's 8x8 patches (an 8x8 grid of tokens); the tiny preset's own 16x16 patches have their own."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from vmbrl3_sb3.nets.common import param_count
 from vmbrl3_sb3.nets.encoders import ENCODER_KINDS, Encoder
 from vmbrl3_sb3.nets.mae import MaskedAutoencoder, random_masking
 
-TINY = PRESETS["tiny"]
+TINY = dataclasses.replace(PRESETS["tiny"], patch_size=8)  # the paper's 64 tokens per frame
 MAE_KINDS = ("conv_mae", "mae")
 TOKENS = {"conv_mae": 64, "mae": 64, "cnn": 16}
 
@@ -146,7 +147,8 @@ def test_reconstruct_pastes_visible_patches() -> None:
 @pytest.mark.parametrize("kind", MAE_KINDS)
 def test_patch_16_gives_a_4x4_grid_that_round_trips(kind: str) -> None:
     torch.manual_seed(0)
-    enc = make_encoder(kind, dataclasses.replace(TINY, patch_size=16))
+    assert PRESETS["tiny"].patch_size == 16
+    enc = make_encoder(kind, PRESETS["tiny"])
     images = squares(3)
     assert (enc.num_tokens, enc.patch_size) == (16, 16) and enc(images).shape == (3, 16, TINY.mae_width)
     assert enc(images, mask_ratio=0.75).shape == (3, 4, TINY.mae_width)

@@ -193,7 +193,10 @@ def test_tiny_study_stops_at_time_limit_resumes_and_skips_finished(tmp_path, tin
         assert len(summary["curve"]["mean"]) == len(summary["curve"]["ci95_low"]) == 3
     scratch = task["variants"]["scratch"]
     assert task["target"]["score"] == scratch["final_score_mean"] == scratch["per_seed"][0]["final_score"]
-    assert scratch["frames_to_target"] is not None and scratch["sample_efficiency_ratio"] == pytest.approx(1.0)
+    reach = scratch["frames_to_target"]  # 0 where scratch ends no higher than its untrained policy began
+    assert reach is not None
+    ratio = scratch["sample_efficiency_ratio"]
+    assert ratio == pytest.approx(1.0) if reach else ratio is None
     for run in report["runs"]:
         assert run["complete"] and run["steps_done"] == 200 and run["last_exit_code"] == 0 and run["wall_seconds"] > 0
         assert "OMP_NUM_THREADS=1 python -m vmbrl3_sb3.app.cli train" in run["train_command"]

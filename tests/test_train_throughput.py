@@ -33,7 +33,7 @@ def test_compare_times_both_codes_and_finds_the_same_results(tmp_path, monkeypat
     assert set(result["seconds_per_update"]) == {"baseline", "current"}
     assert all(s > 0 for s in result["seconds_per_update"].values()) and result["speedup"] > 0
     same = result["same_results"]  # the working tree's math is HEAD's in this checkout
-    assert same["met"] and same["weights_max_relative_diff"] <= 1e-6, same
+    assert same["met"] and same["weights_max_relative_diff"] <= 1e-6 and same["weights_of_another_shape"] == 0, same
     assert str(tmp_path) not in _worktrees()
 
 

@@ -126,12 +126,12 @@ metaworld-small-cnn:
     --eval-every 1000 --checkpoint-every 250 --seed 0
 # The quick check's checkpoint (README: "A quick check") and the tiny preset's zoo default: small data, few steps.
 metaworld-tiny:
-  description: 'tiny preset (8x8 patches: 64 tokens per frame, 8x8 latents), ConvMAE + action-free world model
+  description: 'tiny preset (16x16 patches: 16 tokens per frame, 8x8 latents), ConvMAE + action-free world model
     pre-trained briefly on 44 Meta-world scripted-expert videos (camera corner2): for quick checks and tests
     of the whole pipeline, not for results (its open-loop prediction is worse than copying the last frame)'
   file: metaworld-tiny.safetensors
-  sha256: be189b04ca9cc9dc87b67befa353cb04d3ce3e52290cb7bb3ee65cb4ba2402cd
-  bytes: 1121272
+  sha256: de94601d78480fed16e92dc2251442c6d38b78c24e055cf6fa3a5d10330f5974
+  bytes: 1011568
   size: tiny
   encoder: conv_mae
   image_size: 64
@@ -157,18 +157,19 @@ metaworld-tiny:
     - 16
     - 50
   validation:
-    val_mae_loss: 0.1103
-    val_tf_rep_loss: 4.792
-    val_tf_kl: 1.118
-    val_tf_loss: 5.91
-    val_open_loop_mse: 0.02301
-    val_open_loop_mse_copy_last: 0.01345
+    val_mae_loss: 0.1017
+    val_tf_rep_loss: 6.196
+    val_tf_kl: 1.272
+    val_tf_loss: 7.468
+    val_open_loop_mse: 0.1318
+    val_open_loop_mse_copy_last: 0.05604
   validation_before_training:
-    val_tf_rep_loss: 1237
-    val_open_loop_mse: 1.206
-  note: collecting took 148 s; pre-training about 15 min on one core of the 2-core machine while other work ran
-    (stage 1 ~10 steps/s, stage 2 ~0.7 steps/s). Stage 2 was stopped at step 115 of a planned 2,000 (SIGTERM, state
-    saved) and resumed with --steps2 400.
+    val_mae_loss: 1.296
+    val_tf_rep_loss: 296.3
+    val_open_loop_mse: 1.155
+  note: remade for the 16x16-patch tiny preset (the 8x8 one, 64 tokens, was 1,121,272 bytes; the validation figures
+    are in another token space and do not compare). Collecting took 391 s and pre-training 742 s, each on one core
+    of the 2-core AMD EPYC while 3 other processes ran (stage 2 ~1.5 steps/s); 11,044 frames, as before.
   commands:
   - vmbrl3 collect metaworld --out data/mw-tiny --tasks all --exclude drawer-open,lever-pull,door-open,button-press-topdown,window-open,hammer
     --cameras corner2 --episodes-per-task 1 --noise 0.1 --seed 0

@@ -1,6 +1,7 @@
 """Size presets: one name selects the widths of every part of the agent.
 
-``tiny`` keeps tests fast (< 1 M parameters), ``small`` is for CPU work (16x16 patches, i.e. 16
+``tiny`` keeps tests fast (< 1 M parameters; 16x16 patches, as ``small``: 16 tokens per frame cost a
+quarter of 64 tokens' attention and token heads), ``small`` is for CPU work (16x16 patches, i.e. 16
 tokens per frame, and 16x16 latents cut an update at batch 16x50 from 265 to ~105 GFLOP against
 64 tokens and 32x32 latents; its time per update: the README's Benchmarks), ``paper``
 follows Table 1 of the paper (about 36 M parameters in all; for GPUs): MAE width 256, GRU state
@@ -79,6 +80,7 @@ PRESETS: dict[str, SizePreset] = {
         classes=8,
         mlp_units=64,
         mlp_layers=2,
+        patch_size=16,
     ),
     "small": SizePreset(
         name="small",
