@@ -1,12 +1,10 @@
 """Open-loop prediction of a pre-trained checkpoint against copying the last frame, per data source.
 
-``vmbrl3 pretrain`` validates one sampled 15-step rollout of the task-agnostic prior. A sample of a
-stochastic model is not its best point prediction: its squared error carries the prior's spread twice over
-(the sample's and the future's). This benchmark reports, on the pre-training run's own validation rollouts
-(the same split: ``--val-fraction`` and ``--seed`` of the run), the token-space MSE of 15 steps after 5
-context frames for: a sample of the prior (averaged over ``--samples`` samples), the prior's mode, the mean
-of the samples (the model's predictive mean), and copying the last context frame, per data source (the top
-folder of ``--data``: e.g. DMC random-action videos, Meta-world experts)::
+``vmbrl3 pretrain`` validates the same errors (:mod:`vmbrl3_sb3.pretraining.open_loop`: 15 steps after 5
+context frames, token MSE; a sample, the prior's mode, the predictive mean of 8 draws, copying the last frame)
+on its validation windows of all sources together. This benchmark reports them per data source (the top folder
+of ``--data``: e.g. DMC random-action videos, Meta-world experts), on the pre-training run's own validation
+rollouts (the same split: ``--val-fraction`` and ``--seed`` of the run)::
 
     OMP_NUM_THREADS=1 python -m benchmarks.open_loop --checkpoint CKPT --data DATA \
         --out benchmarks/results/open_loop.json
@@ -28,23 +26,7 @@ from vmbrl3_sb3.common.checkpoint import load_pretrained
 from vmbrl3_sb3.common.presets import get_preset
 from vmbrl3_sb3.nets import make_encoder
 from vmbrl3_sb3.pretraining.data import SequenceDataset, VideoFolder
-
-CONTEXT, HORIZON = 5, 15
-
-
-@torch.no_grad()
-def errors(model: TaskAgnosticModel, tokens: torch.Tensor, samples: int) -> dict[str, float]:
-    """Token MSE of each point prediction on windows (B, CONTEXT + HORIZON, L, D)."""
-    target = tokens[:, CONTEXT:]
-    draws = torch.stack([model.open_loop(tokens, CONTEXT) for _ in range(samples)])
-    mode = model.open_loop(tokens, CONTEXT, deterministic=True)
-    copy = tokens[:, CONTEXT - 1 : CONTEXT]
-    return {
-        "sample": (draws - target).pow(2).mean().item(),  # the average over the samples
-        "mode": (mode - target).pow(2).mean().item(),
-        f"mean_of_{samples}": (draws.mean(0) - target).pow(2).mean().item(),
-        "copy_last": (copy - target).pow(2).mean().item(),
-    }
+from vmbrl3_sb3.pretraining.open_loop import CONTEXT, HORIZON, SAMPLES, open_loop_errors
 
 
 def main() -> None:
@@ -55,7 +37,7 @@ def main() -> None:
     a("--val-fraction", type=float, default=0.05, help="the pre-training run's --val-fraction")
     a("--seed", type=int, default=0, help="the pre-training run's --seed (it fixes the validation split)")
     a("--windows", type=int, default=64, help="validation windows per source")
-    a("--samples", type=int, default=8, help="prior samples averaged into the predictive mean")
+    a("--samples", type=int, default=SAMPLES, help="prior draws averaged into the predictive mean")
     a("--out", type=Path, required=True, help="the JSON report")
     args = parser.parse_args()
     start = time.perf_counter()
@@ -79,7 +61,7 @@ def main() -> None:
         picks = np.random.default_rng(0).choice(len(windows), min(args.windows, len(windows)), replace=False)
         frames = torch.stack([windows[int(i)] for i in np.sort(picks)])
         tokens = torch.cat([encoder.features(chunk) for chunk in frames.split(8)])
-        results[source] = {"windows": len(picks), "videos": len(ids), **errors(model, tokens, args.samples)}
+        results[source] = {"windows": len(picks), "videos": len(ids), **open_loop_errors(model, tokens, args.samples)}
         print(source, {k: round(v, 5) if isinstance(v, float) else v for k, v in results[source].items()})
     write_json(args.out, {
         "benchmark": "open_loop",
@@ -89,7 +71,7 @@ def main() -> None:
         "machine": machine_info(),
         "checkpoint": str(args.checkpoint),
         "checkpoint_stages": ckpt.info.get("stages", {}).get("2", {}).get("steps"),
-        "context": CONTEXT, "horizon": HORIZON,
+        "context": CONTEXT, "horizon": HORIZON, "samples": args.samples,
         "seconds": round(time.perf_counter() - start, 1),
         "results": results,
     })

@@ -1,21 +1,31 @@
-"""benchmarks/open_loop.py: the point predictions compared with copying the last frame."""
+"""The open-loop errors (vmbrl3_sb3.pretraining.open_loop) that pretrain validates and benchmarks/open_loop.py
+reports: the point predictions compared with copying the last frame."""
 
-import pytest
 import torch
 
-from benchmarks import open_loop
 from vmbrl3_sb3.agent.world_model import TaskAgnosticModel
 from vmbrl3_sb3.common.presets import get_preset
-
-pytestmark = pytest.mark.slow  # a benchmark
+from vmbrl3_sb3.pretraining.open_loop import CONTEXT, HORIZON, open_loop_errors
 
 
 def test_predictive_mean_beats_the_average_sample_and_a_still_video_is_copied_exactly():
     torch.manual_seed(0)
-    model = TaskAgnosticModel(64, 32, get_preset("tiny")).eval()
-    still = torch.randn(3, 1, 64, 32).expand(3, open_loop.CONTEXT + open_loop.HORIZON, 64, 32)
-    result = open_loop.errors(model, still.contiguous(), samples=4)
-    assert set(result) == {"sample", "mode", "mean_of_4", "copy_last"}
+    model = TaskAgnosticModel(16, 32, get_preset("tiny")).eval()
+    still = torch.randn(3, 1, 16, 32).expand(3, CONTEXT + HORIZON + 10, 16, 32)  # longer windows are cut
+    result = open_loop_errors(model, still.contiguous(), samples=4)
+    assert set(result) == {"sample", "mode", "mean", "copy_last"}
     assert result["copy_last"] == 0.0
-    assert result["mean_of_4"] <= result["sample"]  # the mean's error is at most the samples' average (Jensen)
+    assert result["mean"] <= result["sample"]  # the mean's error is at most the samples' average (Jensen)
     assert result["mode"] > 0
+
+
+def test_the_horizon_is_what_follows_the_context():
+    """Predictions of a model that copies perfectly vs a moving video: only the HORIZON frames after CONTEXT count."""
+    torch.manual_seed(0)
+    model = TaskAgnosticModel(16, 32, get_preset("tiny")).eval()
+    ramp = torch.arange(CONTEXT + HORIZON + 10, dtype=torch.float32)[None, :, None, None].expand(2, -1, 16, 32)
+    copy = open_loop_errors(model, ramp.contiguous(), samples=2)["copy_last"]
+    expected = torch.arange(1, HORIZON + 1, dtype=torch.float32).pow(2).mean().item()  # frame t - frame 4
+    assert copy == expected
+    short = open_loop_errors(model, ramp[:, :8].contiguous(), samples=2)["copy_last"]  # 5 context, 3 predicted
+    assert short == torch.tensor([1.0, 4.0, 9.0]).mean().item()

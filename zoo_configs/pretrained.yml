@@ -46,7 +46,8 @@ metaworld-small:
     val_tf_kl: 2.92351
     val_tf_loss: 652.53717
     val_open_loop_mse: 1.2692
-  note: val_open_loop_mse (15-step open-loop prediction decoded to pixels) 0.0134 vs 0.0060 for copying the last context frame
+  note: val_open_loop_mse (45-step open-loop token MSE of one sample, the validation of its time; it now takes 15 steps)
+    0.0134 vs 0.0060 for copying the last context frame
     (val_open_loop_mse_copy_last); consecutive frames of these videos barely differ. Pre-training took 2549 s on one core
     of a 2-core machine that was busy with other work (stage 1 ~11 steps/s, stage 2 ~1.2-2 steps/s).
   commands:
@@ -168,7 +169,8 @@ metaworld-tiny:
     val_tf_rep_loss: 296.3
     val_open_loop_mse: 1.155
   note: remade for the 16x16-patch tiny preset (the 8x8 one, 64 tokens, was 1,121,272 bytes; the validation figures
-    are in another token space and do not compare). Collecting took 391 s and pre-training 742 s, each on one core
+    are in another token space and do not compare; its open-loop figures are the 45-step validation of its time).
+    Collecting took 391 s and pre-training 742 s, each on one core
     of the 2-core AMD EPYC while 3 other processes ran (stage 2 ~1.5 steps/s); 11,044 frames, as before.
   commands:
   - vmbrl3 collect metaworld --out data/mw-tiny --tasks all --exclude drawer-open,lever-pull,door-open,button-press-topdown,window-open,hammer

@@ -56,6 +56,7 @@ from vmbrl3_sb3.common.validation import resolve_device
 from vmbrl3_sb3.nets import make_encoder
 from vmbrl3_sb3.nets.encoders import ENCODER_KINDS, Encoder
 from vmbrl3_sb3.pretraining.data import FrameDataset, SequenceDataset, VideoFolder
+from vmbrl3_sb3.pretraining.open_loop import open_loop_errors
 from vmbrl3_sb3.pretraining.pretrain_data import LossOf, StreamSampler, TokenWindows, setup_distributed
 
 STATE_FORMAT = "vmbrl3-pretrain-state-1"
@@ -406,12 +407,9 @@ class Pretrainer:
         tokens = self._tokens_of(batch)
         _, m, _, _ = self.wm.loss(tokens, self.cfg.kl_balance, self.cfg.free_nats, self.cfg.kl_scale)
         out = {f"val_{k}": v for k, v in m.items()}
-        context = min(5, tokens.shape[1] - 1)
-        pred, target = self.wm.open_loop(tokens, context), tokens[:, context:]
-        out["val_open_loop_mse"] = (pred - target).pow(2).mean().item()
-        mode = self.wm.open_loop(tokens, context, deterministic=True)  # the prior's point prediction
-        out["val_open_loop_mse_mode"] = (mode - target).pow(2).mean().item()
-        out["val_open_loop_mse_copy_last"] = (tokens[:, context - 1 : context] - target).pow(2).mean().item()
+        errors = open_loop_errors(self.wm, tokens)
+        out["val_open_loop_mse"] = errors.pop("sample")
+        out.update({f"val_open_loop_mse_{k}": v for k, v in errors.items()})
         return out
 
     def _mae_png(self, frames: torch.Tensor) -> None:
