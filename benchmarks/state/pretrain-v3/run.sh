@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Issue 15 item 3: stage 1 then a long, resumable stage 2 on /work/data/pretrain-v2, code of worktree /work/wt-screen.
+# Issue 15 item 3: stage 1 then a long, resumable stage 2 on /work/data/pretrain-v2, code of worktree $WT (default /work/wt-pretrain; /work/wt-screen before step 7,049).
 # Rerun to resume (stage 1 is skipped once its checkpoint exists; stage 2 goes on from its .state.pt).
 # STEPS2 (default 30000), LIMIT (minutes of this invocation, default none).
 set -euo pipefail
 . /work/venv/bin/activate
-cd /work/wt-screen
+cd ${WT:-/work/wt-pretrain}
 export OMP_NUM_THREADS=${THREADS:-1}
 D=/work/data/pretrain-v2; C=/work/data/ckpt-v3
 limit=(); [ -n "${LIMIT:-}" ] && limit=(--time-limit "$LIMIT")
