@@ -18,6 +18,7 @@ import yaml
 
 import benchmarks.study.runner as study_runner
 import benchmarks.study.sample_efficiency as se
+from benchmarks.study import summary as study_summary
 from benchmarks.study.sample_efficiency import StudyLock, StudyLocked, main, pace, planned_runs
 
 pytestmark = pytest.mark.slow  # a benchmark
@@ -503,9 +504,9 @@ def test_final_train_is_the_mean_over_seeds_of_the_last_logged_values(tmp_path):
         rows = ["time/total_timesteps,train/reward_loss,eval/mean_reward"]
         rows += [f"{1000 * (i + 1)},{loss},1.0" for i, loss in enumerate(losses)]
         (runs / f"{dmc}_scratch_s{seed}" / "progress.csv").write_text("\n".join(rows) + "\n")
-    assert se.last_logged(runs / f"{dmc}_scratch_s0") == {"train/reward_loss": 0.25}  # blank cells skipped
-    assert se.last_logged(runs / f"{dmc}_scratch_s1") == {"train/reward_loss": 0.5}
-    assert se.last_logged(tmp_path / "nowhere") == {}
+    assert study_summary.last_logged(runs / f"{dmc}_scratch_s0") == {"train/reward_loss": 0.25}  # blank cells skipped
+    assert study_summary.last_logged(runs / f"{dmc}_scratch_s1") == {"train/reward_loss": 0.5}
+    assert study_summary.last_logged(tmp_path / "nowhere") == {}
     argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", dmc, "--variants", "scratch",
             "--seeds", "0", "1", "--steps", "2000", "--eval-freq", "1000"]
     assert main(argv) == 0
@@ -516,10 +517,10 @@ def test_final_train_is_the_mean_over_seeds_of_the_last_logged_values(tmp_path):
 def test_separate_from_compares_only_the_shared_frames():
     curve = {"frames": [2000, 4000, 6000], "ci95_low": [0.0, 5.0, 9.0], "ci95_high": [1.0, 6.0, 10.0]}
     other = {"frames": [2000, 4000], "ci95_low": [0.5, 1.0], "ci95_high": [2.0, 4.9]}
-    assert se.separate_from(curve, other) == [4000]  # 2000 overlaps; 6000 is not in the other's curve
-    assert se.separate_from(other, curve) == [4000]
+    assert study_summary.separate_from(curve, other) == [4000]  # 2000 overlaps; 6000 is not in the other's curve
+    assert study_summary.separate_from(other, curve) == [4000]
     below = {"frames": [2000], "ci95_low": [-3.0], "ci95_high": [-0.1]}
-    assert se.separate_from(below, curve) == [2000]
+    assert study_summary.separate_from(below, curve) == [2000]
 
 
 def test_the_old_command_and_the_study_paths_stay(tmp_path):

@@ -1,0 +1,175 @@
+"""What a study's curves say, per task: each arm's mean curve over seeds with its 95% bootstrap band and final
+scores, the target arm's final mean score as the target, the frames at which each arm first reaches it, the
+sample-efficiency ratio (the target arm's frames to target / the arm's; None where either reaches it at frame 0,
+a ratio of nothing learned), where the bands separate, the training diagnostics at the end, and the one-line
+summary. The study (:mod:`benchmarks.study.sample_efficiency`) loads the curves and writes the report."""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vmbrl3_sb3.app.plotting import Curve, bootstrap_band, group_curves, on_common_grid
+from vmbrl3_sb3.app.run import Run
+
+#: The arm whose final mean score is the target of the ratios, unless the study names another (--target).
+TARGET_VARIANT = "scratch"
+
+# What the world model and the actor-critic had learned at the end of a run (the last value of progress.csv, mean
+# over seeds, in the JSON's ``final_train``): the reward loss is comparable between variants; ``rep_loss`` is not
+# (each variant predicts its own encoder's tokens), so it is left out.
+TRAIN_KEYS = ("train/reward_loss", "train/kl", "train/actor_entropy", "train/value_mean", "train/imagined_reward_mean",
+              "train/n_updates")
+
+
+def frames_to_target(frames: np.ndarray, mean: np.ndarray, target: float) -> float | None:
+    """The first frames at which ``mean`` reaches ``target`` (None if it never does)."""
+    reached = np.nonzero(mean >= target - 1e-9 * max(1.0, abs(target)))[0]
+    return float(frames[reached[0]]) if len(reached) else None
+
+
+def last_logged(run_dir: Path, keys: Sequence[str] = TRAIN_KEYS) -> dict[str, float]:
+    """The last value ``progress.csv`` of a run holds for each of ``keys`` (those it never logged are left out)."""
+    path = Path(run_dir) / "progress.csv"
+    last: dict[str, float] = {}
+    try:
+        with open(path, newline="") as f:
+            for row in csv.DictReader(f):
+                last.update({k: float(row[k]) for k in keys if row.get(k) not in (None, "")})
+    except (OSError, ValueError):
+        return {}
+    return last
+
+
+def _train_means(runs: list[Curve]) -> dict[str, float]:
+    """The mean over seeds of each :data:`TRAIN_KEYS` value at the end of the runs that logged it."""
+    values: dict[str, list[float]] = {}
+    for curve in runs:
+        for key, value in last_logged(curve.run_dir).items():
+            values.setdefault(key, []).append(value)
+    return {key.removeprefix("train/"): float(np.mean(v)) for key, v in values.items()}
+
+
+def _variant_summary(runs: list[Curve], complete: dict[tuple[str, int], bool], frames_budget: int) -> dict[str, Any]:
+    grid, values = on_common_grid(runs)
+    low, high = bootstrap_band(values)
+    mean = values.mean(0)
+    curve = {"frames": grid.tolist(), "mean": mean.tolist(), "ci95_low": low.tolist(), "ci95_high": high.tolist()}
+    per_seed = [{"seed": c.seed, "frames": float(c.frames[-1]), "final_score": c.final,
+                 "complete": complete.get((c.variant, c.seed), False)} for c in runs]
+    return {
+        "metric": runs[0].metric,
+        "seeds": [c.seed for c in runs],
+        "seeds_complete": sum(complete.get((c.variant, c.seed), False) for c in runs),
+        "frames_common": float(grid[-1]),
+        "frames_budget": frames_budget,
+        "curve": curve,
+        "per_seed": per_seed,
+        "final_frames": float(grid[-1]),
+        "final_score_mean": float(mean[-1]),
+        "frames_to_target": None,
+        "sample_efficiency_ratio": None,
+        "separate_from_target_at": None,
+        "final_train": _train_means(runs),
+    }
+
+
+def separate_from(curve: dict[str, list[float]], other: dict[str, list[float]]) -> list[float]:
+    """The frames, of those both curves were evaluated at, where their 95% bands do not overlap: where the
+    difference of the means is more than the spread over seeds (empty: indistinguishable at this many seeds)."""
+    theirs = {f: (lo, hi) for f, lo, hi in zip(other["frames"], other["ci95_low"], other["ci95_high"], strict=True)}
+    apart = []
+    for frames, low, high in zip(curve["frames"], curve["ci95_low"], curve["ci95_high"], strict=True):
+        if frames in theirs and (low > theirs[frames][1] or high < theirs[frames][0]):
+            apart.append(frames)
+    return apart
+
+
+def _task_summary(variants: dict[str, list[Curve]], complete: dict[tuple[str, int], bool], steps: dict[str, int],
+                  variant_order: list[str], action_repeat: int, target_arm: str = TARGET_VARIANT) -> dict[str, Any]:
+    """One task's curves of one metric: each arm's summary (``variants``: by arm), the target arm's final score
+    as the target, frames to it, the ratios."""
+    order = {v: i for i, v in enumerate(variant_order)}
+    ordered = sorted(variants.items(), key=lambda kv: (order.get(kv[0], len(order)), kv[0]))
+    summaries = {v: _variant_summary(sorted(runs, key=lambda c: c.seed), complete, steps.get(v, 0) * action_repeat)
+                 for v, runs in ordered}
+    scratch = summaries.get(target_arm)
+    target = None
+    if scratch is not None:
+        seeds = len(scratch["seeds"])
+        target = {"variant": target_arm, "score": scratch["final_score_mean"], "frames": scratch["final_frames"],
+                  "seeds": seeds, "complete": scratch["seeds_complete"] == seeds}
+        for summary in summaries.values():
+            curve = summary["curve"]
+            summary["frames_to_target"] = frames_to_target(np.asarray(curve["frames"]), np.asarray(curve["mean"]),
+                                                           target["score"])
+        base = scratch["frames_to_target"]
+        for summary in summaries.values():
+            own = summary["frames_to_target"]
+            summary["sample_efficiency_ratio"] = base / own if base and own else None  # undefined at frame 0
+            summary["separate_from_target_at"] = separate_from(summary["curve"], scratch["curve"])
+    first = [s["frames_to_target"] == s["curve"]["frames"][0] for s in summaries.values()]
+    return {
+        "metric": next(iter(variants.values()))[0].metric,
+        "target": target,
+        "target_trivial": bool(all(first)) if target is not None and len(summaries) > 1 else None,
+        "variants": summaries,
+    }
+
+
+def summarize_tasks(curves: list[Curve], statuses: list[dict[str, Any]], variant_order: list[str],
+                    return_curves: Sequence[Curve] = (), target: str = TARGET_VARIANT) -> dict[str, dict[str, Any]]:
+    """Per task: each variant's mean curve and final scores, the scratch target, frames to it and the ratios, of
+    ``curves``' metric; where that is the success rate, the same of the return (``return_curves``) under
+    ``"return"``, since a success rate that stays 0 for every variant says nothing about which learns faster.
+
+    The curves are grouped by their ``variant`` field, which holds the arm (:func:`_load_curves`); ``target`` is the
+    arm whose final mean score is the target.
+    """
+    returns = group_curves(return_curves)
+    tasks: dict[str, dict[str, Any]] = {}
+    for task, variants in group_curves(curves).items():
+        complete = {(s.get("arm", s["variant"]), s["seed"]): s["complete"] for s in statuses if s["task"] == task}
+        steps = {s.get("arm", s["variant"]): s["steps_target"] for s in statuses if s["task"] == task}
+        any_run = next(iter(variants.values()))[0]
+        action_repeat = int(Run(any_run.run_dir).config().get("action_repeat", 1))
+        tasks[task] = {"action_repeat": action_repeat,
+                       **_task_summary(variants, complete, steps, variant_order, action_repeat, target)}
+        if any_run.metric != "return" and task in returns:
+            tasks[task]["return"] = _task_summary(returns[task], complete, steps, variant_order, action_repeat,
+                                                  target)
+    return tasks
+
+
+def summary_line(report: dict[str, Any]) -> str:
+    """One line: runs complete, and per task the target and each arm's frames to it (ratio)."""
+    status = report["status"]
+    parts = [f"sample_efficiency: {status['complete']}/{status['total']} runs complete "
+             f"({report['budget']['steps']} steps, {report['budget']['size']})"]
+    if status["mixed_commits"]:
+        parts.append(f"mixed commits within {', '.join(status['mixed_commits'])} (report's commits)")
+    for task, summary in report["tasks"].items():
+        parts.append(_metric_line(task, summary))
+        if "return" in summary:
+            parts.append(_metric_line(task, summary["return"]))
+    return " | ".join(parts)
+
+
+def _metric_line(task: str, summary: dict[str, Any]) -> str:
+    target = summary["target"]
+    if target is None:
+        return f"{task}: no target run"
+    items = []
+    target_arm = target["variant"]
+    for variant, v in summary["variants"].items():
+        reach = "never" if v["frames_to_target"] is None else f"{v['frames_to_target']:.0f} frames"
+        ratio = "" if v["sample_efficiency_ratio"] is None else f" (ratio {v['sample_efficiency_ratio']:.2f})"
+        if variant != target_arm and v["separate_from_target_at"] == []:
+            ratio += f", 95% bands overlap {target_arm}'s everywhere"
+        items.append(f"{variant} final {v['final_score_mean']:.3g}, target at {reach}{ratio}")
+    trivial = " [trivial target]" if summary["target_trivial"] else ""
+    return f"{task} {summary['metric']}: target {target['score']:.3g}{trivial}; " + "; ".join(items)
