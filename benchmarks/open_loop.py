@@ -1,7 +1,8 @@
 """Open-loop prediction of a pre-trained checkpoint against copying the last frame, per data source.
 
 ``vmbrl3 pretrain`` validates the same errors (:mod:`vmbrl3_sb3.pretraining.open_loop`: 15 steps after 5
-context frames, token MSE; a sample, the prior's mode, the predictive mean of 8 draws, copying the last frame)
+context frames, token MSE; a sample, the prior's mode, the predictive mean of 8 draws, copying the last frame,
+and the posterior's reconstruction of the same frames, the floor of the prior's)
 on its validation windows of all sources together. This benchmark reports them per data source (the top folder
 of ``--data``: e.g. DMC random-action videos, Meta-world experts), on the pre-training run's own validation
 rollouts (the same split: ``--val-fraction`` and ``--seed`` of the run)::

@@ -13,10 +13,10 @@ def test_predictive_mean_beats_the_average_sample_and_a_still_video_is_copied_ex
     model = TaskAgnosticModel(16, 32, get_preset("tiny")).eval()
     still = torch.randn(3, 1, 16, 32).expand(3, CONTEXT + HORIZON + 10, 16, 32)  # longer windows are cut
     result = open_loop_errors(model, still.contiguous(), samples=4)
-    assert set(result) == {"sample", "mode", "mean", "copy_last"}
+    assert set(result) == {"sample", "mode", "mean", "copy_last", "posterior"}
     assert result["copy_last"] == 0.0
     assert result["mean"] <= result["sample"]  # the mean's error is at most the samples' average (Jensen)
-    assert result["mode"] > 0
+    assert result["mode"] > 0 and result["posterior"] > 0  # an untrained model reconstructs nothing
 
 
 def test_the_horizon_is_what_follows_the_context():

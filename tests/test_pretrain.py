@@ -81,7 +81,7 @@ def test_collect_then_pretrain(metaworld_dir: Path, tmp_path: Path) -> None:
     info = ckpt.info
     assert info["stages"]["1"]["steps"] == 3 and info["stages"]["2"]["steps"] == 3
     assert {"val_mae_loss", "val_tf_loss", "val_open_loop_mse", "val_open_loop_mse_mode", "val_open_loop_mse_mean",
-            "val_open_loop_mse_copy_last"} <= info["val"].keys()
+            "val_open_loop_mse_copy_last", "val_open_loop_mse_posterior"} <= info["val"].keys()
     data = info["data"]
     assert data["videos"] == 4 and data["frames"] == 4 * 16 and data["tasks"] == ["reach"]
     assert data["cameras"] == ["corner2", "corner3"] and data["held_out_tasks"] == ["drawer-open"]
@@ -107,7 +107,7 @@ def test_losses_fall(squares: Path, tmp_path: Path) -> None:
     mae, wm = stages["1"], stages["2"]
     assert mae["val"]["val_mae_loss"] < 0.5 * mae["val_init"]["val_mae_loss"]
     assert wm["val"]["val_tf_rep_loss"] < 0.3 * wm["val_init"]["val_tf_rep_loss"]
-    for key in ("val_open_loop_mse", "val_open_loop_mse_mode", "val_open_loop_mse_mean"):
+    for key in ("val_open_loop_mse", "val_open_loop_mse_mode", "val_open_loop_mse_mean", "val_open_loop_mse_posterior"):
         assert wm["val"][key] < 0.5 * wm["val_init"][key]
 
 

@@ -4,8 +4,9 @@
 After ``CONTEXT`` observed frames the prior predicts ``HORIZON`` more without seeing them. Each error is a token
 MSE over (B, HORIZON, L, D), for: a sample of the prior (averaged over ``samples`` draws), the prior's mode, the
 predictive mean (the mean of the draws: a stochastic model's point prediction; a sample's error carries the
-prior's spread on top of the future's), and copying the last context frame, the bar that a model of videos
-whose consecutive frames barely differ must clear.
+prior's spread on top of the future's), copying the last context frame, the bar that a model of videos whose
+consecutive frames barely differ must clear, and the posterior's reconstruction of the same frames when it sees
+them: the floor of the prior's error, since a prediction decodes through the same representation.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ SAMPLES = 8
 def open_loop_errors(model: TaskAgnosticModel, tokens: torch.Tensor, samples: int = SAMPLES,
                      context: int = CONTEXT, horizon: int = HORIZON) -> dict[str, float]:
     """Token MSEs of the point predictions on windows ``tokens`` (B, T, L, D): keys ``sample``, ``mode``,
-    ``mean``, ``copy_last``. Windows shorter than ``context + horizon`` predict what is left after
+    ``mean``, ``copy_last``, ``posterior``. Windows shorter than ``context + horizon`` predict what is left after
     ``min(context, T - 1)`` frames."""
     tokens = tokens[:, : context + horizon]
     context = min(context, tokens.shape[1] - 1)
@@ -32,9 +33,11 @@ def open_loop_errors(model: TaskAgnosticModel, tokens: torch.Tensor, samples: in
     draws = model.open_loop(tokens.repeat(samples, 1, 1, 1), context).unflatten(0, (samples, batch))
     mode = model.open_loop(tokens, context, deterministic=True)
     copy = tokens[:, context - 1 : context]
+    seen = model.representation(model.observe(tokens)[0].feat())[:, context:]
     return {
         "sample": (draws - target).pow(2).mean().item(),
         "mode": (mode - target).pow(2).mean().item(),
         "mean": (draws.mean(0) - target).pow(2).mean().item(),
         "copy_last": (copy - target).pow(2).mean().item(),
+        "posterior": (seen - target).pow(2).mean().item(),
     }
