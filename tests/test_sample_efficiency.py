@@ -707,3 +707,37 @@ def test_runs_of_unknown_commit_are_not_resumed_without_allow_mixed_commits(tmp_
     assert se.mixed_commit_error(same, plan, "cccc") is None
     both = {"runs": {run_dir.name: {"invocations": [{}, {"commit": "aaaa"}]}}}
     assert "git worktree add ../study aaaa" in se.mixed_commit_error(both, plan, "cccc")
+
+
+def test_iqm_per_seed_ratios_and_a_fixed_level(tmp_path, capsys):
+    """3 seeds: the interquartile mean of the final scores, each seed's frames to the target and ratio, and each
+    arm's frames to a fixed level (--levels overrides the default 200 of DMC-cheetah-run)."""
+    runs, out = tmp_path / "runs", tmp_path / "se.json"
+    dmc = "DMC-cheetah-run"
+    for seed, scores in enumerate([[0.0, 5.0, 10.0, 20.0], [0.0, 10.0, 20.0, 30.0], [0.0, 20.0, 30.0, 40.0]]):
+        _run(runs, dmc, "scratch", seed, scores, True, False)  # mean [0 11.7 20 30]: target 30 at 8000 frames
+    for seed, scores in enumerate([[0.0, 30.0, 60.0, 90.0], [0.0, 40.0, 120.0, 150.0], [0.0, 10.0, 20.0, 600.0]]):
+        _run(runs, dmc, "vmbrl3", seed, scores, True, False)  # mean [0 26.7 66.7 280]
+    argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", dmc,
+            "--variants", "vmbrl3", "scratch", "--seeds", "0", "1", "2", "--steps", "4000", "--eval-freq", "1000"]
+    assert main([*argv, "--levels", f"{dmc}=100"]) == 0
+    report = json.loads(out.read_text())
+    task = report["tasks"][dmc]
+    scratch, vmbrl3 = task["variants"]["scratch"], task["variants"]["vmbrl3"]
+    assert task["level"] == 100.0 and report["settings"]["levels"][dmc] == 100.0
+    assert vmbrl3["final_score_mean"] == pytest.approx(280.0)
+    assert vmbrl3["final_score_iqm"] == pytest.approx((90.0 + 4 * 150.0 + 600.0) / 6)  # one far seed weighs less
+    assert study_summary.interquartile_mean([1.0, 2.0, 3.0, 100.0]) == pytest.approx(2.5)  # the middle two
+    assert [s["frames_to_target"] for s in vmbrl3["per_seed"]] == [4000, 4000, 8000]  # target 30
+    assert vmbrl3["frames_to_target"] == 6000 and vmbrl3["sample_efficiency_ratio"] == pytest.approx(8000 / 6000)
+    assert vmbrl3["sample_efficiency_ratio_per_seed"] == pytest.approx([2.0, 2.0, 1.0])
+    assert [s["frames_to_target"] for s in scratch["per_seed"]] == [None, 8000, 6000]  # seed 0 never reaches 30
+    assert scratch["sample_efficiency_ratio_per_seed"][0] is None
+    assert vmbrl3["frames_to_level"] == 8000 and scratch["frames_to_level"] is None
+    assert "vmbrl3 final 280, target at 6000 frames (ratio 1.33), 100 at 8000 frames" in capsys.readouterr().out
+
+    assert main(argv) == 0  # the default level of this task
+    assert json.loads(out.read_text())["tasks"][dmc]["level"] == 200.0
+    with pytest.raises(SystemExit) as exit_info:
+        main([*argv, "--levels", f"{dmc}=high"])
+    assert exit_info.value.code == 2 and "expected TASK=LEVEL with a number" in capsys.readouterr().err

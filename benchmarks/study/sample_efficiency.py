@@ -76,6 +76,9 @@ ARM_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9.-]*(_[A-Za-z0-9.-]+)*")
 """An arm's name: a folder-name part (letters, digits, ``.``, ``-``, single ``_`` between them)."""
 SET_BY_THE_STUDY = ("variant", "size", "pretrained")
 DEFAULT_TASKS = ("DMC-cheetah-run", "MW-drawer-open")
+#: Fixed levels of the main metric (the sample-efficiency issue's): return 200 on cheetah-run, success 0.5 on
+#: drawer-open.
+DEFAULT_LEVELS = {"DMC-cheetah-run": 200.0, "MW-drawer-open": 0.5}
 DEFAULT_STEPS = 10_000
 DEFAULT_EVAL_FREQ = 2_000
 DEFAULT_EVAL_EPISODES = 5
@@ -306,7 +309,7 @@ def aggregate(args: argparse.Namespace,
     plan = planned_runs(args.tasks, list(args.arm_table), args.seeds)
     statuses, found = _run_statuses(runs_dir, plan, args.steps, ledger, args.arm_table)
     curves, returns = _load_curves(found)
-    tasks = summarize_tasks(curves, statuses, list(args.arm_table), returns, args.target)
+    tasks = summarize_tasks(curves, statuses, list(args.arm_table), returns, args.target, args.level_table)
     counts = {key: sum(s["status"] == key for s in statuses) for key in ("complete", "partial", "failed")}
     counts["not_started"] = sum(s["status"] == "not started" for s in statuses)
     walls = [s["wall_seconds"] for s in statuses if s["wall_seconds"] is not None]
@@ -362,8 +365,10 @@ def write_report(args: argparse.Namespace, command: str, machine: dict[str, Any]
         "it, and the sample-efficiency ratio = scratch's frames to target / the variant's (> 1: fewer frames); "
         "separate_from_target_at: the frames where a variant's 95% band and scratch's do not overlap (empty: the "
         "difference is within the spread over seeds); final_train: the last logged training metrics, mean over "
-        "seeds; with --arms, \"variants\" holds the arms (settings.arms: each arm's variant and -p items) and "
-        "the target is settings.target's",
+        "seeds; final_score_iqm: the interquartile mean of the seeds' final scores; frames_to_target and the "
+        "ratio also per seed (per_seed, sample_efficiency_ratio_per_seed: the spread over seeds); frames_to_level: "
+        "the frames to the task's fixed level (settings.levels); with --arms, \"variants\" holds the arms "
+        "(settings.arms: each arm's variant and -p items) and the target is settings.target's",
         "machine": machine,
         "budget": {"steps": args.steps, "frames": frames, "eval_freq_steps": args.eval_freq,
                    "eval_every_frames": {t: args.eval_freq * s["action_repeat"] for t, s in parts["tasks"].items()},
@@ -372,7 +377,7 @@ def write_report(args: argparse.Namespace, command: str, machine: dict[str, Any]
         "settings": {"tasks": args.tasks, "variants": list(args.arm_table), "seeds": args.seeds,
                      "arms": {a.name: {"variant": a.variant, "hyperparams": list(a.hyperparams)}
                               for a in args.arm_table.values()},
-                     "target": args.target,
+                     "target": args.target, "levels": args.level_table,
                      "pretrained": args.pretrained or "the zoo's default (zoo_configs/vmbrl3.yml)",
                      "hyperparams": args.hyperparams, "runs_dir": str(args.runs_dir),
                      "time_limit_minutes": args.time_limit, "order": "seed-major: for seed, for task, for arm"},
@@ -449,6 +454,10 @@ def build_parser() -> argparse.ArgumentParser:
                       "scratch=scratch")
     a("--target", default=TARGET_VARIANT, metavar="ARM",
       help=f"the arm whose final mean score is the target of the ratios (default {TARGET_VARIANT})")
+    a("--levels", nargs="+", default=None, metavar="TASK=LEVEL",
+      help="a fixed level of a task's main metric; each arm's frames to it are reported (default: "
+      + " ".join(f"{task}={level:g}" for task, level in DEFAULT_LEVELS.items()) + ", for when the target arm ends "
+      "near a random policy)")
     a("--seeds", nargs="+", type=int, default=[0, 1, 2], help="default: 0 1 2")
     a("--steps", type=int, default=DEFAULT_STEPS,
       help=f"agent steps per run (default {DEFAULT_STEPS}: 2x that in frames at action repeat 2; ~2 h a run of "
@@ -499,6 +508,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error(f"{flag} must include {args.target}: its final score is the target of the ratio "
                      f"(--target {args.target}; the arms: {', '.join(names)})")
     args.arm_table = {arm.name: arm for arm in arms}
+    args.level_table = dict(DEFAULT_LEVELS)
+    for item in args.levels or []:
+        task, _, value = item.partition("=")
+        try:
+            args.level_table[task] = float(value)
+        except ValueError:
+            parser.error(f"--levels {item!r}: expected TASK=LEVEL with a number, e.g. DMC-cheetah-run=200")
     if any(seed < 0 for seed in args.seeds):
         parser.error("--seeds must be >= 0")
     if args.steps <= 0:

@@ -45,6 +45,17 @@ def last_logged(run_dir: Path, keys: Sequence[str] = TRAIN_KEYS) -> dict[str, fl
     return last
 
 
+def interquartile_mean(values: Sequence[float]) -> float:
+    """The mean of the middle half of ``values``' distribution, each value weighted by how much of its 1/n share of
+    the mass lies between the 25% and 75% quantiles (rliable's IQM for n divisible by 4; for 3 seeds sorted
+    a <= b <= c it is (a + 4b + c) / 6): robust to one seed far from the others."""
+    x = np.sort(np.asarray(values, dtype=np.float64))
+    n = len(x)
+    low, high = np.arange(n) / n, np.arange(1, n + 1) / n
+    weights = np.clip(np.minimum(high, 0.75) - np.maximum(low, 0.25), 0.0, None)
+    return float((weights * x).sum() / weights.sum())
+
+
 def _train_means(runs: list[Curve]) -> dict[str, float]:
     """The mean over seeds of each :data:`TRAIN_KEYS` value at the end of the runs that logged it."""
     values: dict[str, list[float]] = {}
@@ -71,8 +82,10 @@ def _variant_summary(runs: list[Curve], complete: dict[tuple[str, int], bool], f
         "per_seed": per_seed,
         "final_frames": float(grid[-1]),
         "final_score_mean": float(mean[-1]),
+        "final_score_iqm": interquartile_mean(values[:, -1]),
         "frames_to_target": None,
         "sample_efficiency_ratio": None,
+        "frames_to_level": None,
         "separate_from_target_at": None,
         "final_train": _train_means(runs),
     }
@@ -89,10 +102,17 @@ def separate_from(curve: dict[str, list[float]], other: dict[str, list[float]]) 
     return apart
 
 
+def _reach(curve: dict[str, list[float]], level: float) -> float | None:
+    return frames_to_target(np.asarray(curve["frames"]), np.asarray(curve["mean"]), level)
+
+
 def _task_summary(variants: dict[str, list[Curve]], complete: dict[tuple[str, int], bool], steps: dict[str, int],
-                  variant_order: list[str], action_repeat: int, target_arm: str = TARGET_VARIANT) -> dict[str, Any]:
+                  variant_order: list[str], action_repeat: int, target_arm: str = TARGET_VARIANT,
+                  level: float | None = None) -> dict[str, Any]:
     """One task's curves of one metric: each arm's summary (``variants``: by arm), the target arm's final score
-    as the target, frames to it, the ratios."""
+    as the target, frames to it (of the mean curve and of each seed's), the ratios (of the mean curves, and of
+    the target arm's mean-curve frames over each seed's: the spread over seeds), and the frames to a fixed
+    ``level`` of the metric (for when the target arm ends near a random policy)."""
     order = {v: i for i, v in enumerate(variant_order)}
     ordered = sorted(variants.items(), key=lambda kv: (order.get(kv[0], len(order)), kv[0]))
     summaries = {v: _variant_summary(sorted(runs, key=lambda c: c.seed), complete, steps.get(v, 0) * action_repeat)
@@ -103,33 +123,46 @@ def _task_summary(variants: dict[str, list[Curve]], complete: dict[tuple[str, in
         seeds = len(scratch["seeds"])
         target = {"variant": target_arm, "score": scratch["final_score_mean"], "frames": scratch["final_frames"],
                   "seeds": seeds, "complete": scratch["seeds_complete"] == seeds}
-        for summary in summaries.values():
-            curve = summary["curve"]
-            summary["frames_to_target"] = frames_to_target(np.asarray(curve["frames"]), np.asarray(curve["mean"]),
-                                                           target["score"])
+        for arm, summary in summaries.items():
+            summary["frames_to_target"] = _reach(summary["curve"], target["score"])
+            for seed, curve in zip(summary["per_seed"], sorted(variants[arm], key=lambda c: c.seed), strict=True):
+                seed["frames_to_target"] = frames_to_target(curve.frames, curve.scores, target["score"])
         base = scratch["frames_to_target"]
         for summary in summaries.values():
             own = summary["frames_to_target"]
-            summary["sample_efficiency_ratio"] = base / own if base and own else None  # undefined at frame 0
+            summary["sample_efficiency_ratio"] = _ratio(base, own)
+            summary["sample_efficiency_ratio_per_seed"] = [_ratio(base, seed["frames_to_target"])
+                                                           for seed in summary["per_seed"]]
             summary["separate_from_target_at"] = separate_from(summary["curve"], scratch["curve"])
+    if level is not None:
+        for summary in summaries.values():
+            summary["frames_to_level"] = _reach(summary["curve"], level)
     first = [s["frames_to_target"] == s["curve"]["frames"][0] for s in summaries.values()]
     return {
         "metric": next(iter(variants.values()))[0].metric,
         "target": target,
+        "level": level,
         "target_trivial": bool(all(first)) if target is not None and len(summaries) > 1 else None,
         "variants": summaries,
     }
 
 
+def _ratio(base: float | None, own: float | None) -> float | None:
+    """The target arm's frames to target over an arm's; undefined where either is None or 0 (at frame 0)."""
+    return base / own if base and own else None
+
+
 def summarize_tasks(curves: list[Curve], statuses: list[dict[str, Any]], variant_order: list[str],
-                    return_curves: Sequence[Curve] = (), target: str = TARGET_VARIANT) -> dict[str, dict[str, Any]]:
+                    return_curves: Sequence[Curve] = (), target: str = TARGET_VARIANT,
+                    levels: dict[str, float] | None = None) -> dict[str, dict[str, Any]]:
     """Per task: each variant's mean curve and final scores, the scratch target, frames to it and the ratios, of
     ``curves``' metric; where that is the success rate, the same of the return (``return_curves``) under
     ``"return"``, since a success rate that stays 0 for every variant says nothing about which learns faster.
 
     The curves are grouped by their ``variant`` field, which holds the arm (:func:`_load_curves`); ``target`` is the
-    arm whose final mean score is the target.
+    arm whose final mean score is the target; ``levels`` gives tasks a fixed level of their main metric.
     """
+    levels = levels or {}
     returns = group_curves(return_curves)
     tasks: dict[str, dict[str, Any]] = {}
     for task, variants in group_curves(curves).items():
@@ -138,7 +171,8 @@ def summarize_tasks(curves: list[Curve], statuses: list[dict[str, Any]], variant
         any_run = next(iter(variants.values()))[0]
         action_repeat = int(Run(any_run.run_dir).config().get("action_repeat", 1))
         tasks[task] = {"action_repeat": action_repeat,
-                       **_task_summary(variants, complete, steps, variant_order, action_repeat, target)}
+                       **_task_summary(variants, complete, steps, variant_order, action_repeat, target,
+                                       levels.get(task))}
         if any_run.metric != "return" and task in returns:
             tasks[task]["return"] = _task_summary(returns[task], complete, steps, variant_order, action_repeat,
                                                   target)
@@ -170,6 +204,9 @@ def _metric_line(task: str, summary: dict[str, Any]) -> str:
         ratio = "" if v["sample_efficiency_ratio"] is None else f" (ratio {v['sample_efficiency_ratio']:.2f})"
         if variant != target_arm and v["separate_from_target_at"] == []:
             ratio += f", 95% bands overlap {target_arm}'s everywhere"
+        if summary.get("level") is not None:
+            at = v["frames_to_level"]
+            ratio += f", {summary['level']:g} at {'never' if at is None else f'{at:.0f} frames'}"
         items.append(f"{variant} final {v['final_score_mean']:.3g}, target at {reach}{ratio}")
     trivial = " [trivial target]" if summary["target_trivial"] else ""
     return f"{task} {summary['metric']}: target {target['score']:.3g}{trivial}; " + "; ".join(items)
