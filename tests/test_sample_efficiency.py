@@ -20,6 +20,7 @@ import benchmarks.study.runner as study_runner
 import benchmarks.study.sample_efficiency as se
 from benchmarks.study import summary as study_summary
 from benchmarks.study.sample_efficiency import StudyLock, StudyLocked, main, pace, planned_runs
+from vmbrl3_sb3.app.aggregate import interquartile_mean
 
 pytestmark = pytest.mark.slow  # a benchmark
 
@@ -726,7 +727,8 @@ def test_iqm_per_seed_ratios_and_a_fixed_level(tmp_path, capsys):
     scratch, vmbrl3 = task["variants"]["scratch"], task["variants"]["vmbrl3"]
     assert task["level"] == 100.0 and report["settings"]["levels"][dmc] == 100.0
     assert vmbrl3["final_score_mean"] == pytest.approx(280.0)
-    assert vmbrl3["final_score_iqm"] == pytest.approx((90.0 + 4 * 150.0 + 600.0) / 6)  # one far seed weighs less
+    # rliable's IQM (the project's one, vmbrl3_sb3.app.aggregate): a 25% trimmed mean, which at 3 seeds trims none
+    assert vmbrl3["final_score_iqm"] == pytest.approx(interquartile_mean([90.0, 150.0, 600.0])) == 280.0
     assert study_summary.interquartile_mean([1.0, 2.0, 3.0, 100.0]) == pytest.approx(2.5)  # the middle two
     assert [s["frames_to_target"] for s in vmbrl3["per_seed"]] == [4000, 4000, 8000]  # target 30
     assert vmbrl3["frames_to_target"] == 6000 and vmbrl3["sample_efficiency_ratio"] == pytest.approx(8000 / 6000)

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from vmbrl3_sb3.app.aggregate import interquartile_mean
 from vmbrl3_sb3.app.plotting import Curve, bootstrap_band, group_curves, on_common_grid
 from vmbrl3_sb3.app.run import Run
 
@@ -43,17 +44,6 @@ def last_logged(run_dir: Path, keys: Sequence[str] = TRAIN_KEYS) -> dict[str, fl
     except (OSError, ValueError):
         return {}
     return last
-
-
-def interquartile_mean(values: Sequence[float]) -> float:
-    """The mean of the middle half of ``values``' distribution, each value weighted by how much of its 1/n share of
-    the mass lies between the 25% and 75% quantiles (rliable's IQM for n divisible by 4; for 3 seeds sorted
-    a <= b <= c it is (a + 4b + c) / 6): robust to one seed far from the others."""
-    x = np.sort(np.asarray(values, dtype=np.float64))
-    n = len(x)
-    low, high = np.arange(n) / n, np.arange(1, n + 1) / n
-    weights = np.clip(np.minimum(high, 0.75) - np.maximum(low, 0.25), 0.0, None)
-    return float((weights * x).sum() / weights.sum())
 
 
 def _train_means(runs: list[Curve]) -> dict[str, float]:
