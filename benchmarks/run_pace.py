@@ -47,17 +47,19 @@ def measure(tree: Path, args: argparse.Namespace, work: Path, names: list[str],
             threads: int | None = None) -> list[dict]:
     """Training runs of the code in ``tree``, one per name, all at once (``threads`` threads each; default this
     process's ``OMP_NUM_THREADS``), watched: the time each checkpoint (one per ``--eval-freq`` steps, after its
-    evaluation) appears; each run's pace between its first at or after ``--from-step`` and its end."""
+    evaluation) appears; each run's pace between its first at or after ``--from-step`` and its end.
+    Each run's stderr goes to ``work/<name>.stderr.log``, not to a pipe that a long log could fill."""
     env = dict(os.environ) if threads is None else {**os.environ, "OMP_NUM_THREADS": str(threads)}
     start = time.perf_counter()
-    children = {}
+    children, logs = {}, {}
     for name in names:
         command = [sys.executable, "-m", "vmbrl3_sb3.cli", "train", "--env", args.env, "--seed", "0", "--size",
                    args.size, "--steps", str(args.steps), "--log-dir", str(work), "--run-name", name,
                    "--eval-freq", str(args.eval_freq), "--eval-episodes", str(args.eval_episodes),
                    "--checkpoint-freq", str(args.eval_freq), "--device", "cpu", "--no-progress"]
-        children[name] = subprocess.Popen(command, cwd=tree, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                          text=True, env=env)
+        logs[name] = work / f"{name}.stderr.log"
+        with logs[name].open("w") as log:
+            children[name] = subprocess.Popen(command, cwd=tree, stdout=subprocess.DEVNULL, stderr=log, env=env)
     seen: dict[str, dict[int, float]] = {name: {} for name in names}
     walls: dict[str, float] = {}
     while len(walls) < len(names):
@@ -73,7 +75,7 @@ def measure(tree: Path, args: argparse.Namespace, work: Path, names: list[str],
         time.sleep(0.5)
     failed = [name for name, child in children.items() if child.returncode]
     if failed:
-        raise RuntimeError(f"training in {tree} failed:\n{children[failed[0]].stderr.read()[-3000:]}")
+        raise RuntimeError(f"training in {tree} failed:\n{logs[failed[0]].read_text()[-3000:]}")
     return [_pace({**seen[name], args.steps: walls[name]}, walls[name], args) for name in names]
 
 

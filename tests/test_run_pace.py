@@ -34,3 +34,11 @@ def test_layout_compare_is_of_this_code_only(capsys):
     with pytest.raises(SystemExit) as exit_info:
         run_pace.main(["--layout-compare", "--compare", "HEAD"])
     assert exit_info.value.code == 2 and "drop --compare" in capsys.readouterr().err
+
+
+def test_a_failed_run_reports_its_stderr_from_its_log(tmp_path):
+    with pytest.raises(RuntimeError, match="NoSuchEnv") as failure:
+        run_pace.main(["--env", "tests.envs:NoSuchEnv", "--size", "tiny", "--steps", "200", "--from-step", "100",
+                       "--eval-freq", "100", "--eval-episodes", "1", "--action-repeat", "1",
+                       "--out", str(tmp_path / "pace.json")])
+    assert "failed" in str(failure.value)

@@ -56,7 +56,7 @@ from vmbrl3_sb3.common.validation import resolve_device
 from vmbrl3_sb3.nets import make_encoder
 from vmbrl3_sb3.nets.encoders import ENCODER_KINDS, Encoder
 from vmbrl3_sb3.pretraining.data import FrameDataset, SequenceDataset, VideoFolder
-from vmbrl3_sb3.pretraining.open_loop import open_loop_errors
+from vmbrl3_sb3.pretraining.open_loop import CONTEXT, open_loop_errors
 from vmbrl3_sb3.pretraining.pretrain_data import LossOf, StreamSampler, TokenWindows, setup_distributed
 
 STATE_FORMAT = "vmbrl3-pretrain-state-1"
@@ -423,7 +423,7 @@ class Pretrainer:
         """Per window: observed frames, the decoder's view of their tokens, frames decoded from predicted tokens."""
         decode = self.encoder.decode
         tokens = self._tokens_of(windows)
-        context = min(5, tokens.shape[1] - 1)
+        context = min(CONTEXT, tokens.shape[1] - 1)
         pred = self.wm.open_loop(tokens, context)
         cols = np.unique(np.linspace(0, tokens.shape[1] - 1, 12).round().astype(int))
         blank = np.zeros((1, *windows.shape[-2:], 3), np.uint8)
