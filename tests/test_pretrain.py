@@ -19,7 +19,8 @@ from vmbrl3_sb3.common.io import atomic_save_npz
 from vmbrl3_sb3.common.presets import get_preset
 from vmbrl3_sb3.nets import make_encoder
 from vmbrl3_sb3.pretraining.collect import collect_metaworld
-from vmbrl3_sb3.pretraining.pretrain import PretrainConfig, _param_hash, main, pretrain
+from vmbrl3_sb3.pretraining.pretrain import _param_hash, main, pretrain
+from vmbrl3_sb3.pretraining.pretrain_config import PretrainConfig
 
 pytestmark = pytest.mark.filterwarnings("ignore:Constant.*may be too high")  # metaworld's scripted policies
 FAST = ["--size", "tiny", "--seq-len", "8", "--batch-size1", "8", "--batch-size2", "2", "--eval-batches", "1"]

@@ -267,7 +267,7 @@ def _run_collect(args: argparse.Namespace) -> None:
 
 
 def _add_pretrain(p: argparse.ArgumentParser) -> None:
-    from vmbrl3_sb3.pretraining.pretrain import add_pretrain_arguments
+    from vmbrl3_sb3.pretraining.pretrain_config import add_pretrain_arguments
 
     add_pretrain_arguments(p)
 

@@ -1,5 +1,6 @@
-"""``vmbrl3 train``'s settings as one dataclass, as :class:`~vmbrl3_sb3.pretraining.pretrain.PretrainConfig` is
-``vmbrl3 pretrain``'s: the flags' defaults are written here once (the CLI's help reads them), and a run's
+"""``vmbrl3 train``'s settings as one dataclass, as
+:class:`~vmbrl3_sb3.pretraining.pretrain_config.PretrainConfig` is ``vmbrl3 pretrain``'s: the flags' defaults are
+written here once (the CLI's help reads them), and a run's
 ``config.yml`` keeps them as its ``settings``. The agent's own hyperparameters are not here: ``VMBRL3``'s signature
 holds their defaults, the zoo what differs per env, and ``hyperparams`` the ``-p key=value`` overrides.
 """
