@@ -5,7 +5,10 @@ context frames, token MSE; a sample, the prior's mode, the predictive mean of 8 
 and the posterior's reconstruction of the same frames, the floor of the prior's)
 on its validation windows of all sources together. This benchmark reports them per data source (the top folder
 of ``--data``: e.g. DMC random-action videos, Meta-world experts), on the pre-training run's own validation
-rollouts (the same split: ``--val-fraction`` and ``--seed`` of the run)::
+rollouts (the same split: ``--val-fraction`` and ``--seed`` of the run), and for all sources together. Whether
+the predictive mean beats copying the last frame is a paired comparison on the same windows: the mean of each
+window's error difference with its 95% bootstrap interval (rliable, over windows); ``beats_copy_last`` only when
+the whole interval is below 0::
 
     OMP_NUM_THREADS=1 python -m benchmarks.open_loop --checkpoint CKPT --data DATA \
         --out benchmarks/results/open_loop.json
@@ -23,11 +26,21 @@ import torch
 
 from benchmarks.common import command_line, git_commit, machine_info, write_json
 from vmbrl3_sb3.agent.world_model import TaskAgnosticModel
+from vmbrl3_sb3.app.aggregate import bootstrap_band
 from vmbrl3_sb3.common.checkpoint import load_pretrained
 from vmbrl3_sb3.common.presets import get_preset
 from vmbrl3_sb3.nets import make_encoder
 from vmbrl3_sb3.pretraining.data import SequenceDataset, VideoFolder
-from vmbrl3_sb3.pretraining.open_loop import CONTEXT, HORIZON, SAMPLES, open_loop_errors
+from vmbrl3_sb3.pretraining.open_loop import CONTEXT, HORIZON, SAMPLES, open_loop_window_errors
+
+
+def against_copy_last(errors: dict[str, torch.Tensor]) -> dict[str, Any]:
+    """Mean errors of per-window ``errors`` (each (W,)) and the paired difference predictive mean - copy last."""
+    diff = (errors["mean"] - errors["copy_last"]).double().numpy()
+    low, high = bootstrap_band(diff[:, None])
+    return {**{key: value.mean().item() for key, value in errors.items()},
+            "mean_minus_copy_last": float(diff.mean()), "mean_minus_copy_last_ci95": [float(low[0]), float(high[0])],
+            "beats_copy_last": bool(high[0] < 0)}
 
 
 def main() -> None:
@@ -57,13 +70,20 @@ def main() -> None:
         sources.setdefault(source, []).append(index)
     torch.manual_seed(0)
     results: dict[str, Any] = {}
+    pooled: dict[str, list[torch.Tensor]] = {}
     for source, ids in sorted(sources.items()):
         windows = SequenceDataset(folder, CONTEXT + HORIZON, ids)
         picks = np.random.default_rng(0).choice(len(windows), min(args.windows, len(windows)), replace=False)
         frames = torch.stack([windows[int(i)] for i in np.sort(picks)])
         tokens = torch.cat([encoder.features(chunk) for chunk in frames.split(8)])
-        results[source] = {"windows": len(picks), "videos": len(ids), **open_loop_errors(model, tokens, args.samples)}
+        errors = open_loop_window_errors(model, tokens, args.samples)
+        for key, value in errors.items():
+            pooled.setdefault(key, []).append(value)
+        results[source] = {"windows": len(picks), "videos": len(ids), **against_copy_last(errors)}
         print(source, {k: round(v, 5) if isinstance(v, float) else v for k, v in results[source].items()})
+    every = {key: torch.cat(values) for key, values in pooled.items()}
+    results["all"] = {"windows": len(every["mean"]), "videos": len(val), **against_copy_last(every)}
+    print("all", {k: round(v, 5) if isinstance(v, float) else v for k, v in results["all"].items()})
     write_json(args.out, {
         "benchmark": "open_loop",
         "command": command_line(),

@@ -21,11 +21,11 @@ SAMPLES = 8
 
 
 @torch.no_grad()
-def open_loop_errors(model: TaskAgnosticModel, tokens: torch.Tensor, samples: int = SAMPLES,
-                     context: int = CONTEXT, horizon: int = HORIZON) -> dict[str, float]:
-    """Token MSEs of the point predictions on windows ``tokens`` (B, T, L, D): keys ``sample``, ``mode``,
-    ``mean``, ``copy_last``, ``posterior``. Windows shorter than ``context + horizon`` predict what is left after
-    ``min(context, T - 1)`` frames."""
+def open_loop_window_errors(model: TaskAgnosticModel, tokens: torch.Tensor, samples: int = SAMPLES,
+                            context: int = CONTEXT, horizon: int = HORIZON) -> dict[str, torch.Tensor]:
+    """Each window's token MSE (B,) of the point predictions on windows ``tokens`` (B, T, L, D): keys ``sample``
+    (averaged over ``samples`` draws), ``mode``, ``mean``, ``copy_last``, ``posterior``. Windows shorter than
+    ``context + horizon`` predict what is left after ``min(context, T - 1)`` frames."""
     tokens = tokens[:, : context + horizon]
     context = min(context, tokens.shape[1] - 1)
     target = tokens[:, context:]
@@ -34,10 +34,21 @@ def open_loop_errors(model: TaskAgnosticModel, tokens: torch.Tensor, samples: in
     mode = model.open_loop(tokens, context, deterministic=True)
     copy = tokens[:, context - 1 : context]
     seen = model.representation(model.observe(tokens)[0].feat())[:, context:]
+
+    def mse(pred: torch.Tensor) -> torch.Tensor:
+        return (pred - target).pow(2).flatten(1).mean(1)
+
     return {
-        "sample": (draws - target).pow(2).mean().item(),
-        "mode": (mode - target).pow(2).mean().item(),
-        "mean": (draws.mean(0) - target).pow(2).mean().item(),
-        "copy_last": (copy - target).pow(2).mean().item(),
-        "posterior": (seen - target).pow(2).mean().item(),
+        "sample": (draws - target).pow(2).mean(0).flatten(1).mean(1),
+        "mode": mse(mode),
+        "mean": mse(draws.mean(0)),
+        "copy_last": mse(copy.expand_as(target)),
+        "posterior": mse(seen),
     }
+
+
+def open_loop_errors(model: TaskAgnosticModel, tokens: torch.Tensor, samples: int = SAMPLES,
+                     context: int = CONTEXT, horizon: int = HORIZON) -> dict[str, float]:
+    """The errors of :func:`open_loop_window_errors` averaged over the windows (all windows weigh the same)."""
+    errors = open_loop_window_errors(model, tokens, samples, context, horizon)
+    return {key: value.mean().item() for key, value in errors.items()}
