@@ -156,6 +156,24 @@ def test_evaluate_policy_and_callbacks_with_several_envs(tmp_path):
     assert "time/env_frames" in model.logger.name_to_value or model.num_timesteps == 240
 
 
+def test_predict_for_several_envs_keeps_each_env_its_own_state():
+    """What vmbrl3 train's parallel evaluation envs rely on: in one batch, each env's action and next state are
+    what that env alone would get."""
+    model = VMBRL3(DotEnv(), seed=0, **FAST)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
+    fresh = model.policy.initial_state(1)
+    carried = tuple(rng.normal(size=part.shape).astype(np.float32) for part in fresh)  # mid-episode, unlike fresh
+    state = tuple(np.concatenate([a, b]) for a, b in zip(fresh, carried, strict=True))
+    actions, after = model.predict(frames, state, np.zeros(2, dtype=bool), deterministic=True)
+    for i, alone in enumerate((fresh, carried)):
+        action, next_state = model.predict(frames[i : i + 1], alone, np.zeros(1, dtype=bool), deterministic=True)
+        np.testing.assert_allclose(actions[i], action[0], atol=1e-5)
+        for together, single in zip(after, next_state, strict=True):
+            np.testing.assert_allclose(together[i], single[0], atol=1e-5)
+    assert np.abs(actions[0] - actions[1]).max() > 1e-3  # the carried state changed env 1's action
+
+
 def test_bad_envs_get_clear_errors():
     class DiscreteDot(DotEnv):
         def __init__(self):

@@ -228,6 +228,30 @@ def test_run_name_names_the_run_folder_and_resumes_there(zoo, tmp_path, capsys):
     _error(capsys, [*args[:-4], "--run-name", "a/b", "--log-dir", str(tmp_path)], "--run-name 'a/b': a folder name")
 
 
+def test_evaluation_envs_step_together_and_an_older_run_resumes_with_one(zoo, tmp_path):
+    """``--n-eval-envs``: the episodes are split among envs stepped together, env 0's as with one env; a run whose
+    config.yml predates the setting resumes evaluating with one env, as it began."""
+    base = ["train", "--env", DOT, "--pretrained", "tiny-test", *TINY, "--steps", "20", "--eval-freq", "10",
+            "--eval-episodes", "3", "--checkpoint-freq", "10"]
+    results = {}
+    for n in (2, 1):
+        log_dir = tmp_path / f"n{n}"
+        assert main([*base, "--n-eval-envs", str(n), "--log-dir", str(log_dir)]) == 0
+        config = yaml.safe_load((log_dir / RUN / "config.yml").read_text())
+        assert config["settings"]["n_eval_envs"] == n
+        with np.load(log_dir / RUN / "evaluations.npz") as evaluations:
+            assert evaluations["results"].shape == (3, 3)  # steps 0, 10, 20; 3 episodes each
+            results[n] = evaluations["results"]
+    assert results[2][0, 0] == pytest.approx(results[1][0, 0], abs=1e-4)  # both seed env 0 alike at step 0
+    assert not np.allclose(results[2][0, 1:], results[1][0, 1:])  # the other episodes: env 1 seeded, or env 0 again
+    config_file = tmp_path / "n1" / RUN / "config.yml"
+    config = yaml.safe_load(config_file.read_text())
+    del config["settings"]["n_eval_envs"]
+    config_file.write_text(yaml.safe_dump(config))
+    assert main([*base, "--steps", "30", "--resume", str(tmp_path / "n1" / RUN)]) == 0
+    assert yaml.safe_load(config_file.read_text())["settings"]["n_eval_envs"] == 1
+
+
 def test_env_kwargs_and_tensorboard_log(zoo, tmp_path, capsys):
     log_dir, tensorboard = tmp_path / "runs", tmp_path / "tb"
     args = ["train", "--env", DOT, "--env-kwargs", "episode_length:30", "--pretrained", "tiny-test", *TINY,
@@ -407,6 +431,7 @@ def test_hyperparameters_are_parsed_as_yaml_and_checked():
     (["train", "--env", DOT, "-p", "batch_size"], "expected key=value"),
     (["train", "--env", DOT, "--pretrained", "no-such-ckpt"], "unknown pre-trained checkpoint 'no-such-ckpt'"),
     (["train", "--resume", "."], "is not a vmbrl3 train run folder"),
+    (["train", "--env", DOT, "--n-eval-envs", "0"], "--n-eval-envs must be positive, got 0"),
     (["eval", "--model", "missing.zip"], "no model at missing.zip"),
     (["imagine", "--model", "missing.zip", "--env", DOT, "--out", "x.png"], "no model at missing.zip"),
     (["plot", ".", "--out", "x.png"], "is not a vmbrl3 train run folder"),

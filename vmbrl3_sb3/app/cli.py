@@ -77,6 +77,8 @@ def _add_train(p: argparse.ArgumentParser) -> None:
       help="write the tensorboard events to DIR/<run folder name>/ (default: the run folder)")
     a("--eval-freq", type=int, default=from_cfg, help=f"evaluate every F env steps, 0: never (default {D.eval_freq})")
     a("--eval-episodes", type=int, default=from_cfg, help=f"episodes per evaluation (default {D.eval_episodes})")
+    a("--n-eval-envs", type=int, default=from_cfg,
+      help=f"evaluation envs stepped together, the policy acting for all in one batch (default {D.n_eval_envs})")
     a("--checkpoint-freq", type=int, default=from_cfg,
       help=f"write a resumable checkpoint every C env steps, 0: never (default {D.checkpoint_freq}); Ctrl-C / "
       "SIGTERM then "

@@ -15,12 +15,20 @@ from typing import Any
 
 #: Settings a resumed run may change (``log_dir``: the run folder may have moved); the others must match config.yml.
 RESUMABLE_CHANGES = ("steps", "device", "log_dir", "tensorboard_log")
-_INTS = ("steps", "seed", "n_envs", "eval_freq", "eval_episodes", "checkpoint_freq")
+_INTS = ("steps", "seed", "n_envs", "eval_freq", "eval_episodes", "n_eval_envs", "checkpoint_freq")
+#: What a run whose config.yml predates a setting did: it resumes doing the same.
+_BEFORE_THE_SETTING = {"n_eval_envs": 1}
 
 
 @dataclass
 class TrainConfig:
-    """The settings of one ``vmbrl3 train`` run (a flag each, ``--n-envs`` for ``n_envs``)."""
+    """The settings of one ``vmbrl3 train`` run (a flag each, ``--n-envs`` for ``n_envs``).
+
+    ``n_eval_envs``: evaluation envs stepped together (at most ``eval_episodes``; rl-zoo's ``--n-eval-envs``),
+    the episodes split among them as SB3's ``evaluate_policy`` does. The policy then acts for all of them in one
+    batch, which makes an evaluation about twice as fast on 2 CPU cores; each env is seeded on its own
+    (:class:`~vmbrl3_sb3.app.training.RunEvalCallback`), so which episodes are drawn depends on the count.
+    """
 
     env: str | None = None
     env_kwargs: dict[str, Any] = field(default_factory=dict)
@@ -34,6 +42,7 @@ class TrainConfig:
     log_dir: str = "runs"
     eval_freq: int = 10_000
     eval_episodes: int = 5
+    n_eval_envs: int = 5
     checkpoint_freq: int = 25_000
     device: str = "auto"
     tensorboard_log: str | None = None
@@ -60,6 +69,8 @@ class TrainConfig:
         if config.eval_episodes < 1:
             raise ValueError(f"--eval-episodes must be positive, got {config.eval_episodes}; pass e.g. "
                              "--eval-episodes 5")
+        if config.n_eval_envs < 1:
+            raise ValueError(f"--n-eval-envs must be positive, got {config.n_eval_envs}; pass e.g. --n-eval-envs 5")
         for key in ("eval_freq", "checkpoint_freq"):
             if getattr(config, key) < 0:
                 raise ValueError(f"--{key.replace('_', '-')} must be 0 (off) or positive, got {getattr(config, key)}")
@@ -72,8 +83,10 @@ class TrainConfig:
     @classmethod
     def resumed(cls, stored: Mapping[str, Any], options: Mapping[str, Any], run_dir: str | Path) -> TrainConfig:
         """A run's ``stored`` settings with the changes of ``options`` a resume allows (:data:`RESUMABLE_CHANGES`);
-        a ValueError for any other difference. Settings added since the run started take their defaults."""
-        settings = {**dataclasses.asdict(cls()), **{k: v for k, v in stored.items() if k in cls.keys()}}
+        a ValueError for any other difference. Settings added since the run started take what the run did before
+        they existed (``n_eval_envs`` 1), else their defaults."""
+        settings = {**dataclasses.asdict(cls()), **_BEFORE_THE_SETTING,
+                    **{k: v for k, v in stored.items() if k in cls.keys()}}
         for key, value in options.items():
             if key not in RESUMABLE_CHANGES and key in settings and settings[key] != value:
                 flag = "-p" if key == "hyperparams" else f"--{key.replace('_', '-')}"

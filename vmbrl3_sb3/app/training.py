@@ -87,9 +87,10 @@ def _new_config(settings: TrainConfig, agent: dict[str, Any], env: gym.Env, comm
 class RunEvalCallback(EvalCallback):
     """SB3's ``EvalCallback`` writing ``evaluations.npz`` atomically, each evaluation's episodes seeded afresh.
 
-    Evaluation ``k`` resets the eval env with ``seed + k``, so the episodes do not depend on what ran before
-    (a resumed run evaluates as an uninterrupted one). At each new best mean return ("New best mean reward!")
-    the model is saved to ``best_model.zip``, atomically (SB3's ``best_model_save_path`` writes in place).
+    Evaluation ``k`` seeds eval env ``i`` (of ``n``) with ``seed + k * n + i``, so the episodes do not depend on
+    what ran before (a resumed run evaluates as an uninterrupted one) and no two evaluations share a seed.
+    At each new best mean return ("New best mean reward!") the model is saved to ``best_model.zip``, atomically
+    (SB3's ``best_model_save_path`` writes in place).
     """
 
     def __init__(self, eval_env: VecEnv, run: Run, seed: int, **kwargs: Any) -> None:
@@ -105,7 +106,7 @@ class RunEvalCallback(EvalCallback):
     def _on_step(self) -> bool:
         due = self.eval_freq > 0 and self.n_calls % self.eval_freq == 0
         if due:
-            self.eval_env.seed(self.seed + len(self.evaluations_timesteps))
+            self.eval_env.seed(self.seed + len(self.evaluations_timesteps) * self.eval_env.num_envs)
             Path(self.log_path).parent.mkdir(parents=True, exist_ok=True)
         best = self.best_mean_reward
         keep_going = super()._on_step()
@@ -280,8 +281,8 @@ def _train(run: Run, options: dict[str, Any], planned: Planned | None, progress:
     finally:
         probe.close()
     env = make_vec_env(settings.env, settings.n_envs, seed=settings.seed, env_kwargs=env_kwargs)
-    eval_env = VecTransposeImage(DummyVecEnv([functools.partial(monitored_env, settings.env,
-                                                                env_kwargs=env_kwargs)]))
+    eval_env = VecTransposeImage(DummyVecEnv([functools.partial(monitored_env, settings.env, env_kwargs=env_kwargs)
+                                              for _ in range(min(settings.n_eval_envs, settings.eval_episodes))]))
     callbacks: list[BaseCallback] = []
     try:
         model, state = _model(run, env, settings, agent, config, candidates, problem)
