@@ -3,8 +3,11 @@ time against ``--n-eval-envs`` envs stepped together, the policy acting for all 
 
 Both layouts run the same number of episodes with the same agent (the zoo's for the env id: the stacked model on
 its pre-trained checkpoint, not fine-tuned: an episode's cost does not depend on the weights), alternating,
-``--rounds`` times. The JSON gives each layout's median seconds, the speedup, the resident memory an env adds,
-and both layouts' first return (env 0 is seeded alike in both, so they must agree)::
+``--rounds`` times. The JSON gives each layout's median seconds, the speedup, the resident memory an env adds (made
+and reset), and both layouts' first return: env 0 is seeded alike in both, and its actions agree to float rounding
+(a batch of 5 runs other matmul kernels than a batch of 1); on a chaotic task (cheetah) that rounding flips a
+latent's mode or grows in the dynamics within ~100 steps, so the returns are two samples of the same evaluation
+there::
 
     OMP_NUM_THREADS=2 python -m benchmarks.eval_throughput --env DMC-cheetah-run --episodes 10 --n-eval-envs 5 \
         --out benchmarks/results/eval_throughput.json
@@ -62,6 +65,8 @@ def main(argv: list[str] | None = None) -> None:
     layouts = {"one_env": 1, "batched": args.n_eval_envs}
     rss_before = process.memory_info().rss
     envs = {name: eval_envs(args.env, n) for name, n in layouts.items()}
+    for env in envs.values():
+        env.reset()  # an env's renderer and simulation state are made here
     rss_after = process.memory_info().rss
     seconds: dict[str, list[float]] = {name: [] for name in layouts}
     returns: dict[str, list[float]] = {}
