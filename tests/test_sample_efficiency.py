@@ -578,6 +578,37 @@ def test_arms_plan_folders_and_commands(tmp_path):
     assert all("--run-name" not in r.command for r in legacy)
 
 
+def test_an_arm_can_run_on_some_tasks_only(tmp_path, capsys):
+    """Issue 20's study: vmbrl3 and scratch on both tasks, naive_finetune on DMC-cheetah-run only."""
+    dmc, mw = "DMC-cheetah-run", "MW-drawer-open"
+    base = ["--tasks", dmc, mw, "--variants", "vmbrl3", "scratch", "naive_finetune", "--seeds", "0", "1",
+            "--runs-dir", str(tmp_path / "runs")]
+    plan = se.study_plan(se.parse_args([*base, "--arm-tasks", f"naive_finetune={dmc}"]))
+    assert [(r.task, r.arm) for r in plan if r.seed == 0] == [
+        (dmc, "vmbrl3"), (dmc, "scratch"), (dmc, "naive_finetune"), (mw, "vmbrl3"), (mw, "scratch")]
+    assert len(plan) == 10
+    for item, match in ((f"scratch={dmc}", "the target arm scratch runs on every task"),
+                        ("naive_finetune=DMC-walker-walk", "DMC-walker-walk not in --tasks"),
+                        ("nope=DMC-cheetah-run", "expected ARM=TASK"), ("naive_finetune=", "expected ARM=TASK")):
+        with pytest.raises(SystemExit):
+            se.parse_args([*base, "--arm-tasks", item])
+        assert match in capsys.readouterr().err
+    runs, out = tmp_path / "agg", tmp_path / "se.json"
+    for task in (dmc, mw):
+        for variant in ("vmbrl3", "scratch"):
+            _run(runs, task, variant, 0, [0.0, 0.2, 0.4, 0.6] if task == mw else [1.0, 2.0, 3.0, 4.0], True, task == mw)
+    _run(runs, dmc, "naive_finetune", 0, [1.0, 1.0, 2.0, 2.0], True, False)
+    argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", dmc, mw, "--variants",
+            "vmbrl3", "scratch", "naive_finetune", "--arm-tasks", f"naive_finetune={dmc}", "--seeds", "0",
+            "--steps", "4000", "--eval-freq", "1000"]
+    assert main(argv) == 0
+    assert "5/5 runs complete" in capsys.readouterr().out
+    report = json.loads(out.read_text())
+    assert report["settings"]["arms"]["naive_finetune"]["tasks"] == [dmc]
+    assert "naive_finetune" in report["tasks"][dmc]["variants"]
+    assert report["status"]["study_complete"]
+
+
 def test_aggregation_groups_by_arm_with_a_target_arm(tmp_path, capsys):
     runs, out = tmp_path / "runs", tmp_path / "se.json"
     dmc = "DMC-cheetah-run"
@@ -601,7 +632,8 @@ def test_aggregation_groups_by_arm_with_a_target_arm(tmp_path, capsys):
     assert runs_by_name[f"{dmc}_vmbrl3_fixed_s1"]["arm"] == "vmbrl3_fixed"
     assert runs_by_name[f"{dmc}_vmbrl3_fixed_s1"]["variant"] == "vmbrl3"
     assert report["settings"]["arms"]["vmbrl3_fixed"] == {"variant": "vmbrl3",
-                                                          "hyperparams": ["finetune_encoder=false", "beta_pre=0.5"]}
+                                                          "hyperparams": ["finetune_encoder=false", "beta_pre=0.5"],
+                                                          "tasks": [dmc]}
 
     assert main([*argv, "--target", "vmbrl3_tuned"]) == 0  # another arm as the target
     task = json.loads(out.read_text())["tasks"][dmc]

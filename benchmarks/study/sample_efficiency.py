@@ -2,7 +2,8 @@
 
 The study compares arms: by default the variants (``--variants``), each an arm of its name; ``--arms
 NAME=VARIANT[:key=value,...]`` names arms of its own, each a variant with ``-p`` hyperparameters of ``vmbrl3
-train`` (``--arms vmbrl3_fixed=vmbrl3:finetune_encoder=false scratch=scratch``). Every (seed, task, arm) is one
+train`` (``--arms vmbrl3_fixed=vmbrl3:finetune_encoder=false scratch=scratch``); ``--arm-tasks ARM=TASK,...`` runs
+an arm on some of the tasks only (not the target arm). Every planned (seed, task, arm) is one
 ``vmbrl3 train --resume`` subprocess writing into ``RUNS_DIR/<task>_<arm>_s<seed>/``, evaluated every
 ``--eval-freq`` agent steps, with a checkpoint at the same frequency. Runs go seed-major (for seed: for task: for
 arm), so a partial study has every arm of the first seeds. A finished run is skipped; an unfinished one goes on
@@ -140,9 +141,12 @@ def study_arms(args: argparse.Namespace) -> list[Arm]:
     return [Arm(variant, variant) for variant in args.variants]
 
 
-def planned_runs(tasks: list[str], arms: list[str], seeds: list[int]) -> list[tuple[str, str, int]]:
-    """(task, arm, seed) of every run, seed-major: every arm of a seed before the next seed."""
-    return [(task, arm, seed) for seed in seeds for task in tasks for arm in arms]
+def planned_runs(tasks: list[str], arms: list[str], seeds: list[int],
+                 arm_tasks: dict[str, list[str]] | None = None) -> list[tuple[str, str, int]]:
+    """(task, arm, seed) of every run, seed-major: every arm of a seed before the next seed; an arm named in
+    ``arm_tasks`` runs on its tasks only (``--arm-tasks``)."""
+    only = arm_tasks or {}
+    return [(task, arm, seed) for seed in seeds for task in tasks for arm in arms if task in only.get(arm, tasks)]
 
 
 def train_command(task: str, arm: str, seed: int, args: argparse.Namespace) -> list[str]:
@@ -171,7 +175,7 @@ def study_plan(args: argparse.Namespace) -> list[PlannedRun]:
     runs_dir = Path(args.runs_dir)
     return [PlannedRun(task, args.arm_table[arm].variant, seed, runs_dir / run_name(task, arm, seed),
                        train_command(task, arm, seed, args), arm=arm)
-            for task, arm, seed in planned_runs(args.tasks, list(args.arm_table), args.seeds)]
+            for task, arm, seed in planned_runs(args.tasks, list(args.arm_table), args.seeds, args.arm_tasks)]
 
 
 def arm_of(folder: Path, config: dict[str, Any]) -> str:
@@ -306,7 +310,7 @@ def aggregate(args: argparse.Namespace,
     """Status of every run, the per-task summaries of the run folders' evaluations, and their curves (the main
     metric's, and the return's where that is another)."""
     runs_dir = Path(args.runs_dir)
-    plan = planned_runs(args.tasks, list(args.arm_table), args.seeds)
+    plan = planned_runs(args.tasks, list(args.arm_table), args.seeds, args.arm_tasks)
     statuses, found = _run_statuses(runs_dir, plan, args.steps, ledger, args.arm_table)
     curves, returns = _load_curves(found)
     tasks = summarize_tasks(curves, statuses, list(args.arm_table), returns, args.target, args.level_table)
@@ -375,7 +379,8 @@ def write_report(args: argparse.Namespace, command: str, machine: dict[str, Any]
                    "eval_episodes": args.eval_episodes, "checkpoint_freq_steps": args.eval_freq, "size": args.size,
                    "device": "cpu", "threads": args.threads, "why": BUDGET_WHY, "note": BUDGET_NOTE},
         "settings": {"tasks": args.tasks, "variants": list(args.arm_table), "seeds": args.seeds,
-                     "arms": {a.name: {"variant": a.variant, "hyperparams": list(a.hyperparams)}
+                     "arms": {a.name: {"variant": a.variant, "hyperparams": list(a.hyperparams),
+                                       "tasks": args.arm_tasks.get(a.name, args.tasks)}
                               for a in args.arm_table.values()},
                      "target": args.target, "levels": args.level_table,
                      "pretrained": args.pretrained or "the zoo's default (zoo_configs/vmbrl3.yml)",
@@ -452,6 +457,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="named arms, each a variant and -p items of vmbrl3 train (YAML values, comma-separated), "
                       "its runs in <task>_<NAME>_s<seed>, e.g. --arms vmbrl3_fixed=vmbrl3:finetune_encoder=false "
                       "scratch=scratch")
+    a("--arm-tasks", nargs="+", default=[], metavar="ARM=TASK[,TASK...]",
+      help="run an arm on these of --tasks only (default: every task), e.g. --arm-tasks "
+      "naive_finetune=DMC-cheetah-run")
     a("--target", default=TARGET_VARIANT, metavar="ARM",
       help=f"the arm whose final mean score is the target of the ratios (default {TARGET_VARIANT})")
     a("--levels", nargs="+", default=None, metavar="TASK=LEVEL",
@@ -508,6 +516,20 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error(f"{flag} must include {args.target}: its final score is the target of the ratio "
                      f"(--target {args.target}; the arms: {', '.join(names)})")
     args.arm_table = {arm.name: arm for arm in arms}
+    items, args.arm_tasks = args.arm_tasks, {}
+    for item in items:
+        arm, sep, listed = item.partition("=")
+        only = [task for task in listed.split(",") if task]
+        if not sep or arm not in args.arm_table or not only:
+            parser.error(f"--arm-tasks {item!r}: expected ARM=TASK[,TASK...] with an arm of {flag} "
+                         f"({', '.join(names)}), e.g. --arm-tasks naive_finetune=DMC-cheetah-run")
+        if arm == args.target:
+            parser.error(f"--arm-tasks {item!r}: the target arm {arm} runs on every task (its score is the target)")
+        unknown = [task for task in only if task not in args.tasks]
+        if unknown or arm in args.arm_tasks:
+            parser.error(f"--arm-tasks {item!r}: " + (f"{', '.join(unknown)} not in --tasks" if unknown
+                                                      else f"{arm} is given twice"))
+        args.arm_tasks[arm] = only
     args.level_table = dict(DEFAULT_LEVELS)
     for item in args.levels or []:
         task, _, value = item.partition("=")
