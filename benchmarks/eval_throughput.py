@@ -16,7 +16,6 @@ there::
 from __future__ import annotations
 
 import argparse
-import functools
 import os
 import statistics
 import time
@@ -26,21 +25,16 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 
 import psutil  # noqa: E402
 from stable_baselines3.common.evaluation import evaluate_policy  # noqa: E402
-from stable_baselines3.common.vec_env import DummyVecEnv, VecTransposeImage  # noqa: E402
+from stable_baselines3.common.vec_env import VecEnv  # noqa: E402
 
 from benchmarks.common import StealMeter, command_line, git_commit, machine_info, write_json  # noqa: E402
 from vmbrl3_sb3 import VMBRL3  # noqa: E402
-from vmbrl3_sb3.app.envs import monitored_env  # noqa: E402
+from vmbrl3_sb3.app.envs import make_eval_env, monitored_env  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def eval_envs(env_id: str, n: int) -> VecTransposeImage:
-    """The eval envs of ``vmbrl3 train`` (:func:`vmbrl3_sb3.app.training.train`): ``n`` monitored envs, one process."""
-    return VecTransposeImage(DummyVecEnv([functools.partial(monitored_env, env_id) for _ in range(n)]))
-
-
-def timed_evaluation(model: VMBRL3, env: VecTransposeImage, episodes: int, seed: int) -> tuple[float, list[float]]:
+def timed_evaluation(model: VMBRL3, env: VecEnv, episodes: int, seed: int) -> tuple[float, list[float]]:
     """Seconds of one evaluation of ``episodes`` deterministic episodes, and their returns."""
     env.seed(seed)
     start = time.perf_counter()
@@ -64,7 +58,7 @@ def main(argv: list[str] | None = None) -> None:
     model = VMBRL3.from_zoo(args.env, env=monitored_env(args.env), size=args.size, device="cpu", seed=0, verbose=0)
     layouts = {"one_env": 1, "batched": args.n_eval_envs}
     rss_before = process.memory_info().rss
-    envs = {name: eval_envs(args.env, n) for name, n in layouts.items()}
+    envs = {name: make_eval_env(args.env, n) for name, n in layouts.items()}
     for env in envs.values():
         env.reset()  # an env's renderer and simulation state are made here
     rss_after = process.memory_info().rss

@@ -19,7 +19,7 @@ from typing import Any
 
 import gymnasium as gym
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecTransposeImage
 
 from vmbrl3_sb3.common.stopping import STOP_SIGNALS
 from wrappers.episodes import AnySuccess, EnvErrors, SeededEpisodes
@@ -142,4 +142,14 @@ def make_vec_env(env_id: str, n_envs: int = 1, seed: int | None = None,
         ) from err
 
 
-__all__ = ["action_repeat_of", "make_env", "make_vec_env", "monitored_env", "parse_env_kwargs"]
+def make_eval_env(env_id: str, n_envs: int = 1, env_kwargs: dict[str, Any] | None = None) -> VecEnv:
+    """``vmbrl3 train``'s evaluation envs: ``n_envs`` monitored copies in this process, stepped together (the
+    policy acts for all in one batch), channel-first as the agent sees them. Their seeds come from the caller
+    (``VecEnv.seed``), not per episode."""
+    if n_envs < 1:
+        raise ValueError(f"--n-eval-envs must be positive, got {n_envs}; pass e.g. --n-eval-envs 5")
+    return VecTransposeImage(DummyVecEnv([functools.partial(monitored_env, env_id, env_kwargs=env_kwargs)
+                                          for _ in range(n_envs)]))
+
+
+__all__ = ["action_repeat_of", "make_env", "make_eval_env", "make_vec_env", "monitored_env", "parse_env_kwargs"]

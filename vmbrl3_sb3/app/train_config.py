@@ -26,7 +26,7 @@ class TrainConfig:
 
     ``n_eval_envs``: evaluation envs stepped together (at most ``eval_episodes``; rl-zoo's ``--n-eval-envs``),
     the episodes split among them as SB3's ``evaluate_policy`` does. The policy then acts for all of them in one
-    batch, which makes an evaluation about twice as fast on 2 CPU cores; each env is seeded on its own
+    batch (faster: the README's Benchmarks); each env is seeded on its own
     (:class:`~vmbrl3_sb3.app.training.RunEvalCallback`), so which episodes are drawn depends on the count.
     """
 

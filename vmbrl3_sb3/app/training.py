@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime
-import functools
 import platform
 import shutil
 import sys
@@ -23,9 +22,9 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
 from stable_baselines3.common.logger import TensorBoardOutputFormat
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecTransposeImage
+from stable_baselines3.common.vec_env import VecEnv
 
-from vmbrl3_sb3.app.envs import action_repeat_of, make_env, make_vec_env, monitored_env
+from vmbrl3_sb3.app.envs import action_repeat_of, make_env, make_eval_env, make_vec_env
 from vmbrl3_sb3.app.hyperparams import NOT_HYPERPARAMS, agent_arguments, agent_defaults, agent_inputs
 from vmbrl3_sb3.app.resume import CheckpointEveryCallback, restore_newest, set_pending_logs
 from vmbrl3_sb3.app.run import Run
@@ -281,8 +280,7 @@ def _train(run: Run, options: dict[str, Any], planned: Planned | None, progress:
     finally:
         probe.close()
     env = make_vec_env(settings.env, settings.n_envs, seed=settings.seed, env_kwargs=env_kwargs)
-    eval_env = VecTransposeImage(DummyVecEnv([functools.partial(monitored_env, settings.env, env_kwargs=env_kwargs)
-                                              for _ in range(min(settings.n_eval_envs, settings.eval_episodes))]))
+    eval_env = make_eval_env(settings.env, min(settings.n_eval_envs, settings.eval_episodes), env_kwargs)
     callbacks: list[BaseCallback] = []
     try:
         model, state = _model(run, env, settings, agent, config, candidates, problem)
