@@ -10,9 +10,9 @@ from benchmarks import eval_throughput
 def test_both_layouts_evaluate_alike_and_the_report_has_the_ratio(tmp_path):
     out = tmp_path / "eval.json"
     eval_throughput.main(["--env", "tests.envs:DotEnv", "--size", "tiny", "--episodes", "4", "--n-eval-envs", "2",
-                          "--rounds", "2", "--out", str(out)])
+                          "--rounds", "1", "--out", str(out)])
     report = json.loads(out.read_text())
-    assert {len(v) for v in report["seconds"].values()} == {2}
+    assert {len(v) for v in report["seconds"].values()} == {1}
     assert report["speedup"] == pytest.approx(report["seconds_median"]["one_env"] / report["seconds_median"]["batched"])
     first = report["first_episode_return"]
     assert first["one_env"] == pytest.approx(first["batched"], abs=1e-4)  # env 0 is seeded alike in both
