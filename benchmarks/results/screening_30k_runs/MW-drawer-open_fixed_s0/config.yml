@@ -84,4 +84,8 @@ versions:
   gymnasium: 1.4.0
   numpy: 2.4.6
   python: 3.11.7
-resumed: []
+resumed:
+- from: 5250
+  at: '2026-12-20T22:36:42+00:00'
+- from: 7750
+  at: '2026-12-20T23:31:26+00:00'

@@ -79,4 +79,8 @@ versions:
   gymnasium: 1.4.0
   numpy: 2.4.6
   python: 3.11.7
-resumed: []
+resumed:
+- from: 1500
+  at: '2026-12-20T22:36:41+00:00'
+- from: 3500
+  at: '2026-12-20T23:31:26+00:00'
