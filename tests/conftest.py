@@ -1,5 +1,6 @@
-"""Test settings: one torch thread (2-core machines whose host steals time: 2 threads that wait on each
-other run many times slower than 1), headless rendering chosen by ``wrappers``."""
+"""Test settings: one torch thread per test process (2-core machines whose host steals time: 2 threads that wait
+on each other run many times slower than 1), test files spread over one process per core (pytest-xdist, ``-n auto
+--dist loadfile`` in setup.cfg; ``-n 0`` runs them in one), headless rendering chosen by ``wrappers``."""
 
 import os
 
@@ -15,6 +16,14 @@ torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 
 import pytest  # noqa: E402
+
+MAX_WORKERS = 4  # each worker holds torch, MuJoCo and its envs (~1 GB), and some tests start two training runs
+
+
+def pytest_xdist_auto_num_workers(config) -> int:
+    """``-n auto``: one worker per usable core, at most ``MAX_WORKERS``."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(cores, MAX_WORKERS))
 
 
 @pytest.fixture(scope="session")
