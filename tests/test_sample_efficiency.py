@@ -18,6 +18,7 @@ import yaml
 
 import benchmarks.study.runner as study_runner
 import benchmarks.study.sample_efficiency as se
+from benchmarks.study import arguments as study_args
 from benchmarks.study import summary as study_summary
 from benchmarks.study.sample_efficiency import StudyLock, StudyLocked, main, pace, planned_runs
 from vmbrl3_sb3.app.aggregate import interquartile_mean
@@ -529,9 +530,10 @@ def test_the_old_command_and_the_study_paths_stay(tmp_path):
     report stay where a study started before the move left them, so that it resumes there."""
     import benchmarks.sample_efficiency as alias
 
-    assert se.RUNS == ROOT / "benchmarks" / "runs" / "sample_efficiency"
-    assert se.RESULTS == ROOT / "benchmarks" / "results" and study_runner.ROOT == ROOT
+    assert study_args.RUNS == ROOT / "benchmarks" / "runs" / "sample_efficiency"
+    assert study_args.RESULTS == ROOT / "benchmarks" / "results" and study_runner.ROOT == ROOT
     assert alias.main is se.main and alias.write_report is se.write_report and alias.TARGET_VARIANT == "scratch"
+    assert alias.RUNS is study_args.RUNS and alias.parse_args is study_args.parse_args  # moved, still found
     runs, out = tmp_path / "runs", tmp_path / "se.json"
     _run(runs, "DMC-cheetah-run", "scratch", 0, [1.0, 2.0], True, False, steps=2000)
     _run(runs, "DMC-cheetah-run", "vmbrl3", 0, [2.0, 3.0], True, False, steps=2000)
@@ -552,7 +554,7 @@ ARMS = ["vmbrl3_fixed=vmbrl3:finetune_encoder=false,beta_pre=0.5", "vmbrl3_tuned
 
 def test_arms_plan_folders_and_commands(tmp_path):
     runs = tmp_path / "runs"
-    args = se.parse_args(["--tasks", "DMC-cheetah-run", "--arms", *ARMS, "--seeds", "0", "1", "-p", "gamma=0.9",
+    args = study_args.parse_args(["--tasks", "DMC-cheetah-run", "--arms", *ARMS, "--seeds", "0", "1", "-p", "gamma=0.9",
                           "--runs-dir", str(runs)])
     plan = se.study_plan(args)
     assert [(r.task, r.arm, r.variant, r.seed) for r in plan[:3]] == [
@@ -573,8 +575,9 @@ def test_arms_plan_folders_and_commands(tmp_path):
     assert flags(tuned.command, "-p") == ["gamma=0.9"] and flags(tuned.command, "--run-name") == [tuned.run_dir.name]
     # an arm named as its variant: vmbrl3 train's own folder name, as a study of --variants has always had
     assert flags(scratch.command, "--run-name") == [] and flags(scratch.command, "--variant") == ["scratch"]
-    legacy = se.study_plan(se.parse_args(["--tasks", "DMC-cheetah-run", "--seeds", "0", "--runs-dir", str(runs)]))
-    assert [(r.run_dir.name, r.arm) for r in legacy] == [(f"DMC-cheetah-run_{v}_s0", v) for v in se.VARIANTS]
+    legacy = se.study_plan(study_args.parse_args(["--tasks", "DMC-cheetah-run", "--seeds", "0",
+                                                  "--runs-dir", str(runs)]))
+    assert [(r.run_dir.name, r.arm) for r in legacy] == [(f"DMC-cheetah-run_{v}_s0", v) for v in study_args.VARIANTS]
     assert all("--run-name" not in r.command for r in legacy)
 
 
@@ -583,7 +586,7 @@ def test_an_arm_can_run_on_some_tasks_only(tmp_path, capsys):
     dmc, mw = "DMC-cheetah-run", "MW-drawer-open"
     base = ["--tasks", dmc, mw, "--variants", "vmbrl3", "scratch", "naive_finetune", "--seeds", "0", "1",
             "--runs-dir", str(tmp_path / "runs")]
-    plan = se.study_plan(se.parse_args([*base, "--arm-tasks", f"naive_finetune={dmc}"]))
+    plan = se.study_plan(study_args.parse_args([*base, "--arm-tasks", f"naive_finetune={dmc}"]))
     assert [(r.task, r.arm) for r in plan if r.seed == 0] == [
         (dmc, "vmbrl3"), (dmc, "scratch"), (dmc, "naive_finetune"), (mw, "vmbrl3"), (mw, "scratch")]
     assert len(plan) == 10
@@ -591,7 +594,7 @@ def test_an_arm_can_run_on_some_tasks_only(tmp_path, capsys):
                         ("naive_finetune=DMC-walker-walk", "DMC-walker-walk not in --tasks"),
                         ("nope=DMC-cheetah-run", "expected ARM=TASK"), ("naive_finetune=", "expected ARM=TASK")):
         with pytest.raises(SystemExit):
-            se.parse_args([*base, "--arm-tasks", item])
+            study_args.parse_args([*base, "--arm-tasks", item])
         assert match in capsys.readouterr().err
     runs, out = tmp_path / "agg", tmp_path / "se.json"
     for task in (dmc, mw):
