@@ -324,6 +324,25 @@ def test_eval_writes_video_and_json(run, tmp_path, capsys):
     assert json.loads(result.read_text())["deterministic"] is False
 
 
+def test_eval_envs_step_together_and_each_episode_keeps_its_seed(run, tmp_path, capsys):
+    """``vmbrl3 eval --n-envs``: episode k is reset with seed + k whichever env plays it, so 3 envs give the 1-env
+    evaluation's episodes, in order; a video needs one env."""
+    results = {}
+    for n in (1, 3):
+        out = tmp_path / f"n{n}.json"
+        assert main(["eval", "--model", str(run), "--env", DOT, "--episodes", "5", "--seed", "7",
+                     "--n-envs", str(n), "--json", str(out)]) == 0
+        results[n] = json.loads(out.read_text())
+        assert results[n]["n_envs"] == n and results[n]["lengths"] == [50] * 5
+    assert len(set(results[1]["returns"])) > 1  # the seeds give different episodes
+    np.testing.assert_allclose(results[3]["returns"], results[1]["returns"], rtol=1e-4, atol=1e-4)
+    err = capsys.readouterr().err
+    assert all(f"episode {k}/5: return" in err for k in range(1, 6))
+    _error(capsys, ["eval", "--model", str(run), "--env", DOT, "--n-envs", "2", "--video", str(tmp_path / "v.mp4")],
+           "--video shows the episodes one after another: use --n-envs 1")
+    _error(capsys, ["eval", "--model", str(run), "--env", DOT, "--n-envs", "0"], "--n-envs must be positive")
+
+
 def test_plot_curves_and_table(run, tmp_path):
     runs = []
     for name, variant, seed in [("a", "vmbrl3", 0), ("b", "vmbrl3", 1), ("c", "scratch", 0)]:

@@ -123,6 +123,9 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--video", default=None, metavar="OUT.mp4", help="write the episodes as an H.264 mp4 video")
     p.add_argument("--json", default=None, metavar="OUT.json", help="write the results as JSON")
     p.add_argument("--seed", type=int, default=0, help="episode k is reset with seed + k")
+    p.add_argument("--n-envs", type=int, default=None, metavar="N",
+                   help="envs stepped together, the policy acting for all in one batch; episode k is the same with "
+                   "any N (default 5; 1 with --video)")
     p.add_argument("--device", default="auto")
 
 
@@ -132,7 +135,7 @@ def _run_eval(args: argparse.Namespace) -> None:
 
     env_kwargs = None if args.env_kwargs is None else parse_env_kwargs(args.env_kwargs)
     run_eval(args.model, args.env, args.episodes, args.deterministic, args.video, args.json, args.seed, args.device,
-             env_kwargs)
+             env_kwargs, args.n_envs)
 
 
 def _add_plot(p: argparse.ArgumentParser) -> None:
