@@ -1,75 +1,38 @@
-"""``benchmarks.study.sample_efficiency`` and its runner ``benchmarks.study.runner``: the aggregation on hand-made
-runs, bad input, the scheduler on stand-in runs, and a tiny study end to end."""
+"""``benchmarks.study.sample_efficiency``: the aggregation on hand-made runs, bad input, the plan, named arms and
+the commits of the runs (the scheduler: ``test_study_runner.py``)."""
 
-import datetime
-import fcntl
 import json
-import os
-import signal
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
+from study_runs import DOT, ROOT, fake_run, ledger_of, notes_of, stand_in_runs
 
 import benchmarks.study.runner as study_runner
 import benchmarks.study.sample_efficiency as se
 from benchmarks.study import arguments as study_args
 from benchmarks.study import summary as study_summary
-from benchmarks.study.sample_efficiency import StudyLock, StudyLocked, main, pace, planned_runs
+from benchmarks.study.sample_efficiency import main, pace, planned_runs
 from vmbrl3_sb3.app.aggregate import interquartile_mean
 
 pytestmark = pytest.mark.slow  # a benchmark
-
-ROOT = Path(__file__).resolve().parent.parent
-TINY = ["--size", "tiny", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
-        "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32", "-p", "buffer_size=5000"]
-DOT = "tests.envs:DotEnv"
-
-
-def _run(runs_dir: Path, env: str, variant: str, seed: int, scores: list[float], complete: bool,
-         success: bool, steps: int = 4000, episodes: int = 5, returns: list[float] | None = None,
-         arm: str | None = None, first_step: int = 1000) -> None:
-    """A run folder as ``vmbrl3 train`` leaves it: evaluations every 1000 steps from ``first_step`` with these
-    mean scores (success rates if ``success``, with ``returns`` as the returns, else returns); named by ``arm``
-    when given."""
-    name = f"{env}_{arm or variant}_s{seed}"
-    run_dir = runs_dir / name
-    (run_dir / "checkpoints").mkdir(parents=True)
-    config = {"format": "vmbrl3-run-1", "env": env, "variant": variant, "seed": seed, "action_repeat": 2,
-              "settings": {"env": env, "variant": variant, "seed": seed, "steps": steps}}
-    (run_dir / "config.yml").write_text(yaml.safe_dump(config))
-    timesteps = first_step + np.arange(len(scores)) * 1000
-    arrays = {"timesteps": timesteps, "ep_lengths": np.full((len(scores), episodes), 250)}
-    if success:  # round(score * episodes) of the episodes succeed
-        arrays["successes"] = np.array([[k < round(s * episodes) for k in range(episodes)] for s in scores])
-        arrays["results"] = np.repeat(np.asarray(returns or [0.0] * len(scores))[:, None], episodes, axis=1)
-    else:
-        arrays["results"] = np.repeat(np.asarray(scores, dtype=np.float64)[:, None], episodes, axis=1)
-    np.savez(run_dir / "evaluations.npz", **arrays)
-    done = int(timesteps[-1])
-    (run_dir / "checkpoints" / "latest.json").write_text(json.dumps({"dir": f"step_{done:09d}", "num_timesteps": done}))
-    if complete:
-        (run_dir / "final_model.zip").write_bytes(b"")
 
 
 def test_aggregation_frames_to_target_and_ratio(tmp_path, capsys):
     runs, out = tmp_path / "runs", tmp_path / "results" / "se.json"
     mw, dmc = "MW-drawer-open", "DMC-cheetah-run"
     # success rate: scratch mean [.1 .2 .3 .5] -> target .5 at its 4th evaluation (8000 frames)
-    _run(runs, mw, "scratch", 0, [0.0, 0.2, 0.2, 0.4], True, True)
-    _run(runs, mw, "scratch", 1, [0.2, 0.2, 0.4, 0.6], True, True)
-    _run(runs, mw, "vmbrl3", 0, [0.2, 0.6, 0.8, 1.0], True, True)  # mean [.2 .5 .7 .9]: .5 at 4000 frames
-    _run(runs, mw, "vmbrl3", 1, [0.2, 0.4, 0.6, 0.8], True, True)
-    _run(runs, mw, "naive_finetune", 0, [0.0, 0.0, 0.2, 0.4], True, True)  # never .5
-    _run(runs, mw, "naive_finetune", 1, [0.0, 0.2, 0.2], False, True)  # partial: 3 of 4 evaluations
+    fake_run(runs, mw, "scratch", 0, [0.0, 0.2, 0.2, 0.4], True, True)
+    fake_run(runs, mw, "scratch", 1, [0.2, 0.2, 0.4, 0.6], True, True)
+    fake_run(runs, mw, "vmbrl3", 0, [0.2, 0.6, 0.8, 1.0], True, True)  # mean [.2 .5 .7 .9]: .5 at 4000 frames
+    fake_run(runs, mw, "vmbrl3", 1, [0.2, 0.4, 0.6, 0.8], True, True)
+    fake_run(runs, mw, "naive_finetune", 0, [0.0, 0.0, 0.2, 0.4], True, True)  # never .5
+    fake_run(runs, mw, "naive_finetune", 1, [0.0, 0.2, 0.2], False, True)  # partial: 3 of 4 evaluations
     # returns: scratch peaks early, so its own frames to target come before its final evaluation
-    _run(runs, dmc, "scratch", 0, [10.0, 50.0, 40.0, 45.0], True, False)
-    _run(runs, dmc, "vmbrl3", 0, [50.0, 60.0, 70.0, 80.0], True, False)
+    fake_run(runs, dmc, "scratch", 0, [10.0, 50.0, 40.0, 45.0], True, False)
+    fake_run(runs, dmc, "vmbrl3", 0, [50.0, 60.0, 70.0, 80.0], True, False)
     argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", mw, dmc,
             "--variants", "vmbrl3", "scratch", "naive_finetune", "--seeds", "0", "1", "--steps", "4000",
             "--eval-freq", "1000"]
@@ -166,302 +129,12 @@ def test_bad_input(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
-def _invocations(runs: Path) -> dict[str, int]:
-    ledger = json.loads((runs / "ledger.json").read_text())
-    return {name: len(entry["invocations"]) for name, entry in ledger["runs"].items()}
-
-
-def test_tiny_study_stops_at_time_limit_resumes_and_skips_finished(tmp_path, tiny_checkpoint, monkeypatch):
-    monkeypatch.chdir(ROOT)  # tests.envs:DotEnv imports from the repository root
-    runs, out = tmp_path / "runs", tmp_path / "se.json"
-    argv = ["--tasks", DOT, "--variants", "vmbrl3", "scratch", "--seeds", "0", "--steps", "200", "--eval-freq", "100",
-            "--eval-episodes", "1", "--pretrained", str(tiny_checkpoint), "--runs-dir", str(runs), "--out", str(out),
-            *TINY]
-    first, second = "tests.envs-DotEnv_vmbrl3_s0", "tests.envs-DotEnv_scratch_s0"
-
-    assert main([*argv, "--time-limit", "0.05"]) == 0  # 3 s: the first run is stopped, the second never starts
-    report = json.loads(out.read_text())
-    runs_by_name = {r["run"]: r for r in report["runs"]}
-    assert runs_by_name[first]["stopped_by"] == "time limit" and runs_by_name[first]["status"] == "partial"
-    assert runs_by_name[second]["status"] == "not started" and _invocations(runs) == {first: 1}
-    assert report["sessions"][-1]["stopped_by"] == "time limit" and not report["status"]["study_complete"]
-
-    assert main(argv) == 0  # goes on: both runs finish
-    report = json.loads(out.read_text())
-    assert report["status"]["study_complete"] and _invocations(runs) == {first: 2, second: 1}
-    task = report["tasks"][DOT]
-    assert set(task["variants"]) == {"vmbrl3", "scratch"}
-    for summary in task["variants"].values():
-        assert summary["curve"]["frames"] == [0, 100, 200] and summary["seeds_complete"] == 1
-        assert len(summary["curve"]["mean"]) == len(summary["curve"]["ci95_low"]) == 3
-    scratch = task["variants"]["scratch"]
-    assert task["target"]["score"] == scratch["final_score_mean"] == scratch["per_seed"][0]["final_score"]
-    reach = scratch["frames_to_target"]  # 0 where scratch ends no higher than its untrained policy began
-    assert reach is not None
-    ratio = scratch["sample_efficiency_ratio"]
-    assert ratio == pytest.approx(1.0) if reach else ratio is None
-    for run in report["runs"]:
-        assert run["complete"] and run["steps_done"] == 200 and run["last_exit_code"] == 0 and run["wall_seconds"] > 0
-        assert "OMP_NUM_THREADS=1 python -m vmbrl3_sb3.app.cli train" in run["train_command"]
-        assert [(p["threads"], p["invocations"], p["steps"]) for p in run["pace"]] == [(1, run["invocations"], 200)]
-    logs = {p.name: p.read_bytes() for p in (runs / "logs").iterdir()}
-    assert b"final model:" in logs[f"{first}.log"] and b"final model:" in logs[f"{second}.log"]
-
-    assert main(argv) == 0  # finished runs are skipped: no new subprocess, no new log lines
-    assert _invocations(runs) == {first: 2, second: 1}
-    assert {p.name: p.read_bytes() for p in (runs / "logs").iterdir()} == logs
-    assert json.loads(out.read_text())["sessions"][-1]["runs_started"] == 0
-
-
-# ------------------------------------------------------------------------------------------ --workers, on stand-ins
-
-FAKE = """
-import fcntl, os, signal, sys, time
-note_path, seconds, lock_path = sys.argv[1], float(sys.argv[2]), sys.argv[3]
-def note(text):
-    with open(note_path, "a") as f:
-        f.write(f"{text} {time.time()}\\n")
-signal.signal(signal.SIGINT, lambda signum, frame: note("SIGINT"))  # noted, then sleeps on: only SIGKILL ends it
-signal.signal(signal.SIGTERM, lambda signum, frame: note("SIGTERM"))
-with open(lock_path) as f:
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        held = "free"
-    except BlockingIOError:
-        held = "held"
-lock = os.path.realpath(lock_path)
-inherited = any(os.path.realpath(f"/proc/self/fd/{fd}") == lock for fd in os.listdir("/proc/self/fd"))
-note(f"start threads={os.environ['OMP_NUM_THREADS']} lock={held} inherited={inherited}")
-time.sleep(seconds)
-note("end")
-"""
-
-
-def _stand_in_runs(monkeypatch, notes: Path, runs: Path, seconds: dict[str, float]) -> None:
-    """``train_command`` replaced by a Python process that notes its start, the signals it gets and its end into
-    ``notes/<variant>`` and sleeps ``seconds[variant]`` (signals do not end it)."""
-    notes.mkdir()
-
-    def command(task, variant, seed, args):
-        return [sys.executable, "-c", FAKE, str(notes / variant), str(seconds[variant]), str(runs / ".study.lock")]
-
-    monkeypatch.setattr(se, "train_command", command)
-
-
-def _notes(path: Path) -> dict[str, list[float]]:
-    """{event: [time.time() of each]} of one stand-in run."""
-    events: dict[str, list[float]] = {}
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            what, when = line.rsplit(" ", 1)
-            events.setdefault(what, []).append(float(when))
-    return events
-
-
-def _ledger(runs: Path) -> dict:
-    return json.loads((runs / "ledger.json").read_text())
-
-
-def _stand_in_argv(runs: Path, out: Path, *more: str) -> list[str]:
-    return ["--tasks", DOT, "--variants", "vmbrl3", "scratch", "naive_finetune", "--seeds", "0", "--steps", "200",
-            "--eval-freq", "100", "--runs-dir", str(runs), "--out", str(out), *more]
-
-
-def test_workers_fill_free_slots_in_plan_order_and_hold_the_lock(tmp_path, monkeypatch):
-    runs, notes = tmp_path / "runs", tmp_path / "notes"
-    _stand_in_runs(monkeypatch, notes, runs, {"vmbrl3": 4.0, "scratch": 0.3, "naive_finetune": 0.3})
-    assert main(_stand_in_argv(runs, tmp_path / "se.json", "--workers", "2", "--threads", "3")) == 0
-    vmbrl3, scratch, naive = (_notes(notes / v) for v in ("vmbrl3", "scratch", "naive_finetune"))
-    start = "start threads=3 lock=held inherited=True"  # OMP_NUM_THREADS=--threads; the study holds the lock
-    assert all(start in n and "end" in n for n in (vmbrl3, scratch, naive)), (vmbrl3, scratch, naive)
-    assert vmbrl3[start][0] < scratch["end"][0] and scratch[start][0] < vmbrl3["end"][0]  # the first two at once
-    assert scratch["end"][0] < naive[start][0] < vmbrl3["end"][0]  # the third in the slot the second freed
-    ledger = _ledger(runs)
-    session = ledger["sessions"][-1]
-    assert session["workers"] == 2 and session["threads"] == 3 and session["runs_started"] == 3
-    for entry in ledger["runs"].values():
-        (record,) = entry["invocations"]
-        assert record["exit_code"] == 0 and record["stopped_by"] is None and record["error_tail"] is None
-        assert record["command"].startswith("OMP_NUM_THREADS=3 python -c ")
-    assert ledger["runs"]["tests.envs-DotEnv_vmbrl3_s0"]["invocations"][0]["wall_seconds"] >= 4.0
-    lines = (runs / ".study.lock").read_text().splitlines()
-    assert lines[0] == str(os.getpid()) and "--workers 2" in lines[1]
-    with open(runs / ".study.lock") as f:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)  # released: raises BlockingIOError if not
-
-
-def _send_when(conditions: list, signum: int) -> threading.Thread:
-    """In a thread: for each condition, wait (at most 60 s) until it holds, then send ``signum`` to this process."""
-
-    def send() -> None:
-        for condition in conditions:
-            limit = time.monotonic() + 60
-            while not condition():
-                if time.monotonic() > limit:
-                    return
-                time.sleep(0.05)
-            os.kill(os.getpid(), signum)
-
-    thread = threading.Thread(target=send, daemon=True)
-    thread.start()
-    return thread
-
-
-def test_workers_ctrl_c_reaches_every_running_run_once_and_a_second_kills(tmp_path, monkeypatch):
-    runs, notes = tmp_path / "runs", tmp_path / "notes"
-    _stand_in_runs(monkeypatch, notes, runs, dict.fromkeys(("vmbrl3", "scratch", "naive_finetune"), 60.0))
-    both = [notes / "vmbrl3", notes / "scratch"]
-
-    def started():
-        return all(any(k.startswith("start") for k in _notes(p)) for p in both)
-
-    thread = _send_when([started, lambda: all("SIGINT" in _notes(p) for p in both)], signal.SIGINT)
-    begin = time.monotonic()
-    assert main(_stand_in_argv(runs, tmp_path / "se.json", "--workers", "2")) == 130
-    thread.join(5)
-    assert time.monotonic() - begin < 30  # killed on the second Ctrl-C, not at the end of their 60 s
-    for path in both:
-        events = _notes(path)
-        assert len(events["SIGINT"]) == 1 and "SIGTERM" not in events and "end" not in events, events
-    ledger = _ledger(runs)
-    assert set(ledger["runs"]) == {"tests.envs-DotEnv_vmbrl3_s0", "tests.envs-DotEnv_scratch_s0"}  # none new
-    for entry in ledger["runs"].values():
-        (record,) = entry["invocations"]
-        assert record["exit_code"] == -signal.SIGKILL and record["stopped_by"] == "SIGINT"
-        assert record["error_tail"] is None  # our own SIGKILL after a stop is no failure
-    assert ledger["sessions"][-1]["stopped_by"] == "SIGINT" and not (notes / "naive_finetune").exists()
-
-
-def test_workers_time_limit_sends_sigterm_once_then_sigkill_after_the_grace(tmp_path, monkeypatch):
-    runs, notes = tmp_path / "runs", tmp_path / "notes"
-    _stand_in_runs(monkeypatch, notes, runs, dict.fromkeys(("vmbrl3", "scratch", "naive_finetune"), 60.0))
-    assert study_runner.STOP_GRACE_S == 900.0  # room for vmbrl3 train to finish its episode and write a checkpoint
-    monkeypatch.setattr(study_runner, "STOP_GRACE_S", 1.0)
-    assert main(_stand_in_argv(runs, tmp_path / "se.json", "--workers", "2", "--time-limit", "0.05")) == 0
-    ledger = _ledger(runs)
-    assert len(ledger["runs"]) == 2 and ledger["sessions"][-1]["stopped_by"] == "time limit"
-    for variant in ("vmbrl3", "scratch"):
-        events = _notes(notes / variant)
-        assert len(events["SIGTERM"]) == 1 and "SIGINT" not in events and "end" not in events, events
-        assert events["SIGTERM"][0] - events[next(k for k in events if k.startswith("start"))][0] < 10
-        (record,) = ledger["runs"][f"tests.envs-DotEnv_{variant}_s0"]["invocations"]
-        assert record["exit_code"] == -signal.SIGKILL and record["stopped_by"] == "time limit"
-        assert 4.0 <= record["wall_seconds"] < 30  # 3 s limit + 1 s grace, not the 60 s sleep
-
-
-# ------------------------------------------------------------------------------------------ the runs-dir lock
-
-
-def test_a_held_runs_dir_lock_stops_a_second_study(tmp_path, capsys):
-    runs = tmp_path / "runs"
-    runs.mkdir()
-    with open(runs / ".study.lock", "w") as held:  # another study, as this process
-        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        held.write(f"{os.getpid()}\npython -m benchmarks.sample_efficiency --seeds 7\n")
-        held.flush()
-        argv = ["--tasks", DOT, "--seeds", "0", "--runs-dir", str(runs), "--out", str(tmp_path / "se.json")]
-        assert main(argv) == 2
-        err = capsys.readouterr().err
-        assert f"--runs-dir {runs} is in use by another study (pid {os.getpid()}: python -m " in err
-        assert "wait for it, stop it, or use another --runs-dir" in err
-        assert not (runs / "ledger.json").exists() and not (tmp_path / "se.json").exists()  # nothing ran
-        with pytest.raises(StudyLocked, match="--seeds 7"):
-            StudyLock(runs, "second").acquire()
-    with StudyLock(runs, "mine") as lock:  # free again once the holder closed it
-        assert (runs / ".study.lock").read_text() == f"{os.getpid()}\nmine\n" and lock.fd is not None
-    assert lock.fd is None
-
-
-def test_a_lock_whose_holder_died_says_so(tmp_path, capsys):
-    runs = tmp_path / "runs"
-    runs.mkdir()
-    with open(runs / ".study.lock", "w") as held:
-        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        held.write("2147483646\n")  # no such process: its runs, which inherit the lock, still hold it
-        held.flush()
-        with pytest.raises(StudyLocked, match="pid 2147483646, no longer running: the training runs it started"):
-            StudyLock(runs, "second").acquire()
-
-
-# ------------------------------------------------------------------------------------------ --workers, end to end
-
-
-def _tiny_argv(runs: Path, out: Path, checkpoint: Path, *more: str, variants=("vmbrl3", "scratch")) -> list[str]:
-    return ["--tasks", DOT, "--variants", *variants, "--seeds", "0", "--steps", "200", "--eval-freq", "100",
-            "--eval-episodes", "1", "--pretrained", str(checkpoint), "--runs-dir", str(runs), "--out", str(out),
-            *TINY, *more]
-
-
-def _started(record: dict) -> float:
-    return datetime.datetime.fromisoformat(record["started"]).timestamp()
-
-
-def test_tiny_study_two_workers_run_at_once_and_match_one_worker(tmp_path, tiny_checkpoint, monkeypatch):
-    monkeypatch.chdir(ROOT)  # tests.envs:DotEnv imports from the repository root
-    names = ("tests.envs-DotEnv_vmbrl3_s0", "tests.envs-DotEnv_scratch_s0")
-    parallel, alone = tmp_path / "w2", tmp_path / "w1"
-    assert main(_tiny_argv(parallel / "runs", parallel / "se.json", tiny_checkpoint, "--workers", "2")) == 0
-    ledger = _ledger(parallel / "runs")
-    assert ledger["sessions"][-1]["workers"] == 2 and ledger["sessions"][-1]["runs_started"] == 2
-    a, b = (ledger["runs"][name]["invocations"][0] for name in names)
-    assert a["exit_code"] == b["exit_code"] == 0 and a["steps_after"] == b["steps_after"] == 200
-    # at once: one after the other, the second would start a["wall_seconds"] (> 2 s) after the first
-    assert abs(_started(a) - _started(b)) <= 1 and min(a["wall_seconds"], b["wall_seconds"]) > 2
-    report = json.loads((parallel / "se.json").read_text())
-    assert report["status"]["study_complete"] and all(r["last_exit_code"] == 0 for r in report["runs"])
-    logs = {name: (parallel / "runs" / "logs" / f"{name}.log").read_bytes() for name in names}
-    assert all(log.count(b"final model:") == 1 and name.encode() in log for name, log in logs.items())
-    assert names[1].encode() not in logs[names[0]] and names[0].encode() not in logs[names[1]]  # one log per run
-
-    # the scratch run alone (--workers 1) trains the same, whether or not another run shared the CPU
-    assert main(_tiny_argv(alone / "runs", alone / "se.json", tiny_checkpoint, variants=["scratch"])) == 0
-    assert _ledger(alone / "runs")["sessions"][-1]["workers"] == 1
-    with np.load(parallel / "runs" / names[1] / "evaluations.npz") as two, \
-            np.load(alone / "runs" / names[1] / "evaluations.npz") as one:
-        assert list(two["timesteps"]) == list(one["timesteps"]) == [0, 100, 200]  # the untrained policy first
-        np.testing.assert_array_equal(two["results"], one["results"])
-    final = json.loads((alone / "se.json").read_text())["tasks"][DOT]["variants"]["scratch"]["final_score_mean"]
-    assert report["tasks"][DOT]["variants"]["scratch"]["final_score_mean"] == final
-
-
-def test_tiny_study_two_workers_time_limit_stops_both_and_resumes(tmp_path, tiny_checkpoint, monkeypatch):
-    monkeypatch.chdir(ROOT)
-    runs, out = tmp_path / "runs", tmp_path / "se.json"
-    argv = _tiny_argv(runs, out, tiny_checkpoint, "--workers", "2")
-    names = {"tests.envs-DotEnv_vmbrl3_s0", "tests.envs-DotEnv_scratch_s0"}
-
-    assert main([*argv, "--time-limit", "0.05"]) == 0  # 3 s: both runs are stopped
-    report = json.loads(out.read_text())
-    runs_by_name = {r["run"]: r for r in report["runs"]}
-    for name in names:
-        assert runs_by_name[name]["stopped_by"] == "time limit" and runs_by_name[name]["status"] == "partial"
-    assert _invocations(runs) == dict.fromkeys(names, 1) and not report["status"]["study_complete"]
-    assert report["sessions"][-1]["stopped_by"] == "time limit" and report["sessions"][-1]["runs_started"] == 2
-
-    assert main(argv) == 0  # goes on: both finish
-    report = json.loads(out.read_text())
-    assert report["status"]["study_complete"] and _invocations(runs) == dict.fromkeys(names, 2)
-    for run in report["runs"]:
-        assert run["complete"] and run["steps_done"] == 200 and run["last_exit_code"] == 0
-    assert report["sessions"][-1]["stopped_by"] is None and report["sessions"][-1]["workers"] == 2
-
-
-def test_steal_meter_counts_waited_children_as_ours():
-    """A study's training runs are its children: their CPU time is not "other processes" in the session's steal."""
-    from benchmarks.common import _own_cpu_seconds
-
-    before = _own_cpu_seconds()
-    burn = "import time\nend = time.process_time() + 0.4\nwhile time.process_time() < end: pass"
-    subprocess.run([sys.executable, "-c", burn], check=True)
-    assert _own_cpu_seconds() - before >= 0.4
-
-
 def test_success_rate_task_also_summarized_by_return(tmp_path, capsys):
     """All success rates 0 (a trivial target) but the returns differ: the return block has the ratio."""
     runs, out = tmp_path / "runs", tmp_path / "se.json"
     mw = "MW-drawer-open"
-    _run(runs, mw, "scratch", 0, [0.0] * 4, True, True, returns=[100.0, 200.0, 300.0, 400.0])
-    _run(runs, mw, "vmbrl3", 0, [0.0] * 4, True, True, returns=[200.0, 400.0, 450.0, 500.0])
+    fake_run(runs, mw, "scratch", 0, [0.0] * 4, True, True, returns=[100.0, 200.0, 300.0, 400.0])
+    fake_run(runs, mw, "vmbrl3", 0, [0.0] * 4, True, True, returns=[200.0, 400.0, 450.0, 500.0])
     argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", mw,
             "--variants", "vmbrl3", "scratch", "--seeds", "0", "--steps", "4000", "--eval-freq", "1000"]
     assert main(argv) == 0
@@ -485,8 +158,8 @@ def test_success_rate_task_also_summarized_by_return(tmp_path, capsys):
 def test_load_curve_picks_a_metric_and_says_when_it_cannot(tmp_path):
     from vmbrl3_sb3.app.plotting import load_curve
 
-    _run(tmp_path, "MW-drawer-open", "scratch", 0, [0.2, 0.4], True, True, returns=[10.0, 30.0])
-    _run(tmp_path, "DMC-cheetah-run", "scratch", 0, [5.0, 7.0], True, False)
+    fake_run(tmp_path, "MW-drawer-open", "scratch", 0, [0.2, 0.4], True, True, returns=[10.0, 30.0])
+    fake_run(tmp_path, "DMC-cheetah-run", "scratch", 0, [5.0, 7.0], True, False)
     mw, dmc = tmp_path / "MW-drawer-open_scratch_s0", tmp_path / "DMC-cheetah-run_scratch_s0"
     assert load_curve(mw).metric == "success rate" and load_curve(mw).scores == pytest.approx([0.2, 0.4])
     by_return = load_curve(mw, metric="return")
@@ -502,7 +175,7 @@ def test_final_train_is_the_mean_over_seeds_of_the_last_logged_values(tmp_path):
     runs, out = tmp_path / "runs", tmp_path / "se.json"
     dmc = "DMC-cheetah-run"
     for seed, losses in ((0, ("0.5", "", "0.25")), (1, ("0.75", "0.5", ""))):
-        _run(runs, dmc, "scratch", seed, [1.0, 2.0], True, False)
+        fake_run(runs, dmc, "scratch", seed, [1.0, 2.0], True, False)
         rows = ["time/total_timesteps,train/reward_loss,eval/mean_reward"]
         rows += [f"{1000 * (i + 1)},{loss},1.0" for i, loss in enumerate(losses)]
         (runs / f"{dmc}_scratch_s{seed}" / "progress.csv").write_text("\n".join(rows) + "\n")
@@ -535,8 +208,8 @@ def test_the_old_command_and_the_study_paths_stay(tmp_path):
     assert alias.main is se.main and alias.write_report is se.write_report and alias.TARGET_VARIANT == "scratch"
     assert alias.RUNS is study_args.RUNS and alias.parse_args is study_args.parse_args  # moved, still found
     runs, out = tmp_path / "runs", tmp_path / "se.json"
-    _run(runs, "DMC-cheetah-run", "scratch", 0, [1.0, 2.0], True, False, steps=2000)
-    _run(runs, "DMC-cheetah-run", "vmbrl3", 0, [2.0, 3.0], True, False, steps=2000)
+    fake_run(runs, "DMC-cheetah-run", "scratch", 0, [1.0, 2.0], True, False, steps=2000)
+    fake_run(runs, "DMC-cheetah-run", "vmbrl3", 0, [2.0, 3.0], True, False, steps=2000)
     argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", "DMC-cheetah-run",
             "--variants", "vmbrl3", "scratch", "--seeds", "0", "--steps", "2000", "--eval-freq", "1000"]
     done = subprocess.run([sys.executable, "-m", "benchmarks.sample_efficiency", *argv], cwd=ROOT,
@@ -599,8 +272,9 @@ def test_an_arm_can_run_on_some_tasks_only(tmp_path, capsys):
     runs, out = tmp_path / "agg", tmp_path / "se.json"
     for task in (dmc, mw):
         for variant in ("vmbrl3", "scratch"):
-            _run(runs, task, variant, 0, [0.0, 0.2, 0.4, 0.6] if task == mw else [1.0, 2.0, 3.0, 4.0], True, task == mw)
-    _run(runs, dmc, "naive_finetune", 0, [1.0, 1.0, 2.0, 2.0], True, False)
+            scores = [0.0, 0.2, 0.4, 0.6] if task == mw else [1.0, 2.0, 3.0, 4.0]
+            fake_run(runs, task, variant, 0, scores, True, task == mw)
+    fake_run(runs, dmc, "naive_finetune", 0, [1.0, 1.0, 2.0, 2.0], True, False)
     argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", dmc, mw, "--variants",
             "vmbrl3", "scratch", "naive_finetune", "--arm-tasks", f"naive_finetune={dmc}", "--seeds", "0",
             "--steps", "4000", "--eval-freq", "1000"]
@@ -616,9 +290,9 @@ def test_aggregation_groups_by_arm_with_a_target_arm(tmp_path, capsys):
     runs, out = tmp_path / "runs", tmp_path / "se.json"
     dmc = "DMC-cheetah-run"
     for seed in (0, 1):  # two arms of the same variant, told apart by their folders' names
-        _run(runs, dmc, "vmbrl3", seed, [20.0, 40.0, 60.0, 80.0], True, False, arm="vmbrl3_fixed")
-        _run(runs, dmc, "vmbrl3", seed, [10.0, 20.0, 30.0, 40.0], True, False, arm="vmbrl3_tuned")
-        _run(runs, dmc, "scratch", seed, [10.0, 10.0, 20.0, 40.0], True, False)
+        fake_run(runs, dmc, "vmbrl3", seed, [20.0, 40.0, 60.0, 80.0], True, False, arm="vmbrl3_fixed")
+        fake_run(runs, dmc, "vmbrl3", seed, [10.0, 20.0, 30.0, 40.0], True, False, arm="vmbrl3_tuned")
+        fake_run(runs, dmc, "scratch", seed, [10.0, 10.0, 20.0, 40.0], True, False)
     argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", dmc, "--arms", *ARMS,
             "--seeds", "0", "1", "--steps", "4000", "--eval-freq", "1000"]
     assert main(argv) == 0
@@ -648,12 +322,12 @@ def test_aggregation_groups_by_arm_with_a_target_arm(tmp_path, capsys):
 
 def test_arms_ledger_records_the_arm_only_where_it_is_not_the_variant(tmp_path, monkeypatch):
     runs, notes = tmp_path / "runs", tmp_path / "notes"
-    _stand_in_runs(monkeypatch, notes, runs, {"vmbrl3_fixed": 0.2, "scratch": 0.2})
+    stand_in_runs(monkeypatch, notes, runs, {"vmbrl3_fixed": 0.2, "scratch": 0.2})
     argv = ["--tasks", DOT, "--arms", "vmbrl3_fixed=vmbrl3:finetune_encoder=false", "scratch=scratch", "--seeds", "0",
             "--steps", "200", "--eval-freq", "100", "--runs-dir", str(runs), "--out", str(tmp_path / "se.json")]
     assert main(argv) == 0
-    assert all("end" in _notes(notes / arm) for arm in ("vmbrl3_fixed", "scratch"))
-    entries = _ledger(runs)["runs"]
+    assert all("end" in notes_of(notes / arm) for arm in ("vmbrl3_fixed", "scratch"))
+    entries = ledger_of(runs)["runs"]
     fixed, scratch = entries["tests.envs-DotEnv_vmbrl3_fixed_s0"], entries["tests.envs-DotEnv_scratch_s0"]
     assert {k: v for k, v in fixed.items() if k != "invocations"} == {"task": DOT, "variant": "vmbrl3", "seed": 0,
                                                                        "arm": "vmbrl3_fixed"}
@@ -684,7 +358,7 @@ def test_bad_arms(arms, more, message, capsys):
 
 def test_every_run_records_its_commit_and_a_task_is_not_resumed_by_another(tmp_path, monkeypatch, capsys):
     runs, notes = tmp_path / "runs", tmp_path / "notes"
-    _stand_in_runs(monkeypatch, notes, runs, {"vmbrl3": 0.1, "scratch": 0.1})
+    stand_in_runs(monkeypatch, notes, runs, {"vmbrl3": 0.1, "scratch": 0.1})
     argv = ["--tasks", DOT, "--variants", "vmbrl3", "scratch", "--seeds", "0", "--steps", "200", "--eval-freq", "100",
             "--runs-dir", str(runs), "--out", str(tmp_path / "se.json")]
 
@@ -694,7 +368,7 @@ def test_every_run_records_its_commit_and_a_task_is_not_resumed_by_another(tmp_p
 
     checkout("aaaa")
     assert main(argv) == 0
-    ledger = _ledger(runs)
+    ledger = ledger_of(runs)
     assert ledger["sessions"][-1]["commit"] == "aaaa"
     assert {i["commit"] for e in ledger["runs"].values() for i in e["invocations"]} == {"aaaa"}
     report = json.loads((tmp_path / "se.json").read_text())
@@ -706,7 +380,7 @@ def test_every_run_records_its_commit_and_a_task_is_not_resumed_by_another(tmp_p
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert f"runs of {DOT} in this runs dir were trained by commit aaaa" in err and "git worktree add" in err
-    assert len(_notes(notes / "vmbrl3")["start threads=1 lock=held inherited=True"]) == 1  # nothing ran
+    assert len(notes_of(notes / "vmbrl3")["start threads=1 lock=held inherited=True"]) == 1  # nothing ran
 
     assert main([*argv, "--allow-mixed-commits"]) == 0
     report = json.loads((tmp_path / "se.json").read_text())
@@ -719,8 +393,8 @@ def test_no_ratio_when_the_target_arm_is_at_its_target_from_frame_0(tmp_path, ca
     (frames / 0 frames), and the summary prints none, not 0.00."""
     runs, out = tmp_path / "runs", tmp_path / "se.json"
     task_id = "DMC-cheetah-run"
-    _run(runs, task_id, "scratch", 0, [5.0, 1.0, 2.0, 5.0], True, False, first_step=0)
-    _run(runs, task_id, "vmbrl3", 0, [2.0, 1.0, 40.0, 90.0], True, False, first_step=0)
+    fake_run(runs, task_id, "scratch", 0, [5.0, 1.0, 2.0, 5.0], True, False, first_step=0)
+    fake_run(runs, task_id, "vmbrl3", 0, [2.0, 1.0, 40.0, 90.0], True, False, first_step=0)
     argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", task_id,
             "--variants", "vmbrl3", "scratch", "--seeds", "0", "--steps", "3000", "--eval-freq", "1000"]
     assert main(argv) == 0
@@ -751,9 +425,9 @@ def test_iqm_per_seed_ratios_and_a_fixed_level(tmp_path, capsys):
     runs, out = tmp_path / "runs", tmp_path / "se.json"
     dmc = "DMC-cheetah-run"
     for seed, scores in enumerate([[0.0, 5.0, 10.0, 20.0], [0.0, 10.0, 20.0, 30.0], [0.0, 20.0, 30.0, 40.0]]):
-        _run(runs, dmc, "scratch", seed, scores, True, False)  # mean [0 11.7 20 30]: target 30 at 8000 frames
+        fake_run(runs, dmc, "scratch", seed, scores, True, False)  # mean [0 11.7 20 30]: target 30 at 8000 frames
     for seed, scores in enumerate([[0.0, 30.0, 60.0, 90.0], [0.0, 40.0, 120.0, 150.0], [0.0, 10.0, 20.0, 600.0]]):
-        _run(runs, dmc, "vmbrl3", seed, scores, True, False)  # mean [0 26.7 66.7 280]
+        fake_run(runs, dmc, "vmbrl3", seed, scores, True, False)  # mean [0 26.7 66.7 280]
     argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", dmc,
             "--variants", "vmbrl3", "scratch", "--seeds", "0", "1", "2", "--steps", "4000", "--eval-freq", "1000"]
     assert main([*argv, "--levels", f"{dmc}=100"]) == 0
