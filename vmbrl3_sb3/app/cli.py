@@ -110,6 +110,8 @@ def _run_train(args: argparse.Namespace) -> None:
 
 
 def _add_eval(p: argparse.ArgumentParser) -> None:
+    from vmbrl3_sb3.app.train_config import TrainConfig as D  # the default the help names
+
     p.add_argument("--model", required=True, help="a model .zip, or a run folder (its final or newest model)")
     p.add_argument("--env", default=None, help=f"{ENV_HELP} (default: the run's, from config.yml)")
     p.add_argument("--env-kwargs", nargs="+", default=None, metavar="KEY:VALUE",
@@ -125,7 +127,7 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="episode k is reset with seed + k")
     p.add_argument("--n-envs", type=int, default=None, metavar="N",
                    help="envs stepped together, the policy acting for all in one batch; episode k is the same with "
-                   "any N (default 5; 1 with --video)")
+                   f"any N (default {D.n_eval_envs}; 1 with --video)")
     p.add_argument("--device", default="auto")
 
 

@@ -13,6 +13,7 @@ with ``render_mode="rgb_array"`` (256x256 for the DMC and Meta-world envs), or t
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import sys
@@ -26,14 +27,15 @@ import torch
 
 from vmbrl3_sb3.app.envs import make_env
 from vmbrl3_sb3.app.run import Run
+from vmbrl3_sb3.app.train_config import TrainConfig
 from vmbrl3_sb3.app.video import VideoRecorder
 from vmbrl3_sb3.common.io import atomic_write_bytes, check_writable
 from vmbrl3_sb3.common.validation import resolve_device
 from wrappers.episodes import EnvErrors
 
 VIDEO_SIZE = 256
-#: Envs of ``vmbrl3 eval`` without a video (as ``vmbrl3 train --n-eval-envs``); a video takes its episodes from one.
-N_ENVS = 5
+#: Envs of ``vmbrl3 eval`` without a video (``vmbrl3 train --n-eval-envs``'s default); a video plays from one.
+N_ENVS = TrainConfig.n_eval_envs
 #: Loads of a run folder's newest model before giving up, when a training run prunes each one first.
 LOAD_TRIES = 5
 
@@ -215,6 +217,8 @@ def run_eval(model_path: str | Path, env_id: str | None = None, episodes: int = 
     """``vmbrl3 eval``: evaluate (deterministic by default) with ``n_envs`` envs stepped together (default
     :data:`N_ENVS`, one with a video), print a line per episode and a summary, and write the video (H.264 mp4) and
     the JSON if asked."""
+    if episodes < 1:
+        raise ValueError(f"--episodes must be positive, got {episodes}")
     if n_envs is None:
         n_envs = 1 if video is not None else N_ENVS
     if n_envs < 1:
@@ -226,13 +230,11 @@ def run_eval(model_path: str | Path, env_id: str | None = None, episodes: int = 
             check_writable(path, flag)  # before the episodes, not after them
     render_mode = "rgb_array" if video is not None else None
     model, envs, env_id = load_for_envs(model_path, env_id, device=device, render_mode=render_mode,
-                                        env_kwargs=env_kwargs, n_envs=min(n_envs, episodes) if episodes > 0 else 1)
+                                        env_kwargs=env_kwargs, n_envs=min(n_envs, episodes))
     try:
-        if video is None:
-            result = evaluate(model, envs, episodes, deterministic, seed, progress=True)
-        else:
-            with VideoRecorder(video, float(envs[0].metadata.get("render_fps") or 30)) as recorder:
-                result = evaluate(model, envs[0], episodes, deterministic, seed, recorder, progress=True)
+        fps = float(envs[0].metadata.get("render_fps") or 30)
+        with VideoRecorder(video, fps) if video is not None else contextlib.nullcontext() as recorder:
+            result = evaluate(model, envs, episodes, deterministic, seed, recorder, progress=True)
     finally:
         for env in envs:
             env.close()
