@@ -10,6 +10,7 @@ import re
 from collections.abc import Sequence
 from pathlib import Path
 
+from benchmarks.study.ranking import DEFAULT_LAST
 from benchmarks.study.summary import TARGET_VARIANT
 
 BENCHMARKS = Path(__file__).resolve().parents[1]
@@ -137,6 +138,9 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
       help="a fixed level of a task's main metric; each arm's frames to it are reported (default: "
       + " ".join(f"{task}={level:g}" for task, level in DEFAULT_LEVELS.items()) + ", for when the target arm ends "
       "near a random policy)")
+    a("--rank-last", type=int, default=DEFAULT_LAST, metavar="K",
+      help="rank the arms by their mean curves over the last K evaluations, per task, and sum the ranks over the "
+      f"tasks (the report's ranking; benchmarks/study/ranking.py) (default {DEFAULT_LAST})")
     a("--seeds", nargs="+", type=int, default=[0, 1, 2], help="default: 0 1 2")
     a("--steps", type=int, default=DEFAULT_STEPS,
       help=f"agent steps per run (default {DEFAULT_STEPS}: 2x that in frames at action repeat 2; ~2 h a run of "
@@ -216,6 +220,8 @@ def parse_args(argv: list[str] | None, description: str | None = None) -> argpar
         parser.error(f"--eval-freq must be positive, got {args.eval_freq} (the curves need evaluations)")
     if args.eval_freq > args.steps:
         parser.error(f"--eval-freq {args.eval_freq} is more than --steps {args.steps}: no evaluation would run")
+    if args.rank_last < 1:
+        parser.error(f"--rank-last must be positive, got {args.rank_last}")
     if args.eval_episodes < 1:
         parser.error(f"--eval-episodes must be positive, got {args.eval_episodes}")
     if args.threads < 1:

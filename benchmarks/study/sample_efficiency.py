@@ -52,6 +52,7 @@ from typing import Any
 from benchmarks.common import ENV_VARS, command_line, git_commit, machine_info, write_json
 from benchmarks.study import arguments
 from benchmarks.study.arguments import Arm
+from benchmarks.study.ranking import rank_arms, ranking_line
 from benchmarks.study.runner import (
     LOGS,
     UNKNOWN_COMMIT,
@@ -334,9 +335,11 @@ def write_report(args: argparse.Namespace, command: str, machine: dict[str, Any]
                      "time_limit_minutes": args.time_limit, "order": "seed-major: for seed, for task, for arm"},
         "final": final,
         **parts,
+        "ranking": rank_arms(parts["tasks"], args.tasks, parts["status"]["study_complete"], args.rank_last,
+                             args.target),
         "sessions": ledger["sessions"],
     }
-    report["summary"] = summary_line(report)
+    report["summary"] = summary_line(report) + (f" | {ranking_line(report['ranking'])}" if report["ranking"] else "")
     write_json(out, report)
     write_png(curves, parts["tasks"], out.with_suffix(".png"), returns, args.target)
     return report
