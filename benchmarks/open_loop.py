@@ -5,10 +5,12 @@ context frames, token MSE; a sample, the prior's mode, the predictive mean of 8 
 and the posterior's reconstruction of the same frames, the floor of the prior's)
 on its validation windows of all sources together. This benchmark reports them per data source (the top folder
 of ``--data``: e.g. DMC random-action videos, Meta-world experts), on the pre-training run's own validation
-rollouts (the same split: ``--val-fraction`` and ``--seed`` of the run), and for all sources together. Whether
+rollouts (the same split: ``--val-fraction`` and ``--seed`` of the run), and for all sources together; ``--by
+policy`` splits each source by the policy that played its episodes (from the collection's manifest), since
+copying the last frame is nearly the best guess for random actions and far from it for a scripted expert. Whether
 the predictive mean beats copying the last frame is a paired comparison on the same windows: the mean of each
-window's error difference with its 95% bootstrap interval (rliable, over windows); ``beats_copy_last`` only when
-the whole interval is below 0::
+window's error difference with its 95% bootstrap intervals (rliable) over windows and over videos (each video's
+mean difference: a window's neighbours are alike); ``beats_copy_last`` only when both intervals are below 0::
 
     OMP_NUM_THREADS=1 python -m benchmarks.open_loop --checkpoint CKPT --data DATA \
         --out benchmarks/results/open_loop.json
@@ -17,7 +19,9 @@ the whole interval is below 0::
 from __future__ import annotations
 
 import argparse
+import json
 import time
+from functools import cache
 from pathlib import Path
 from typing import Any
 
@@ -30,17 +34,50 @@ from vmbrl3_sb3.app.aggregate import bootstrap_band
 from vmbrl3_sb3.common.checkpoint import load_pretrained
 from vmbrl3_sb3.common.presets import get_preset
 from vmbrl3_sb3.nets import make_encoder
-from vmbrl3_sb3.pretraining.data import SequenceDataset, VideoFolder
+from vmbrl3_sb3.pretraining.collect import episode_policy
+from vmbrl3_sb3.pretraining.data import MANIFEST, SequenceDataset, VideoFolder
 from vmbrl3_sb3.pretraining.open_loop import CONTEXT, HORIZON, SAMPLES, open_loop_window_errors
 
 
-def against_copy_last(errors: dict[str, torch.Tensor]) -> dict[str, Any]:
-    """Mean errors of per-window ``errors`` (each (W,)) and the paired difference predictive mean - copy last."""
+def against_copy_last(errors: dict[str, torch.Tensor], videos: np.ndarray | None = None) -> dict[str, Any]:
+    """Mean errors of per-window ``errors`` (each (W,)) and the paired difference predictive mean - copy last,
+    with its 95% bootstrap interval over windows and, given each window's video (``videos``, (W,)), over videos:
+    the windows of one video are alike, so the interval over videos (each video's mean difference resampled) is the
+    honest one. ``beats_copy_last`` only when both intervals are below 0."""
     diff = (errors["mean"] - errors["copy_last"]).double().numpy()
     low, high = bootstrap_band(diff[:, None])
-    return {**{key: value.mean().item() for key, value in errors.items()},
-            "mean_minus_copy_last": float(diff.mean()), "mean_minus_copy_last_ci95": [float(low[0]), float(high[0])],
-            "beats_copy_last": bool(high[0] < 0)}
+    out = {**{key: value.mean().item() for key, value in errors.items()},
+           "mean_minus_copy_last": float(diff.mean()), "mean_minus_copy_last_ci95": [float(low[0]), float(high[0])]}
+    below = high[0] < 0
+    if videos is not None:
+        per_video = np.array([diff[videos == v].mean() for v in np.unique(videos)])
+        v_low, v_high = bootstrap_band(per_video[:, None])
+        out.update(videos_scored=len(per_video), videos_below_copy_last=int((per_video < 0).sum()),
+                   mean_minus_copy_last_ci95_over_videos=[float(v_low[0]), float(v_high[0])])
+        below = below and v_high[0] < 0
+    return {**out, "beats_copy_last": bool(below)}
+
+
+@cache
+def _manifest(folder: Path) -> dict[str, Any]:
+    path = folder / MANIFEST
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def video_group(folder: VideoFolder, index: int, by: str = "source") -> str:
+    """The group a video's windows are reported in: its source (the top folder under ``--data``, or the folder
+    itself when the videos lie in it), and with ``by="policy"`` ``source/policy``, the policy from the manifest of
+    the video's collection folder (``source/unknown`` without one)."""
+    path = folder.videos[index].path
+    parts = path.relative_to(folder.root).parts
+    source = parts[0] if len(parts) > 1 else folder.root.name
+    if by == "source":
+        return source
+    manifest = _manifest(path.parent)
+    entry = next((e for e in manifest.get("episodes", []) if e["file"] == path.name), None)
+    if entry is None or "policy" not in manifest:
+        return f"{source}/unknown"
+    return f"{source}/{episode_policy(manifest.get('source', 'dmc'), manifest['policy'], entry['episode'])}"
 
 
 def main() -> None:
@@ -50,7 +87,9 @@ def main() -> None:
     a("--data", required=True, help="the folder it was pre-trained on")
     a("--val-fraction", type=float, default=0.05, help="the pre-training run's --val-fraction")
     a("--seed", type=int, default=0, help="the pre-training run's --seed (it fixes the validation split)")
-    a("--windows", type=int, default=64, help="validation windows per source")
+    a("--windows", type=int, default=64, help="validation windows per group")
+    a("--by", choices=("source", "policy"), default="source",
+      help="group the windows by source, or by source and the policy of the episode (default source)")
     a("--samples", type=int, default=SAMPLES, help="prior draws averaged into the predictive mean")
     a("--out", type=Path, required=True, help="the JSON report")
     args = parser.parse_args()
@@ -66,23 +105,31 @@ def main() -> None:
     _, val = folder.split(args.val_fraction, args.seed)
     sources: dict[str, list[int]] = {}
     for index in val:
-        source = folder.videos[index].path.relative_to(folder.root).parts[0]
-        sources.setdefault(source, []).append(index)
+        sources.setdefault(video_group(folder, index, args.by), []).append(index)
     torch.manual_seed(0)
     results: dict[str, Any] = {}
     pooled: dict[str, list[torch.Tensor]] = {}
+    pooled_videos: list[np.ndarray] = []
     for source, ids in sorted(sources.items()):
         windows = SequenceDataset(folder, CONTEXT + HORIZON, ids)
         picks = np.random.default_rng(0).choice(len(windows), min(args.windows, len(windows)), replace=False)
         frames = torch.stack([windows[int(i)] for i in np.sort(picks)])
+        video_of = np.array([windows.locate(int(i))[0] for i in np.sort(picks)])
         tokens = torch.cat([encoder.features(chunk) for chunk in frames.split(8)])
         errors = open_loop_window_errors(model, tokens, args.samples)
         for key, value in errors.items():
             pooled.setdefault(key, []).append(value)
-        results[source] = {"windows": len(picks), "videos": len(ids), **against_copy_last(errors)}
-        print(source, {k: round(v, 5) if isinstance(v, float) else v for k, v in results[source].items()})
+        pooled_videos.append(video_of)
+        diff = (errors["mean"] - errors["copy_last"]).double().numpy()
+        per_video = {folder.videos[v].path.name: round(float(diff[video_of == v].mean()), 6)
+                     for v in np.unique(video_of)}
+        results[source] = {"windows": len(picks), "videos": len(ids), **against_copy_last(errors, video_of),
+                           "per_video_mean_minus_copy_last": per_video}
+        print(source, {k: round(v, 5) if isinstance(v, float) else v for k, v in results[source].items()
+                       if k != "per_video_mean_minus_copy_last"})
     every = {key: torch.cat(values) for key, values in pooled.items()}
-    results["all"] = {"windows": len(every["mean"]), "videos": len(val), **against_copy_last(every)}
+    results["all"] = {"windows": len(every["mean"]), "videos": len(val),
+                      **against_copy_last(every, np.concatenate(pooled_videos))}
     print("all", {k: round(v, 5) if isinstance(v, float) else v for k, v in results["all"].items()})
     write_json(args.out, {
         "benchmark": "open_loop",
@@ -92,7 +139,7 @@ def main() -> None:
         "machine": machine_info(),
         "checkpoint": str(args.checkpoint),
         "checkpoint_stages": ckpt.info.get("stages", {}).get("2", {}).get("steps"),
-        "context": CONTEXT, "horizon": HORIZON, "samples": args.samples,
+        "context": CONTEXT, "horizon": HORIZON, "samples": args.samples, "by": args.by,
         "seconds": round(time.perf_counter() - start, 1),
         "results": results,
     })

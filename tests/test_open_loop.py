@@ -33,6 +33,8 @@ def test_the_horizon_is_what_follows_the_context():
 
 
 def test_the_benchmark_says_beats_copy_last_only_when_the_paired_interval_is_below_zero():
+    import numpy as np
+
     from benchmarks.open_loop import against_copy_last
     from vmbrl3_sb3.pretraining.open_loop import open_loop_window_errors
 
@@ -49,3 +51,54 @@ def test_the_benchmark_says_beats_copy_last_only_when_the_paired_interval_is_bel
     noisy = against_copy_last({"mean": copy + torch.tensor([-0.2, 0.2, -0.2, 0.15]), "copy_last": copy})
     low, high = noisy["mean_minus_copy_last_ci95"]
     assert low < 0 < high and not noisy["beats_copy_last"]  # below on average, but not reliably
+    # the same windows, two videos of two windows each: below copying over windows, not over 2 videos' means
+    copy = torch.full((8,), 0.5)
+    two = {"mean": copy - torch.tensor([0.1, 0.11, 0.09, 0.1, 0.01, 0.012, 0.008, 0.01]), "copy_last": copy}
+    over_windows = against_copy_last(two)
+    assert over_windows["beats_copy_last"] and "videos_scored" not in over_windows
+    videos = np.array([0, 0, 0, 0, 1, 1, 1, 1])
+    over_videos = against_copy_last(two, videos)
+    assert over_videos["videos_scored"] == 2 and over_videos["videos_below_copy_last"] == 2
+    assert over_videos["mean_minus_copy_last_ci95_over_videos"] == pytest.approx([-0.1, -0.01])
+    assert over_videos["beats_copy_last"]  # both videos below: every resample is
+    mixed = {"mean": copy + torch.tensor([-0.1, -0.1, -0.1, -0.1, 0.05, 0.05, 0.05, 0.05]), "copy_last": copy}
+    one_above = against_copy_last(mixed, videos)
+    assert one_above["videos_below_copy_last"] == 1 and not one_above["beats_copy_last"]
+    assert one_above["mean_minus_copy_last_ci95_over_videos"] == pytest.approx([-0.1, 0.05])
+
+
+def test_the_benchmark_groups_windows_by_source_and_by_the_policy_of_each_episode(tmp_path):
+    """Copying the last frame is nearly optimal for random actions, not for an expert: ``--by policy`` tells them
+    apart, from the manifest of each collection folder (``mixed`` cycles by episode)."""
+    import json
+
+    import numpy as np
+
+    from benchmarks.open_loop import video_group
+    from vmbrl3_sb3.pretraining.data import VideoFolder
+
+    def collection(name: str, manifest: dict | None, episodes: list[int]) -> None:
+        folder = tmp_path / "data" / name
+        folder.mkdir(parents=True)
+        for k in episodes:
+            np.savez(folder / f"{name}_{k}.npz", frames=np.zeros((4, 64, 64, 3), np.uint8))
+        if manifest is not None:
+            entries = [{"file": f"{name}_{k}.npz", "episode": k} for k in episodes]
+            (folder / "manifest.json").write_text(json.dumps({**manifest, "episodes": entries}))
+
+    collection("dmc", {"source": "dmc", "policy": "mixed"}, [0, 1, 2, 3])
+    collection("mw", {"source": "metaworld", "policy": "mixed"}, [0, 1, 2])
+    collection("experts", {"source": "metaworld", "policy": "expert"}, [4])
+    collection("loose", None, [0])
+    folder = VideoFolder(tmp_path / "data")
+    by_source = {v.path.name: video_group(folder, i) for i, v in enumerate(folder.videos)}
+    by_policy = {v.path.name: video_group(folder, i, "policy") for i, v in enumerate(folder.videos)}
+    assert by_source == {"dmc_0.npz": "dmc", "dmc_1.npz": "dmc", "dmc_2.npz": "dmc", "dmc_3.npz": "dmc",
+                         "mw_0.npz": "mw", "mw_1.npz": "mw", "mw_2.npz": "mw", "experts_4.npz": "experts",
+                         "loose_0.npz": "loose"}
+    assert by_policy == {"dmc_0.npz": "dmc/random", "dmc_1.npz": "dmc/smooth", "dmc_2.npz": "dmc/sine",
+                         "dmc_3.npz": "dmc/random", "mw_0.npz": "mw/expert", "mw_1.npz": "mw/smooth",
+                         "mw_2.npz": "mw/random", "experts_4.npz": "experts/expert", "loose_0.npz": "loose/unknown"}
+    one = VideoFolder(tmp_path / "data" / "dmc")  # the videos lie in --data itself: one source, the folder's
+    assert {video_group(one, i) for i in range(len(one.videos))} == {"dmc"}
+    assert video_group(one, 2, "policy") == "dmc/sine"

@@ -43,6 +43,14 @@ def episode_seed(seed: int, task: str, episode: int) -> int:
     return int(np.random.SeedSequence([seed, zlib.crc32(task.encode()), episode]).generate_state(1)[0] >> 1)
 
 
+def episode_policy(source: str, policy: str, episode: int) -> str:
+    """The policy that played episode ``episode`` of a ``source`` (``dmc`` or ``metaworld``) collection made with
+    ``--policy policy``: ``mixed`` cycles by episode through the first three of :data:`DMC_POLICIES` or
+    :data:`METAWORLD_POLICIES`."""
+    policies = DMC_POLICIES if source == "dmc" else METAWORLD_POLICIES
+    return policies[episode % 3] if policy == "mixed" else policy
+
+
 def episode_file(task: str, camera: str, episode: int) -> str:
     return f"{task}__{camera}__{episode:04d}.npz"
 
@@ -185,7 +193,7 @@ class _MetaWorldRecorder:
         if job.task != self.task:
             self._open(job.task)
         env, expert = self.env, ENV_POLICY_MAP[f"{job.task}-v3"]()
-        kind = METAWORLD_POLICIES[job.episode % 3] if self.policy == "mixed" else self.policy
+        kind = episode_policy("metaworld", self.policy, job.episode)
         rng = np.random.default_rng(job.seed)
         dim = env.action_space.shape[0]
         plan = None if kind == "expert" else scripted_actions(kind, -(-self.max_frames // self.action_repeat), dim, rng)
@@ -301,7 +309,7 @@ def _dmc_rollout(
                                time_limit=max_frames)
     try:
         rng = np.random.default_rng(job.seed)
-        kind = DMC_POLICIES[job.episode % 3] if policy == "mixed" else policy
+        kind = episode_policy("dmc", policy, job.episode)
         steps = -(-max_frames // action_repeat)
         plan = scripted_actions(kind, steps, env.action_space.shape[0], rng)
         obs, _ = env.reset(seed=job.seed)
