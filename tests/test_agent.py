@@ -8,6 +8,7 @@ from envs import DotEnv
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
@@ -90,6 +91,20 @@ def test_save_load_gives_identical_actions(tmp_path):
                                    value["exp_avg"])
     loaded.learn(20, reset_num_timesteps=False)
     assert loaded.num_timesteps == model.num_timesteps + 20
+
+
+def test_learn_without_a_log_dir_leaves_no_temp_folder(tmp_path, monkeypatch):
+    """SB3 makes an empty SB3-<date> folder in the temp dir on every learn() without a log dir; VMBRL3 does not."""
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    model = VMBRL3(DotEnv(), seed=1, verbose=1, **FAST)
+    model.learn(40)
+    assert not list(tmp_path.glob("SB3-*"))
+    assert [type(f).__name__ for f in model.logger.output_formats] == ["HumanOutputFormat"]  # verbose 1: stdout
+    model.set_logger(configure(str(tmp_path / "mine"), ["csv"]))  # a logger of one's own is kept
+    model.learn(20, reset_num_timesteps=False)
+    assert (tmp_path / "mine" / "progress.csv").is_file() and not list(tmp_path.glob("SB3-*"))
 
 
 def test_replay_buffer_save_load(tmp_path):

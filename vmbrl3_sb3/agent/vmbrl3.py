@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import inspect
 import io
+import sys
 import warnings
 from abc import ABCMeta
 from collections.abc import Iterable
@@ -42,6 +43,7 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 import torch
 from gymnasium import spaces
+from stable_baselines3.common.logger import HumanOutputFormat, Logger
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
@@ -551,6 +553,20 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
         self._rollout_state, self._rollout_starts = None, None
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps,
                              progress_bar)
+
+    def _setup_learn(self, total_timesteps: int, callback: MaybeCallback = None, reset_num_timesteps: bool = True,
+                     tb_log_name: str = "run", progress_bar: bool = False) -> tuple[int, Any]:
+        """SB3's setup; without a log dir (no ``tensorboard_log``, no :meth:`set_logger`) the logger writes to
+        stdout only (``verbose`` >= 1) or nowhere, where SB3 would leave an empty ``SB3-<date>`` folder in the
+        temp dir on every ``learn``."""
+        custom = self._custom_logger
+        if not custom and self.tensorboard_log is None:
+            self._logger = Logger(None, [HumanOutputFormat(sys.stdout)] if self.verbose >= 1 else [])
+            self._custom_logger = True
+        try:
+            return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        finally:
+            self._custom_logger = custom
 
     # -- saving and loading ---------------------------------------------------------------------------
     def save(self, path: safe_zip.PathOrFile, exclude: Iterable[str] | None = None,  # type: ignore[override]
