@@ -10,7 +10,9 @@ policy`` splits each source by the policy that played its episodes (from the col
 copying the last frame is nearly the best guess for random actions and far from it for a scripted expert. Whether
 the predictive mean beats copying the last frame is a paired comparison on the same windows: the mean of each
 window's error difference with its 95% bootstrap intervals (rliable) over windows and over videos (each video's
-mean difference: a window's neighbours are alike); ``beats_copy_last`` only when both intervals are below 0::
+mean difference: a window's neighbours are alike); ``beats_copy_last`` only when both intervals are below 0.
+``per_step`` gives each error at each of the 15 steps: where the posterior's floor is above copying's error
+(the first steps), no prior can win there::
 
     OMP_NUM_THREADS=1 python -m benchmarks.open_loop --checkpoint CKPT --data DATA \
         --out benchmarks/results/open_loop.json
@@ -36,7 +38,7 @@ from vmbrl3_sb3.common.presets import get_preset
 from vmbrl3_sb3.nets import make_encoder
 from vmbrl3_sb3.pretraining.collect import episode_policy
 from vmbrl3_sb3.pretraining.data import MANIFEST, SequenceDataset, VideoFolder
-from vmbrl3_sb3.pretraining.open_loop import CONTEXT, HORIZON, SAMPLES, open_loop_window_errors
+from vmbrl3_sb3.pretraining.open_loop import CONTEXT, HORIZON, SAMPLES, open_loop_step_errors
 
 
 def against_copy_last(errors: dict[str, torch.Tensor], videos: np.ndarray | None = None) -> dict[str, Any]:
@@ -56,6 +58,17 @@ def against_copy_last(errors: dict[str, torch.Tensor], videos: np.ndarray | None
                    mean_minus_copy_last_ci95_over_videos=[float(v_low[0]), float(v_high[0])])
         below = below and v_high[0] < 0
     return {**out, "beats_copy_last": bool(below)}
+
+
+def per_step(steps: dict[str, torch.Tensor]) -> dict[str, list[float]]:
+    """The mean over windows of each error at each predicted step, from (W, H) errors: the curve that shows
+    whether the prediction or the posterior's floor loses to copying (the floor dominates the first steps,
+    where consecutive frames barely differ)."""
+    return {key: [round(float(x), 6) for x in value.mean(0)] for key, value in steps.items()}
+
+
+def _brief(result: dict[str, Any]) -> dict[str, Any]:
+    return {k: round(v, 5) if isinstance(v, float) else v for k, v in result.items() if not isinstance(v, dict)}
 
 
 @cache
@@ -116,21 +129,24 @@ def main() -> None:
         frames = torch.stack([windows[int(i)] for i in np.sort(picks)])
         video_of = np.array([windows.locate(int(i))[0] for i in np.sort(picks)])
         tokens = torch.cat([encoder.features(chunk) for chunk in frames.split(8)])
-        errors = open_loop_window_errors(model, tokens, args.samples)
-        for key, value in errors.items():
+        steps = open_loop_step_errors(model, tokens, args.samples)
+        errors = {key: value.mean(1) for key, value in steps.items()}
+        for key, value in steps.items():
             pooled.setdefault(key, []).append(value)
         pooled_videos.append(video_of)
         diff = (errors["mean"] - errors["copy_last"]).double().numpy()
         per_video = {folder.videos[v].path.name: round(float(diff[video_of == v].mean()), 6)
                      for v in np.unique(video_of)}
         results[source] = {"windows": len(picks), "videos": len(ids), **against_copy_last(errors, video_of),
-                           "per_video_mean_minus_copy_last": per_video}
-        print(source, {k: round(v, 5) if isinstance(v, float) else v for k, v in results[source].items()
-                       if k != "per_video_mean_minus_copy_last"})
+                           "per_video_mean_minus_copy_last": per_video,
+                           "per_step": per_step(steps)}
+        print(source, _brief(results[source]))
     every = {key: torch.cat(values) for key, values in pooled.items()}
     results["all"] = {"windows": len(every["mean"]), "videos": len(val),
-                      **against_copy_last(every, np.concatenate(pooled_videos))}
-    print("all", {k: round(v, 5) if isinstance(v, float) else v for k, v in results["all"].items()})
+                      **against_copy_last({key: value.mean(1) for key, value in every.items()},
+                                          np.concatenate(pooled_videos)),
+                      "per_step": per_step(every)}
+    print("all", _brief(results["all"]))
     write_json(args.out, {
         "benchmark": "open_loop",
         "command": command_line(),

@@ -6,7 +6,7 @@ import torch
 
 from vmbrl3_sb3.agent.world_model import TaskAgnosticModel
 from vmbrl3_sb3.common.presets import get_preset
-from vmbrl3_sb3.pretraining.open_loop import CONTEXT, HORIZON, open_loop_errors
+from vmbrl3_sb3.pretraining.open_loop import CONTEXT, HORIZON, open_loop_errors, open_loop_step_errors
 
 
 def test_predictive_mean_beats_the_average_sample_and_a_still_video_is_copied_exactly():
@@ -30,6 +30,9 @@ def test_the_horizon_is_what_follows_the_context():
     assert copy == expected
     short = open_loop_errors(model, ramp[:, :8].contiguous(), samples=2)["copy_last"]  # 5 context, 3 predicted
     assert short == torch.tensor([1.0, 4.0, 9.0]).mean().item()
+    steps = open_loop_step_errors(model, ramp.contiguous(), samples=2)  # the same errors at each predicted step
+    assert all(value.shape == (2, HORIZON) for value in steps.values())
+    assert torch.equal(steps["copy_last"][0], torch.arange(1, HORIZON + 1, dtype=torch.float32).pow(2))
 
 
 def test_the_benchmark_says_beats_copy_last_only_when_the_paired_interval_is_below_zero():

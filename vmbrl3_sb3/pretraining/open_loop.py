@@ -21,11 +21,12 @@ SAMPLES = 8
 
 
 @torch.no_grad()
-def open_loop_window_errors(model: TaskAgnosticModel, tokens: torch.Tensor, samples: int = SAMPLES,
-                            context: int = CONTEXT, horizon: int = HORIZON) -> dict[str, torch.Tensor]:
-    """Each window's token MSE (B,) of the point predictions on windows ``tokens`` (B, T, L, D): keys ``sample``
-    (averaged over ``samples`` draws), ``mode``, ``mean``, ``copy_last``, ``posterior``. Windows shorter than
-    ``context + horizon`` predict what is left after ``min(context, T - 1)`` frames."""
+def open_loop_step_errors(model: TaskAgnosticModel, tokens: torch.Tensor, samples: int = SAMPLES,
+                          context: int = CONTEXT, horizon: int = HORIZON) -> dict[str, torch.Tensor]:
+    """Each window's token MSE at each predicted step (B, H) of the point predictions on windows ``tokens``
+    (B, T, L, D): keys ``sample`` (averaged over ``samples`` draws), ``mode``, ``mean``, ``copy_last``,
+    ``posterior``. Windows shorter than ``context + horizon`` predict what is left after ``min(context, T - 1)``
+    frames."""
     tokens = tokens[:, : context + horizon]
     context = min(context, tokens.shape[1] - 1)
     target = tokens[:, context:]
@@ -36,15 +37,22 @@ def open_loop_window_errors(model: TaskAgnosticModel, tokens: torch.Tensor, samp
     seen = model.representation(model.observe(tokens)[0].feat())[:, context:]
 
     def mse(pred: torch.Tensor) -> torch.Tensor:
-        return (pred - target).pow(2).flatten(1).mean(1)
+        return (pred - target).pow(2).flatten(2).mean(2)
 
     return {
-        "sample": (draws - target).pow(2).mean(0).flatten(1).mean(1),
+        "sample": (draws - target).pow(2).mean(0).flatten(2).mean(2),
         "mode": mse(mode),
         "mean": mse(draws.mean(0)),
         "copy_last": mse(copy.expand_as(target)),
         "posterior": mse(seen),
     }
+
+
+def open_loop_window_errors(model: TaskAgnosticModel, tokens: torch.Tensor, samples: int = SAMPLES,
+                            context: int = CONTEXT, horizon: int = HORIZON) -> dict[str, torch.Tensor]:
+    """Each window's token MSE (B,) over its predicted steps: :func:`open_loop_step_errors` averaged over H."""
+    return {key: value.mean(1) for key, value in open_loop_step_errors(model, tokens, samples, context,
+                                                                       horizon).items()}
 
 
 def open_loop_errors(model: TaskAgnosticModel, tokens: torch.Tensor, samples: int = SAMPLES,
