@@ -118,13 +118,21 @@ def test_resume_equals_uninterrupted(squares: Path, tmp_path: Path) -> None:
     pretrain(config(squares, whole, steps=6, checkpoint_every=2))
     parts = tmp_path / "parts.safetensors"
     state = tmp_path / "parts.safetensors.state.pt"
+    partial = tmp_path / "parts.partial.safetensors"
     assert pretrain(config(squares, parts, steps=6, checkpoint_every=2, stop_after=4)) is None
     saved = torch.load(state, weights_only=True)
     assert (saved["phase"], saved["step"]) == (0, 4) and not parts.exists()
+    stopped = load_pretrained(partial)  # the weights so far load like a checkpoint; stage 1: no world model yet
+    assert stopped.info["partial"] == {"phase": "mae", "step": 4, "steps": 6, "total_step": 4}
+    assert stopped.task_agnostic == {} and stopped.encoder
     assert pretrain(config(squares, parts, steps=6, checkpoint_every=2, stop_after=4)) is None
     saved = torch.load(state, weights_only=True)
     assert (saved["phase"], saved["step"]) == (1, 2)
+    stopped = load_pretrained(partial)
+    assert stopped.info["partial"] == {"phase": "wm", "step": 2, "steps": 6, "total_step": 8}
+    assert stopped.task_agnostic
     assert pretrain(config(squares, parts, steps=6, checkpoint_every=2)) == parts
+    assert not partial.exists()  # gone with the complete checkpoint
     assert_same(whole, parts)
     assert pretrain(config(squares, parts, steps=6)) == parts  # complete: nothing to do
     with pytest.raises(ValueError, match="--no-resume"):

@@ -19,7 +19,8 @@ rerun a plain continuation. A training state (weights, optimizers, step, RNG sta
 atomically to ``<out>.state.pt`` every ``--checkpoint-every`` steps, when a stage ends, at ``--stop-after`` /
 ``--time-limit``, and on the first Ctrl-C or SIGTERM (single process; the command then exits with 130 / 143, not
 0); rerunning the same command resumes from it (``--no-resume`` starts over) and continues exactly as if never
-stopped.
+stopped. A stop also writes the weights so far to ``<out stem>.partial.safetensors``, a checkpoint that loads
+like ``out`` (its ``info["partial"]`` says how far it got), removed once ``out`` is written.
 """
 
 from __future__ import annotations
@@ -101,6 +102,7 @@ class Pretrainer:
             keep_freed_memory()
         self.out = Path(cfg.out)
         self.state_path = self.out.with_name(self.out.name + ".state.pt")
+        self.partial_path = self.out.with_name(f"{self.out.stem}.partial{self.out.suffix}")
         self.log_dir = Path(cfg.log_dir) if cfg.log_dir else Path("runs") / "pretrain" / self.out.stem
         if self.dist.main:  # before stage 1, not after it
             check_writable(self.out, "--out")
@@ -420,6 +422,7 @@ class Pretrainer:
             if self._should_stop(ran):
                 self.save_state()
                 self.log(f"stopped at {name} step {self.step} (state saved to {self.state_path}); rerun to resume")
+                self._write_partial(name, steps)
                 return False, ran
             metrics: dict[str, float] = {}
             if train_mae:
@@ -468,6 +471,7 @@ class Pretrainer:
                 if self.step == 0 and ran > 0 and self._should_stop(ran):  # at a stage boundary
                     self.save_state()
                     self.log(f"stopped before phase {name} (state saved to {self.state_path}); rerun to resume")
+                    self._write_partial(name, steps)
                     self._end_if_signalled()
                     return None
                 finished, ran = self._run_phase(name, steps, ran)
@@ -512,6 +516,19 @@ class Pretrainer:
             info["init"] = {k: self.init_info[k] for k in ("path", "data")}
         return info
 
+    def _write_partial(self, name: str, steps: int) -> None:
+        """At a stop before the end: the weights so far as a loadable checkpoint beside ``out`` (``out`` itself is
+        written only when every phase is done), its ``info["partial"]`` saying how far it got. A stop in stage 1
+        leaves the task-agnostic model out: it has not trained yet."""
+        if not self.dist.main:
+            return
+        wm = None if name == "mae" else self.wm
+        info = {**self._info(), "partial": {"phase": name, "step": self.step, "steps": steps,
+                                            "total_step": self.total_step}}
+        save_pretrained(self.partial_path, self.encoder, wm, model_config(self.cfg.size, self.encoder, wm), info)
+        self.log(f"wrote the weights so far to {self.partial_path} ({name} step {self.step} of {steps}; "
+                 f"{self.out} comes when every phase is done)")
+
     def _finish(self) -> None:
         if self.cfg.debug_dump:
             path = Path(self.cfg.debug_dump) / f"rank{self.dist.rank}.json"
@@ -521,6 +538,7 @@ class Pretrainer:
             return
         config = model_config(self.cfg.size, self.encoder, self.wm)
         save_pretrained(self.out, self.encoder, self.wm, config, self._info())
+        self.partial_path.unlink(missing_ok=True)
         self.log(f"wrote {self.out}")
         if self._writer is not None:
             self._writer.close()
