@@ -79,4 +79,6 @@ versions:
   gymnasium: 1.4.0
   numpy: 2.4.6
   python: 3.11.7
-resumed: []
+resumed:
+- from: 1500
+  at: '2026-12-21T04:35:54+00:00'
