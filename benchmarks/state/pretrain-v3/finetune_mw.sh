@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# Issue 15 item 3, Meta-world targets: stage 2 fine-tuned on the Meta-world videos only (mw-expert-noise0.3, mw-mixed; hard links in /work/data/pretrain-mw), from the mixed checkpoint
+# exported at step $FROM (the encoder and the task-agnostic model; a fresh Adam), code of worktree /work/wt-pretrain.
+# Rerun to resume (from its own .state.pt). STEPS (default 3000), LIMIT (minutes of this invocation, default none).
+set -euo pipefail
+. /work/venv/bin/activate
+cd ${WT:-/work/wt-pretrain}
+export OMP_NUM_THREADS=${THREADS:-1}
+D=/work/data/pretrain-mw; C=/work/data/ckpt-mw
+mkdir -p $C
+[ -f $C/init.safetensors ] || cp /work/data/ckpt-eval/mixed-small.safetensors $C/init.safetensors
+limit=(); [ -n "${LIMIT:-}" ] && limit=(--time-limit "$LIMIT")
+python -m vmbrl3_sb3.cli pretrain --data $D --out $C/mw-small.safetensors --stage 2 --init $C/init.safetensors \
+  --steps ${STEPS:-3000} --batch-size 16 --seq-len 50 --kl-scale 1.0 --free-nats 1.0 --checkpoint-every 250 \
+  --eval-every 500 --seed 0 --log-dir $C/logs "${limit[@]}"
