@@ -85,4 +85,6 @@ versions:
   gymnasium: 1.4.0
   numpy: 2.4.6
   python: 3.11.7
-resumed: []
+resumed:
+- from: 9250
+  at: '2026-12-21T06:52:21+00:00'
