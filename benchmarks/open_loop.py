@@ -41,21 +41,27 @@ from vmbrl3_sb3.pretraining.data import MANIFEST, SequenceDataset, VideoFolder
 from vmbrl3_sb3.pretraining.open_loop import CONTEXT, HORIZON, SAMPLES, open_loop_step_errors
 
 
-def against_copy_last(errors: dict[str, torch.Tensor], videos: np.ndarray | None = None) -> dict[str, Any]:
+def against_copy_last(errors: dict[str, torch.Tensor], videos: np.ndarray | None = None,
+                      names: dict[int, str] | None = None) -> dict[str, Any]:
     """Mean errors of per-window ``errors`` (each (W,)) and the paired difference predictive mean - copy last,
     with its 95% bootstrap interval over windows and, given each window's video (``videos``, (W,)), over videos:
     the windows of one video are alike, so the interval over videos (each video's mean difference resampled) is the
-    honest one. ``beats_copy_last`` only when both intervals are below 0."""
+    honest one. ``beats_copy_last`` only when both intervals are below 0. With ``names`` (video -> name), each
+    video's mean difference too (``per_video_mean_minus_copy_last``)."""
     diff = (errors["mean"] - errors["copy_last"]).double().numpy()
     low, high = bootstrap_band(diff[:, None])
     out = {**{key: value.mean().item() for key, value in errors.items()},
            "mean_minus_copy_last": float(diff.mean()), "mean_minus_copy_last_ci95": [float(low[0]), float(high[0])]}
     below = high[0] < 0
     if videos is not None:
-        per_video = np.array([diff[videos == v].mean() for v in np.unique(videos)])
+        ids = np.unique(videos)
+        per_video = np.array([diff[videos == v].mean() for v in ids])
         v_low, v_high = bootstrap_band(per_video[:, None])
         out.update(videos_scored=len(per_video), videos_below_copy_last=int((per_video < 0).sum()),
                    mean_minus_copy_last_ci95_over_videos=[float(v_low[0]), float(v_high[0])])
+        if names is not None:
+            out["per_video_mean_minus_copy_last"] = {names[int(v)]: round(float(d), 6)
+                                                     for v, d in zip(ids, per_video, strict=True)}
         below = below and v_high[0] < 0
     return {**out, "beats_copy_last": bool(below)}
 
@@ -134,11 +140,8 @@ def main() -> None:
         for key, value in steps.items():
             pooled.setdefault(key, []).append(value)
         pooled_videos.append(video_of)
-        diff = (errors["mean"] - errors["copy_last"]).double().numpy()
-        per_video = {folder.videos[v].path.name: round(float(diff[video_of == v].mean()), 6)
-                     for v in np.unique(video_of)}
-        results[source] = {"windows": len(picks), "videos": len(ids), **against_copy_last(errors, video_of),
-                           "per_video_mean_minus_copy_last": per_video,
+        names = {int(v): folder.videos[v].path.name for v in np.unique(video_of)}
+        results[source] = {"windows": len(picks), "videos": len(ids), **against_copy_last(errors, video_of, names),
                            "per_step": per_step(steps)}
         print(source, _brief(results[source]))
     every = {key: torch.cat(values) for key, values in pooled.items()}

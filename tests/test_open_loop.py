@@ -64,6 +64,8 @@ def test_the_benchmark_says_beats_copy_last_only_when_the_paired_interval_is_bel
     assert over_videos["videos_scored"] == 2 and over_videos["videos_below_copy_last"] == 2
     assert over_videos["mean_minus_copy_last_ci95_over_videos"] == pytest.approx([-0.1, -0.01])
     assert over_videos["beats_copy_last"]  # both videos below: every resample is
+    named = against_copy_last(two, videos, {0: "a.npz", 1: "b.npz"})["per_video_mean_minus_copy_last"]
+    assert named == pytest.approx({"a.npz": -0.1, "b.npz": -0.01})
     mixed = {"mean": copy + torch.tensor([-0.1, -0.1, -0.1, -0.1, 0.05, 0.05, 0.05, 0.05]), "copy_last": copy}
     one_above = against_copy_last(mixed, videos)
     assert one_above["videos_below_copy_last"] == 1 and not one_above["beats_copy_last"]
