@@ -86,7 +86,7 @@ def _manifest(folder: Path) -> dict[str, Any]:
 def video_group(folder: VideoFolder, index: int, by: str = "source") -> str:
     """The group a video's windows are reported in: its source (the top folder under ``--data``, or the folder
     itself when the videos lie in it), and with ``by="policy"`` ``source/policy``, the policy from the manifest of
-    the video's collection folder (``source/unknown`` without one)."""
+    the video's collection folder (``source/unknown`` without one, or one that names no policy or source)."""
     path = folder.videos[index].path
     parts = path.relative_to(folder.root).parts
     source = parts[0] if len(parts) > 1 else folder.root.name
@@ -94,9 +94,9 @@ def video_group(folder: VideoFolder, index: int, by: str = "source") -> str:
         return source
     manifest = _manifest(path.parent)
     entry = next((e for e in manifest.get("episodes", []) if e["file"] == path.name), None)
-    if entry is None or "policy" not in manifest:
+    if entry is None or "policy" not in manifest or "source" not in manifest:
         return f"{source}/unknown"
-    return f"{source}/{episode_policy(manifest.get('source', 'dmc'), manifest['policy'], entry['episode'])}"
+    return f"{source}/{episode_policy(manifest['source'], manifest['policy'], entry['episode'])}"
 
 
 def main() -> None:

@@ -95,15 +95,17 @@ def test_the_benchmark_groups_windows_by_source_and_by_the_policy_of_each_episod
     collection("mw", {"source": "metaworld", "policy": "mixed"}, [0, 1, 2])
     collection("experts", {"source": "metaworld", "policy": "expert"}, [4])
     collection("loose", None, [0])
+    collection("nosource", {"policy": "mixed"}, [1])  # which policies "mixed" cycles depends on the source
     folder = VideoFolder(tmp_path / "data")
     by_source = {v.path.name: video_group(folder, i) for i, v in enumerate(folder.videos)}
     by_policy = {v.path.name: video_group(folder, i, "policy") for i, v in enumerate(folder.videos)}
     assert by_source == {"dmc_0.npz": "dmc", "dmc_1.npz": "dmc", "dmc_2.npz": "dmc", "dmc_3.npz": "dmc",
                          "mw_0.npz": "mw", "mw_1.npz": "mw", "mw_2.npz": "mw", "experts_4.npz": "experts",
-                         "loose_0.npz": "loose"}
+                         "loose_0.npz": "loose", "nosource_1.npz": "nosource"}
     assert by_policy == {"dmc_0.npz": "dmc/random", "dmc_1.npz": "dmc/smooth", "dmc_2.npz": "dmc/sine",
                          "dmc_3.npz": "dmc/random", "mw_0.npz": "mw/expert", "mw_1.npz": "mw/smooth",
-                         "mw_2.npz": "mw/random", "experts_4.npz": "experts/expert", "loose_0.npz": "loose/unknown"}
+                         "mw_2.npz": "mw/random", "experts_4.npz": "experts/expert", "loose_0.npz": "loose/unknown",
+                         "nosource_1.npz": "nosource/unknown"}
     one = VideoFolder(tmp_path / "data" / "dmc")  # the videos lie in --data itself: one source, the folder's
     assert {video_group(one, i) for i in range(len(one.videos))} == {"dmc"}
     assert video_group(one, 2, "policy") == "dmc/sine"
