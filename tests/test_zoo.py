@@ -163,6 +163,22 @@ def test_the_encoder_ablation_checkpoints_load_by_name(name):
         VMBRL3(DotEnv(), size="small", encoder="conv_mae", pretrained=name, buffer_size=1000)
 
 
+def test_the_dmc_checkpoint_loads_by_name():
+    """dmc-small (DMC videos; cheetah in none): its sha256 and size, and an agent by name takes its weights."""
+    from vmbrl3_sb3.common.checkpoint import load_pretrained
+
+    entry = registry()["dmc-small"]
+    path = resolve_pretrained("dmc-small")
+    assert sha256_of(path) == entry["sha256"] and path.stat().st_size == entry["bytes"] <= 25_000_000
+    ckpt = load_pretrained(path)
+    assert ckpt.config["size"] == "small" and ckpt.info["data"]["source"] == "dmc"
+    assert "cheetah-run" in entry["held_out_tasks"] and "cheetah-run" not in ckpt.info["data"]["tasks"]
+    model = VMBRL3(DotEnv(), size="small", pretrained="dmc-small", buffer_size=1000)
+    assert model.frozen
+    for key, value in ckpt.task_agnostic.items():
+        assert (model.policy.world_model.task_agnostic.state_dict()[key] == value).all(), key
+
+
 def test_an_id_takes_the_zoos_checkpoint_and_hyperparameters():
     """``VMBRL3(env_id)``, the line users copy, is the zoo's pre-trained VMBRL3; explicit arguments win."""
     model = VMBRL3("MW-drawer-open", buffer_size=1000)

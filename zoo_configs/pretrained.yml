@@ -125,6 +125,80 @@ metaworld-small-cnn:
   - OMP_NUM_THREADS=1 vmbrl3 pretrain --data data/mw-pretrain --out ~/.cache/vmbrl3/pretrained/metaworld-small-cnn.safetensors
     --encoder cnn --size small --stage all --steps1 5000 --steps2 4000 --batch-size1 64 --batch-size2 16 --seq-len 50
     --eval-every 1000 --checkpoint-every 250 --seed 0
+# Pre-trained on varied videos (issue 15 item 3): DMC domains other than the RL targets, several policies; stage 1 on
+# the DMC and Meta-world videos together, stage 2 on both, then on the DMC videos alone.
+dmc-small:
+  description: 'small preset (16x16 patches: 16 tokens per frame, 16x16 latents), ConvMAE + action-free world model
+    pre-trained on videos of 8 DMC domains (random, smooth-noise and sine policies) for DMC targets, as the paper
+    pre-trains on other DMC domains (its Figure 1); cheetah is in none of the videos'
+  file: dmc-small.safetensors
+  sha256: 9826f93bf1f4139681a2d014c663085da94ad916e01d51a9b99ec394d54aa79b
+  bytes: 4885632
+  size: small
+  encoder: conv_mae
+  image_size: 64
+  data:
+    source: 'DMC, vmbrl3 collect dmc --policy mixed (episode k: random, smooth, sine actions in turn), action repeat 2;
+      stage 1 and the first stage 2 also on 154,616 Meta-world frames (scripted experts with action noise 0.3, and the
+      mixed policies with noise 0.1; the six evaluation tasks held out)'
+    tasks:
+    - walker-walk
+    - hopper-hop
+    - quadruped-walk
+    - finger-spin
+    - reacher-easy
+    - cartpole-swingup
+    - acrobot-swingup
+    - pendulum-swingup
+    videos: 80
+    frames: 40080
+  held_out_tasks:
+  - cheetah-run
+  - drawer-open
+  - lever-pull
+  - door-open
+  - button-press-topdown
+  - window-open
+  - hammer
+  steps:
+    stage1: 6000
+    stage2_mixed: 15368
+    stage2_dmc: 4000
+    batch_stage1_frames: 64
+    batch_stage2:
+    - 16
+    - 50
+  validation:
+    val_mae_loss: 0.12207
+    val_tf_rep_loss: 1.63303
+    val_tf_kl: 1.27333
+    val_open_loop_mse: 0.00478
+    val_open_loop_mse_mean: 0.00409
+    val_open_loop_mse_copy_last: 0.00302
+  validation_before_dmc_stage:
+    val_tf_rep_loss: 2.35719
+    val_open_loop_mse_mean: 0.00485
+  note: 'the 15-step predictive mean on fresh videos (benchmarks/results/open_loop_heldout_dmc_dmc.json, 24 videos of
+    the 8 domains, new seeds) is 0.0015 below copying the last frame ([-0.0029, -0.0001] over windows, [-0.0064,
+    +0.0018] over videos: below on walker, hopper and finger, above on the small-motion domains); on cheetah-run, a
+    body in none of its videos, it is 0.021 above (posterior floor 0.012). Its own 4 validation videos: 0.0041 vs
+    0.0030. The stage-2 length is that of a 30,000-step run stopped at step 15,368, whose code changed at step 7,049
+    (1123e3f, then e717c4b: the same training math); the commands remake the recipe, not these bytes. Training
+    took about 6 h of one core of the 2-core AMD EPYC, shared with RL runs (stage 2 ~0.7-1 steps/s).'
+  commands:
+  - vmbrl3 collect dmc --out data/v3/dmc-mixed --tasks walker-walk,hopper-hop,quadruped-walk,finger-spin,reacher-easy,cartpole-swingup,acrobot-swingup,pendulum-swingup
+    --episodes-per-task 10 --policy mixed --seed 0
+  - vmbrl3 collect metaworld --out data/v3/mw-expert-noise0.3 --tasks all --exclude drawer-open,lever-pull,door-open,button-press-topdown,window-open,hammer
+    --cameras corner,corner2,corner3,topview --episodes-per-task 2 --noise 0.3 --seed 1
+  - vmbrl3 collect metaworld --out data/v3/mw-mixed --tasks all --exclude drawer-open,lever-pull,door-open,button-press-topdown,window-open,hammer
+    --cameras corner2,topview --episodes-per-task 3 --policy mixed --noise 0.1 --seed 2
+  - OMP_NUM_THREADS=1 vmbrl3 pretrain --data data/v3 --out data/v3-ckpt/stage1.safetensors --size small --stage 1
+    --steps 6000 --batch-size 64 --eval-every 1000 --checkpoint-every 500 --seed 0
+  - OMP_NUM_THREADS=1 vmbrl3 pretrain --data data/v3 --out data/v3-ckpt/mixed-small.safetensors --stage 2 --init data/v3-ckpt/stage1.safetensors
+    --steps 15368 --batch-size 16 --seq-len 50 --kl-scale 1.0 --free-nats 1.0 --eval-every 1000 --checkpoint-every 250 --seed 0
+  - OMP_NUM_THREADS=1 vmbrl3 pretrain --data data/v3/dmc-mixed --out ~/.cache/vmbrl3/pretrained/dmc-small.safetensors --stage 2
+    --init data/v3-ckpt/mixed-small.safetensors --steps 4000 --batch-size 16 --seq-len 50 --kl-scale 1.0 --free-nats 1.0
+    --eval-every 500 --checkpoint-every 250 --seed 0
 # The quick check's checkpoint (README: "A quick check") and the tiny preset's zoo default: small data, few steps.
 metaworld-tiny:
   description: 'tiny preset (16x16 patches: 16 tokens per frame, 8x8 latents), ConvMAE + action-free world model
