@@ -398,7 +398,7 @@ def test_zoo_list_show_and_hyperparams(zoo, capsys):
     assert "missing; build it with:\n  vmbrl3 collect" in capsys.readouterr().out
     assert main(["zoo", "hyperparams", "DMC-cheetah-run"]) == 0
     merged = yaml.safe_load(capsys.readouterr().out)
-    assert merged["pretrained"] == "metaworld-small" and merged["concat_embed"] is True
+    assert merged["pretrained"] == "dmc-small" and merged["concat_embed"] is True
     assert main(["zoo", "hyperparams", "DMC-cheetah-run", "--size", "tiny"]) == 0
     assert yaml.safe_load(capsys.readouterr().out)["pretrained"] == "metaworld-tiny"  # the preset's checkpoint
     assert main(["zoo", "hyperparams", "MW-drawer-open"]) == 0

@@ -45,7 +45,7 @@ def test_rl_zoo_reads_the_generated_file(tmp_path):
         entry, steps = _rl_zoo_reads(out, env_id, tmp_path)
         assert entry == {"n_timesteps": 100000, "policy": "VMBRL3Policy", **zoo_arguments(env_id, {}, DEFAULTS)}
         assert steps == 100000
-    assert _rl_zoo_reads(out, "DMC-cheetah-run", tmp_path)[0]["pretrained"] == "metaworld-small"
+    assert _rl_zoo_reads(out, "DMC-cheetah-run", tmp_path)[0]["pretrained"] == "dmc-small"
     assert _rl_zoo_reads(out, "DMC-cheetah-run", tmp_path)[0].get("concat_embed", DEFAULTS["concat_embed"]) is True
     assert _rl_zoo_reads(out, "MW-drawer-open", tmp_path)[0]["concat_embed"] is False
     other, _ = _rl_zoo_reads(out, "Pendulum-v1", tmp_path)  # an id it does not list: rl-zoo's `default`

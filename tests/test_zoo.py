@@ -79,13 +79,14 @@ def test_agent_loads_by_name_and_checks_the_config(zoo):
         VMBRL3(DotEnv(), size="tiny", encoder="mae", pretrained="tiny-shipped")
 
 
-#: What the zoo resolved to before its ``default`` block (18 repeats of the signature's defaults) went (5e8683c).
+#: What the zoo resolved to before its ``default`` block (18 repeats of the signature's defaults) went (5e8683c), but
+#: for DMC's ``small`` checkpoint, dmc-small since the checkpoint probe (benchmarks/results/probe_checkpoints_dmc.json).
 ZOO_BEFORE = {
     "default": {"size": "small", "variant": "vmbrl3", "encoder": "conv_mae", "learning_rate": 3e-4, "actor_lr": 8e-5,
                 "critic_lr": 8e-5, "buffer_size": 1_000_000, "learning_starts": 1000, "batch_size": 16,
                 "batch_length": 50, "train_freq": 5, "gradient_steps": 1, "gamma": 0.99, "lambda_": 0.95,
                 "imagination_horizon": 15, "kl_balance": 0.8, "free_nats": 1.0, "freeze_pretrained": True},
-    "dmc": {"pretrained": {"tiny": "metaworld-tiny", "small": "metaworld-small"}, "concat_embed": True,
+    "dmc": {"pretrained": {"tiny": "metaworld-tiny", "small": "dmc-small"}, "concat_embed": True,
             "use_continuation": False, "actor_dist": "trunc_normal"},
     "metaworld": {"pretrained": {"tiny": "metaworld-tiny", "small": "metaworld-small"}, "concat_embed": False,
                   "use_continuation": False, "actor_dist": "trunc_normal"},
@@ -203,7 +204,8 @@ def test_explicit_none_and_envs_without_an_id_train_from_scratch_and_say_so():
 
 
 def test_the_zoo_picks_the_checkpoint_of_the_size_preset():
-    assert zoo_arguments("DMC-cheetah-run", {}, VMBRL3.defaults())["pretrained"] == "metaworld-small"
+    assert zoo_arguments("DMC-cheetah-run", {}, VMBRL3.defaults())["pretrained"] == "dmc-small"
+    assert zoo_arguments("MW-drawer-open", {}, VMBRL3.defaults())["pretrained"] == "metaworld-small"
     assert zoo_arguments("DMC-cheetah-run", {"size": "tiny"}, VMBRL3.defaults())["pretrained"] == "metaworld-tiny"
     with pytest.warns(UserWarning, match="size 'paper'"):
         paper = zoo_arguments("DMC-cheetah-run", {"size": "paper"}, VMBRL3.defaults())

@@ -8,7 +8,7 @@
 # does not name trains from scratch. The signature's defaults follow DreamerV2's dmc_vision, APV and MWM.
 
 dmc:
-  pretrained: {tiny: metaworld-tiny, small: metaworld-small}
+  pretrained: {tiny: metaworld-tiny, small: dmc-small}  # benchmarks/results/probe_checkpoints_dmc.json
 
 metaworld:
   pretrained: {tiny: metaworld-tiny, small: metaworld-small}
