@@ -146,38 +146,34 @@ def test_the_shipped_checkpoint_loads_by_name():
         assert (model.policy.world_model.task_agnostic.state_dict()[key] == value).all(), key
 
 
-@pytest.mark.parametrize("name", ["metaworld-small-mae", "metaworld-small-cnn"])
-def test_the_encoder_ablation_checkpoints_load_by_name(name):
-    """The ablation's mae / cnn checkpoints: their sha256, and an agent with that encoder takes their weights."""
+@pytest.mark.parametrize("name", ["metaworld-small-mae", "metaworld-small-cnn", "dmc-small"])
+def test_the_other_small_checkpoints_load_by_name(name):
+    """The ablation's mae / cnn checkpoints and dmc-small: their sha256 and size, and an agent with their encoder
+    takes their weights (another encoder is refused)."""
     from vmbrl3_sb3.common.checkpoint import load_pretrained
 
     entry = registry()[name]
     path = resolve_pretrained(name)
-    assert sha256_of(path) == entry["sha256"] and path.stat().st_size == entry["bytes"]
+    assert sha256_of(path) == entry["sha256"] and path.stat().st_size == entry["bytes"] <= 25_000_000
     ckpt = load_pretrained(path)
     assert ckpt.config["size"] == entry["size"] == "small" and ckpt.config["encoder"] == entry["encoder"]
     model = VMBRL3(DotEnv(), size="small", encoder=entry["encoder"], pretrained=name, buffer_size=1000)
     assert model.policy.encoder.kind == entry["encoder"]
     for key, value in ckpt.task_agnostic.items():
         assert (model.policy.world_model.task_agnostic.state_dict()[key] == value).all(), key
+    other = "mae" if entry["encoder"] == "conv_mae" else "conv_mae"
     with pytest.raises(ValueError, match="encoder"):
-        VMBRL3(DotEnv(), size="small", encoder="conv_mae", pretrained=name, buffer_size=1000)
+        VMBRL3(DotEnv(), size="small", encoder=other, pretrained=name, buffer_size=1000)
 
 
-def test_the_dmc_checkpoint_loads_by_name():
-    """dmc-small (DMC videos; cheetah in none): its sha256 and size, and an agent by name takes its weights."""
-    from vmbrl3_sb3.common.checkpoint import load_pretrained
+def test_dmc_small_saw_no_cheetah():
+    """dmc-small is pre-trained on DMC videos in which cheetah-run, the DMC target, does not appear."""
+    from vmbrl3_sb3.common.checkpoint import read_pretrained_config
 
     entry = registry()["dmc-small"]
-    path = resolve_pretrained("dmc-small")
-    assert sha256_of(path) == entry["sha256"] and path.stat().st_size == entry["bytes"] <= 25_000_000
-    ckpt = load_pretrained(path)
-    assert ckpt.config["size"] == "small" and ckpt.info["data"]["source"] == "dmc"
-    assert "cheetah-run" in entry["held_out_tasks"] and "cheetah-run" not in ckpt.info["data"]["tasks"]
-    model = VMBRL3(DotEnv(), size="small", pretrained="dmc-small", buffer_size=1000)
-    assert model.frozen
-    for key, value in ckpt.task_agnostic.items():
-        assert (model.policy.world_model.task_agnostic.state_dict()[key] == value).all(), key
+    assert "cheetah-run" in entry["held_out_tasks"] and "cheetah-run" not in entry["data"]["tasks"]
+    same = read_pretrained_config(resolve_pretrained("metaworld-small"))
+    assert read_pretrained_config(resolve_pretrained("dmc-small")) == same  # the architecture of MW's default
 
 
 def test_an_id_takes_the_zoos_checkpoint_and_hyperparameters():
