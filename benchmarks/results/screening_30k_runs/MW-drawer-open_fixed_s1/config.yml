@@ -84,4 +84,6 @@ versions:
   gymnasium: 1.4.0
   numpy: 2.4.6
   python: 3.11.7
-resumed: []
+resumed:
+- from: 10750
+  at: '2026-12-21T10:40:20+00:00'
