@@ -268,24 +268,33 @@ def test_bytes_per_frame_and_lazy_allocation():
     assert buf.nbytes == 1000 * buf.bytes_per_frame
     if not os.path.exists("/proc/self/statm"):
         pytest.skip("resident memory is read from /proc/self/statm")
-    # In a fresh process: in this one, memory that earlier tests freed and the allocator kept
-    # (vmbrl3_sb3.agent.allocator) would be handed out again and zeroed, committing its pages.
+    # In a fresh process, with malloc as the agent sets it (vmbrl3_sb3.agent.allocator: no mmap, no trimming),
+    # where np.zeros would zero and commit the whole buffer at once and keep its pages after it is freed.
     code = (
         "import numpy as np, os\n"
         "from gymnasium import spaces\n"
+        "from vmbrl3_sb3.agent.allocator import keep_freed_memory\n"
         "from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer\n"
         "def rss():\n"
         "    return int(open('/proc/self/statm').read().split()[1]) * os.sysconf('SC_PAGE_SIZE')\n"
+        "keep_freed_memory()\n"
         "before = rss()\n"
         "big = SequenceReplayBuffer(300_000, spaces.Box(0, 255, (3, 64, 64), np.uint8),\n"
         "                           spaces.Box(-1, 1, (6,), np.float32), device='cpu')\n"
-        "print(big.nbytes, rss() - before)\n"
+        "made = rss() - before\n"
+        "big.observations[0, :50_000] = 1\n"
+        "written = rss() - before\n"
+        "nbytes = big.nbytes\n"
+        "del big\n"
+        "print(nbytes, made, written, rss() - before)\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
-    nbytes, grown = map(int, done.stdout.split()[-2:])
+    nbytes, made, written, freed = map(int, done.stdout.split()[-4:])
     assert nbytes > 3.6e9
-    assert grown < 100e6  # np.zeros: pages are committed when written
+    assert made < 100e6  # pages are committed when written
+    assert written > 0.6e9  # 50,000 frames of 12,288 bytes
+    assert freed < 100e6  # and handed back when the buffer goes
 
 
 @pytest.mark.parametrize(

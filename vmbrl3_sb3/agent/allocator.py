@@ -8,13 +8,20 @@ OS between updates, and fragmentation of the heap can raise the peak RSS. What i
 ``python -m benchmarks.train_throughput --malloc-compare paper`` (the README's Benchmarks).
 
 ``VMBRL3_KEEP_FREED_MEMORY=0`` in the environment leaves malloc as it is.
+
+With mmap off, ``np.zeros`` of a big array is served from the heap too and zeroed at once, all its pages
+committed: arrays that must stay lazy (the replay buffer) come from :func:`lazy_zeros` instead.
 """
 
 from __future__ import annotations
 
 import ctypes
+import mmap
 import os
 import platform
+
+import numpy as np
+from numpy.typing import DTypeLike
 
 ENV_VAR = "VMBRL3_KEEP_FREED_MEMORY"
 M_TRIM_THRESHOLD = -1
@@ -22,6 +29,9 @@ M_MMAP_MAX = -4
 _NEVER = -1  # man mallopt: M_TRIM_THRESHOLD -1 disables trimming completely
 
 _state: bool | None = None
+
+LAZY_MIN_BYTES = 1 << 20
+"""Arrays of at least this many bytes get their own mapping in :func:`lazy_zeros`; smaller ones ``np.zeros``."""
 
 
 def keep_freed_memory() -> bool:
@@ -52,4 +62,23 @@ def _apply() -> bool:
     return bool(mallopt(M_MMAP_MAX, 0)) and bool(mallopt(M_TRIM_THRESHOLD, _NEVER))
 
 
-__all__ = ["ENV_VAR", "keep_freed_memory"]
+def lazy_zeros(shape: tuple[int, ...], dtype: DTypeLike) -> np.ndarray:
+    """A zeroed array whose pages are committed only when written, whatever malloc's settings.
+
+    A private anonymous mmap (copy-on-write in a forked child, like heap memory), unmapped when the array is
+    freed: without it, an agent made after :func:`keep_freed_memory` (a second agent in the process, a
+    ``reset`` buffer) would zero and commit its whole replay buffer at once and keep the pages after it is freed.
+    Raises MemoryError where the mapping cannot be made.
+    """
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    if nbytes < LAZY_MIN_BYTES or not hasattr(mmap, "MAP_PRIVATE"):  # Windows: no flags (and no mallopt)
+        return np.zeros(shape, dtype)
+    try:
+        mapping = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE)
+    except OSError as err:
+        raise MemoryError(f"cannot map {nbytes} bytes: {err}") from err
+    return np.frombuffer(mapping, dtype=dtype).reshape(shape)
+
+
+__all__ = ["ENV_VAR", "LAZY_MIN_BYTES", "keep_freed_memory", "lazy_zeros"]

@@ -26,6 +26,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import BaseBuffer
 from stable_baselines3.common.vec_env import VecNormalize
 
+from vmbrl3_sb3.agent.allocator import lazy_zeros
 from vmbrl3_sb3.common.bounded_zip import SmallArrays, read_array_into
 from vmbrl3_sb3.common.io import atomic_save_npz
 
@@ -144,14 +145,14 @@ class SequenceReplayBuffer(BaseBuffer):
                           f"lower buffer_size{fit}")
 
     def _allocate(self) -> None:
-        """Fresh zeroed arrays (``np.zeros`` pages are committed only when written) and counters."""
+        """Fresh zeroed arrays (their pages committed only when written: :func:`lazy_zeros`) and counters."""
         shape = (self.n_envs, self.buffer_size)
-        self.observations = np.zeros((*shape, *self.obs_shape), dtype=np.uint8)
-        self.actions = np.zeros((*shape, self.action_dim), dtype=np.float32)
-        self.rewards = np.zeros(shape, dtype=np.float32)
-        self.is_first = np.zeros(shape, dtype=bool)
-        self.is_terminal = np.zeros(shape, dtype=bool)
-        self.episode_ids = np.zeros(shape, dtype=np.int64)
+        self.observations = lazy_zeros((*shape, *self.obs_shape), np.uint8)
+        self.actions = lazy_zeros((*shape, self.action_dim), np.float32)
+        self.rewards = lazy_zeros(shape, np.float32)
+        self.is_first = lazy_zeros(shape, bool)
+        self.is_terminal = lazy_zeros(shape, bool)
+        self.episode_ids = lazy_zeros(shape, np.int64)
         self._written = np.zeros(self.n_envs, dtype=np.int64)  # frames ever written, per env
         self._episodes = np.zeros(self.n_envs, dtype=np.int64)  # episodes started, per env
         self._in_episode = np.zeros(self.n_envs, dtype=bool)  # whether the env's episode is in progress
