@@ -15,8 +15,9 @@ behavior is not trained: it changes none of the representations), then on the he
   ``reward_mse_of_mean`` (predicting the training mean), and ``token_rse``;
 - ``token_drift``: relative L2 change of the held-out frames' tokens since the start of fine-tuning.
 
-Settings, each one change from ``default`` (today's VMBRL3 on the zoo's checkpoint; not their product):
-``finetune_task_agnostic``, ``train_embedding``, ``encoder_fixed``, ``encoder_warmup``, ``intrinsic_bonus``,
+Settings, each one change from ``default`` (today's VMBRL3 on the zoo's checkpoint, its MAE warm-up shortened to
+``--warmup`` updates in every setting that warms up; not their product):
+``finetune_task_agnostic``, ``train_embedding``, ``encoder_fixed``, ``no_encoder_warmup``, ``intrinsic_bonus``,
 ``scratch``, plus one row per extra checkpoint given with ``--checkpoints NAME=PATH`` (e.g. the stage-2
 KL settings). Each run is cached in ``--work``, so an interrupted screening goes on where it stopped::
 
@@ -45,13 +46,13 @@ from vmbrl3_sb3.pretraining.collect import collect_dmc
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = Path(__file__).resolve().parent / "results"
-#: Each setting's VMBRL3 arguments over the default's (``--warmup`` sets the warm-up's length).
+#: Each setting's VMBRL3 arguments over the default's (``--warmup`` sets the length of every warm-up).
 SETTINGS: dict[str, dict[str, Any]] = {
     "default": {},
     "finetune_task_agnostic": {"freeze_pretrained": False},
     "train_embedding": {"train_embedding": True},
     "encoder_fixed": {"finetune_encoder": False},
-    "encoder_warmup": {"encoder_warmup_steps": None},
+    "no_encoder_warmup": {"encoder_warmup_steps": 0, "encoder_lr_warmup": 0},
     "intrinsic_bonus": {"intrinsic_beta": 0.1},
     "scratch": {"variant": "scratch", "pretrained": None},
 }
@@ -165,9 +166,8 @@ def probe(agent: VMBRL3, task: str, train: list[dict], test: list[dict]) -> dict
 def run(task: str, setting: str, seed: int, data: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
     """Fine-tune one fresh agent with ``setting`` for the largest K of ``--evals``, probing at each K."""
     torch.manual_seed(seed)
-    overrides = dict(SETTINGS.get(setting, {}))
-    if "encoder_warmup_steps" in overrides:
-        overrides.update(encoder_warmup_steps=args.warmup, encoder_lr_warmup=args.warmup // 2)
+    overrides = {"encoder_warmup_steps": args.warmup, "encoder_lr_warmup": args.warmup // 2,
+                 **SETTINGS.get(setting, {})}
     if setting in args.checkpoints:
         overrides["pretrained"] = args.checkpoints[setting]
     kwargs = {"pretrained": args.pretrained, **overrides}
@@ -313,7 +313,8 @@ def main() -> None:
     a("--size", default="small", choices=("tiny", "small", "paper"), help="size preset of the agents")
     a("--seeds", nargs="+", type=int, default=[0, 1, 2])
     a("--evals", nargs="+", type=int, default=[0, 100], help="K: updates at which to probe")
-    a("--warmup", type=int, default=200, help="encoder_warmup: MAE-only updates (learning rate ramped over half)")
+    a("--warmup", type=int, default=200, help="MAE-only updates of the warm-up (learning rate ramped over half), "
+      "in place of the default's 1000")
     a("--batch-size", type=int, default=16)
     a("--batch-length", type=int, default=50)
     a("--context", type=int, default=5, help="frames filtered before the open-loop reward prediction")

@@ -16,7 +16,7 @@ from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.nets.common import native_bf16, param_count
 
 FAST = dict(size="tiny", learning_starts=100, batch_size=4, batch_length=16, pretrain_gradient_steps=2,
-            buffer_size=5_000, mae_batch_size=32)
+            buffer_size=5_000, mae_batch_size=32, encoder_warmup_steps=0, encoder_lr_warmup=0)
 
 
 def _evaluate(model, episodes=4, deterministic=True):

@@ -23,7 +23,8 @@ ROOT = Path(__file__).resolve().parent.parent
 DOT = "tests.envs:DotEnv"
 RUN = "tests.envs-DotEnv_scratch_s0"  # --pretrained none: a scratch run
 TINY = ["--size", "tiny", "--no-progress", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
-        "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32", "-p", "buffer_size=5000",
+        "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32",
+        "-p", "encoder_warmup_steps=0", "-p", "encoder_lr_warmup=0", "-p", "buffer_size=5000",
         "--eval-freq", "0"]
 
 

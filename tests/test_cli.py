@@ -22,7 +22,8 @@ from vmbrl3_sb3.common.zoo import ZOO_DIR, sha256_of
 DOT = "tests.envs:DotEnv"
 RUN = "tests.envs-DotEnv_vmbrl3_s0"
 TINY = ["--size", "tiny", "--no-progress", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
-        "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32", "-p", "buffer_size=5000"]
+        "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32",
+        "-p", "encoder_warmup_steps=0", "-p", "encoder_lr_warmup=0", "-p", "buffer_size=5000"]
 SCHEDULE = ["--eval-freq", "50", "--eval-episodes", "1", "--checkpoint-freq", "100"]
 
 

@@ -29,7 +29,8 @@ def test_collect_pretrain_load_by_name_learn(tmp_path, monkeypatch):
     monkeypatch.setenv("VMBRL3_HOME", str(tmp_path / "cache"))
     assert resolve_pretrained("mine") == ckpt
     model = VMBRL3("MW-drawer-open", size="tiny", pretrained="mine", learning_starts=60, batch_size=2,
-                   batch_length=16, pretrain_gradient_steps=2, mae_batch_size=16, buffer_size=2000, seed=0)
+                   batch_length=16, pretrain_gradient_steps=2, mae_batch_size=16, buffer_size=2000, seed=0,
+                   encoder_warmup_steps=0, encoder_lr_warmup=0)
     before = {k: v.clone() for k, v in model.policy.world_model.task_agnostic.state_dict().items()}
     model.learn(80)
     assert model._n_updates >= 2 and model.frozen

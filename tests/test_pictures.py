@@ -12,7 +12,7 @@ from vmbrl3_sb3.agent.imagine import error_frames, make_strip
 from vmbrl3_sb3.common.images import HEADER_HEIGHT, LABEL_WIDTH, MARK
 
 TINY = {"size": "tiny", "learning_starts": 100, "batch_size": 4, "batch_length": 16, "pretrain_gradient_steps": 1,
-        "mae_batch_size": 16, "buffer_size": 2000}
+        "mae_batch_size": 16, "buffer_size": 2000, "encoder_warmup_steps": 0, "encoder_lr_warmup": 0}
 
 
 def _cell(strip, row, col, side=64, pad=2):

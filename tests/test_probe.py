@@ -68,9 +68,11 @@ def test_one_run_per_setting(cheetah, tiny_checkpoint):
         assert [e["updates"] for e in result["evals"]] == [0, 3]
         assert {f"r2_{p}_{r}" for p in ("positions", "velocities") for r in probe.REPRESENTATIONS} <= set(
             result["evals"][-1])
-    assert default["evals"][-1]["token_drift"] > 0 and fixed["evals"][-1]["token_drift"] == 0
-    warm = probe.run(TASK, "encoder_warmup", 0, data, args)
-    assert warm["evals"][0]["token_drift"] > 0  # the warm-up ran before the first probe
+    assert default["evals"][0]["token_drift"] > 0  # the warm-up ran before the first probe
+    assert default["evals"][-1]["token_drift"] != default["evals"][0]["token_drift"]  # fine-tuned on
+    assert fixed["evals"][-1]["token_drift"] == fixed["evals"][0]["token_drift"] > 0  # fixed after the warm-up
+    cold = probe.run(TASK, "no_encoder_warmup", 0, data, args)
+    assert cold["evals"][0]["token_drift"] == 0 < cold["evals"][-1]["token_drift"]
     summary = probe.summarize([default, fixed])
     assert summary[TASK]["default"]["curve"][-1]["seeds"] == 1
 

@@ -20,7 +20,8 @@ SKIP = re.compile(r"<!--.*readme-test: skip \((.+)\) -->\s*$")
 SHORTER = {
     "total_timesteps=100_000": "total_timesteps=120",
     'VMBRL3("DMC-cheetah-run", seed=0)': 'VMBRL3("DMC-cheetah-run", seed=0, size="tiny", learning_starts=100, '
-    "batch_size=4, batch_length=16, pretrain_gradient_steps=2, mae_batch_size=32, buffer_size=2000)",
+    "batch_size=4, batch_length=16, pretrain_gradient_steps=2, mae_batch_size=32, buffer_size=2000, "
+    "encoder_warmup_steps=5, encoder_lr_warmup=2)",
 }
 
 

@@ -84,7 +84,7 @@ def test_rl_zoo_train_runs_vmbrl3(tmp_path, monkeypatch):
     folder = tmp_path / "zoo"
     folder.mkdir()
     tiny = {"learning_starts": 100, "batch_size": 4, "batch_length": 16, "pretrain_gradient_steps": 1,
-            "mae_batch_size": 16, "buffer_size": 2000}
+            "mae_batch_size": 16, "buffer_size": 2000, "encoder_warmup_steps": 0, "encoder_lr_warmup": 0}
     (folder / "vmbrl3.yml").write_text(yaml.safe_dump({"default": {"size": "tiny"}, "VMBRL3Dot-v0": tiny}))
     (tmp_path / "dot_ids.py").write_text('import gymnasium as gym\n\ngym.register("VMBRL3Dot-v0", "envs:DotEnv")\n')
     config = tmp_path / "vmbrl3.yml"

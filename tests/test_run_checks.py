@@ -10,7 +10,8 @@ from benchmarks import run_checks
 from vmbrl3_sb3.app.cli import main
 
 TINY = ["--size", "tiny", "--no-progress", "-p", "learning_starts=20", "-p", "batch_size=4", "-p", "batch_length=16",
-        "-p", "pretrain_gradient_steps=1", "-p", "mae_batch_size=16", "-p", "buffer_size=1000"]
+        "-p", "pretrain_gradient_steps=1", "-p", "mae_batch_size=16",
+        "-p", "encoder_warmup_steps=0", "-p", "encoder_lr_warmup=0", "-p", "buffer_size=1000"]
 
 
 @pytest.fixture(scope="module")

@@ -30,7 +30,7 @@ from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer
 from vmbrl3_sb3.common.checkpoint import load_pretrained
 
 FAST = dict(size="tiny", learning_starts=100, batch_size=4, batch_length=16, pretrain_gradient_steps=2,
-            buffer_size=5_000, mae_batch_size=32)
+            buffer_size=5_000, mae_batch_size=32, encoder_warmup_steps=0, encoder_lr_warmup=0)
 WIRED = "load" in VMBRL3.__dict__ and "save" in VMBRL3.__dict__
 needs_wiring = pytest.mark.skipif(not WIRED, reason="VMBRL3.save/load do not use vmbrl3_sb3.agent.safe_zip yet")
 

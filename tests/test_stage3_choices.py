@@ -10,7 +10,7 @@ from vmbrl3_sb3.agent.world_model import WorldModel
 from vmbrl3_sb3.common.presets import get_preset
 
 FAST = dict(size="tiny", learning_starts=100, batch_size=4, batch_length=16, pretrain_gradient_steps=2,
-            buffer_size=5_000, mae_batch_size=32)
+            buffer_size=5_000, mae_batch_size=32, encoder_warmup_steps=0, encoder_lr_warmup=0)
 
 
 def _copy(module):
@@ -40,14 +40,14 @@ def test_encoder_held_fixed_and_warmed_up(tiny_checkpoint):
     fixed.learn(130)
     assert fixed._n_updates > 0 and not _changed(fixed.policy.encoder, before)
 
-    warm = VMBRL3(DotEnv(), pretrained=tiny_checkpoint, finetune_encoder=False, encoder_warmup_steps=6,
-                  encoder_lr_warmup=4, seed=0, **FAST)
+    warm = VMBRL3(DotEnv(), pretrained=tiny_checkpoint, finetune_encoder=False, seed=0,
+                  **{**FAST, "encoder_warmup_steps": 6, "encoder_lr_warmup": 4})
     warm.learn(130)
     assert warm._encoder_updates == 6  # the warm-up's MAE updates, none after
     assert _changed(warm.policy.encoder, before)
     assert warm.policy.encoder_optimizer.param_groups[0]["lr"] == pytest.approx(3e-4)
 
-    ramp = VMBRL3(DotEnv(), pretrained=tiny_checkpoint, encoder_lr_warmup=10, seed=0, **FAST)
+    ramp = VMBRL3(DotEnv(), pretrained=tiny_checkpoint, seed=0, **{**FAST, "encoder_lr_warmup": 10})
     ramp.learn(101)  # the first training call: pretrain_gradient_steps=2 updates, one MAE step each
     assert ramp._encoder_updates == 2
     assert ramp.policy.encoder_optimizer.param_groups[0]["lr"] == pytest.approx(3e-4 * 2 / 10)

@@ -71,7 +71,8 @@ def test_unknown_missing_and_bad_sha_are_clear_errors(zoo):
 
 def test_agent_loads_by_name_and_checks_the_config(zoo):
     model = VMBRL3(DotEnv(), size="tiny", pretrained="tiny-shipped", learning_starts=100, batch_size=4,
-                   batch_length=16, pretrain_gradient_steps=1, mae_batch_size=16, buffer_size=3000)
+                   batch_length=16, pretrain_gradient_steps=1, mae_batch_size=16, buffer_size=3000,
+                   encoder_warmup_steps=0, encoder_lr_warmup=0)
     assert model.frozen
     model.learn(110)
     assert model._n_updates >= 1

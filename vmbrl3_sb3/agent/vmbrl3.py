@@ -22,7 +22,9 @@ The stage-3 choices, and what the paper and the public VMBRL3 (TensorFlow) code 
 - ``finetune_encoder``, ``encoder_warmup_steps``, ``encoder_lr_warmup``: the public code adapts the MAE for
   5,000 steps on the prefill data (learning rate warmed up over 2,500) and keeps fine-tuning it on replay
   while the models reading its tokens train too; held fixed (``finetune_encoder=False``) it stays consistent
-  with frozen readers.
+  with frozen readers. The defaults (1,000 steps, warmed up over 500, then fine-tuned) won the stage-3 RL
+  screen (``benchmarks/results/screening_30k.json``); every variant warms up, ``scratch``'s random MAE too, so
+  that the variants differ only in their initial weights.
 - ``intrinsic_beta``: APV's video-based intrinsic bonus (:mod:`vmbrl3_sb3.agent.intrinsic`): the public code uses
   0.1 on DMC and 1.0 on Meta-world; the paper does not mention it.
 
@@ -129,8 +131,8 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
         posteriors read) through the task-conditional loss.
     :param finetune_encoder: keep fine-tuning the MAE on replay every update; False holds it fixed after the
         warm-up.
-    :param encoder_warmup_steps: MAE-only updates on the prefill data before the first world-model update (the
-        public code: 5000).
+    :param encoder_warmup_steps: MAE-only updates on the prefill data before the first world-model update, for
+        every variant (the public code: 5000; 0: none).
     :param encoder_lr_warmup: MAE updates over which its learning rate rises linearly from 0 to ``encoder_lr``
         (0: none; the public code: 2500).
     :param intrinsic_beta: weight of APV's video-based intrinsic bonus added to the reward targets (0: off; the
@@ -191,8 +193,8 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
         freeze_pretrained: bool = True,
         train_embedding: bool = False,
         finetune_encoder: bool = True,
-        encoder_warmup_steps: int = 0,
-        encoder_lr_warmup: int = 0,
+        encoder_warmup_steps: int = 1000,
+        encoder_lr_warmup: int = 500,
         intrinsic_beta: float = 0.0,
         concat_embed: bool = True,
         use_continuation: bool = False,
