@@ -34,15 +34,17 @@ def test_train_embedding_trains_only_the_token_encoder_of_the_frozen_model(tiny_
     assert not _changed(frozen.policy.world_model.task_agnostic, before)
 
 
-def test_encoder_held_fixed_and_warmed_up(tiny_checkpoint):
+def test_encoder_held_fixed_and_warmed_up(tiny_checkpoint, capsys):
     fixed = VMBRL3(DotEnv(), pretrained=tiny_checkpoint, finetune_encoder=False, seed=0, **FAST)
     before = _copy(fixed.policy.encoder)
     fixed.learn(130)
     assert fixed._n_updates > 0 and not _changed(fixed.policy.encoder, before)
 
-    warm = VMBRL3(DotEnv(), pretrained=tiny_checkpoint, finetune_encoder=False, seed=0,
+    warm = VMBRL3(DotEnv(), pretrained=tiny_checkpoint, finetune_encoder=False, seed=0, verbose=1,
                   **{**FAST, "encoder_warmup_steps": 6, "encoder_lr_warmup": 4})
     warm.learn(130)
+    said = capsys.readouterr().out
+    assert "encoder warm-up: 6 MAE-only updates on the prefill data" in said and "encoder warm-up: 6/6" in said
     assert warm._encoder_updates == 6  # the warm-up's MAE updates, none after
     assert _changed(warm.policy.encoder, before)
     assert warm.policy.encoder_optimizer.param_groups[0]["lr"] == pytest.approx(3e-4)

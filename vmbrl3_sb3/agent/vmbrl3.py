@@ -67,6 +67,7 @@ from vmbrl3_sb3.nets.common import autocast, native_bf16
 
 SelfVMBRL3 = TypeVar("SelfVMBRL3", bound="VMBRL3")
 AUTOCAST = ("auto", "bf16", "off")
+WARMUP_REPORT_EVERY = 250  # MAE warm-up updates between two progress lines
 
 
 class _ZooForIds(ABCMeta):
@@ -479,11 +480,13 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
         """
         todo = self.encoder_warmup_steps - self._encoder_updates
         loss = None
+        if todo > 0:  # minutes of MAE updates before the first world-model update: said where the logger prints
+            self.logger.info(f"encoder warm-up: {todo} MAE-only updates on the prefill data")
         for step in range(todo):
             batch = self.replay_buffer.sample(self.batch_size, self.batch_length)
             loss = self.encoder_step(batch.obs.flatten(0, 1))["mae_loss"]
-            if self.verbose >= 1 and (step + 1) % 500 == 0:
-                print(f"encoder warm-up: {step + 1}/{todo} MAE updates, mae_loss {loss:.4f}")
+            if (step + 1) % WARMUP_REPORT_EVERY == 0 or step + 1 == todo:
+                self.logger.info(f"encoder warm-up: {step + 1}/{todo} MAE updates, mae_loss {loss:.4f}")
         return loss
 
     def encoder_step(self, frames: torch.Tensor) -> dict[str, float]:
