@@ -481,13 +481,21 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
         todo = self.encoder_warmup_steps - self._encoder_updates
         loss = None
         if todo > 0:  # minutes of MAE updates before the first world-model update: said where the logger prints
-            self.logger.info(f"encoder warm-up: {todo} MAE-only updates on the prefill data")
+            self._say(f"encoder warm-up: {todo} MAE-only updates on the prefill data")
         for step in range(todo):
             batch = self.replay_buffer.sample(self.batch_size, self.batch_length)
             loss = self.encoder_step(batch.obs.flatten(0, 1))["mae_loss"]
             if (step + 1) % WARMUP_REPORT_EVERY == 0 or step + 1 == todo:
-                self.logger.info(f"encoder warm-up: {step + 1}/{todo} MAE updates, mae_loss {loss:.4f}")
+                self._say(f"encoder warm-up: {step + 1}/{todo} MAE updates, mae_loss {loss:.4f}")
         return loss
+
+    def _say(self, text: str) -> None:
+        """A progress line through the SB3 logger (printed where it prints: ``vmbrl3 train``, ``verbose>=1``);
+        before any ``learn`` (no logger yet, e.g. a benchmark calling the warm-up itself) printed if verbose."""
+        if hasattr(self, "_logger"):
+            self.logger.info(text)
+        elif self.verbose >= 1:
+            print(text)
 
     def encoder_step(self, frames: torch.Tensor) -> dict[str, float]:
         """One MAE update on ``mae_batch_size`` of ``frames`` (N, 3, H, W), its learning rate warmed up over
