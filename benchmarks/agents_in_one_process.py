@@ -20,13 +20,10 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.common import command_line, git_commit, machine_info, write_json
+from benchmarks.memory import rss_bytes
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "agents_in_one_process.json"
-
-
-def _rss_gib() -> float:
-    return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**30
 
 
 def make_agents(n: int, np_zeros: bool, written: int) -> list[dict[str, float]]:
@@ -47,7 +44,7 @@ def make_agents(n: int, np_zeros: bool, written: int) -> list[dict[str, float]]:
         start = time.perf_counter()
         model = VMBRL3(RandomPixels(), size="tiny", device="cpu", seed=0)
         model.replay_buffer.observations[0, :written] = 1
-        rows.append({"seconds": round(time.perf_counter() - start, 3), "rss_gib": round(_rss_gib(), 3),
+        rows.append({"seconds": round(time.perf_counter() - start, 3), "rss_gib": round(rss_bytes() / 2**30, 3),
                      "buffer_gib": round(model.replay_buffer.nbytes / 2**30, 3)})
         del model
     return rows

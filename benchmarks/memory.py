@@ -12,10 +12,10 @@ import psutil
 # ------------------------------------------------------------------------------------------ samples
 
 
-def _rss(process: psutil.Process) -> int:
-    """Resident bytes of ``process``; 0 when it is gone."""
+def rss_bytes(process: psutil.Process | None = None) -> int:
+    """Resident bytes of ``process`` (default: this one); 0 when it is gone."""
     try:
-        return process.memory_info().rss
+        return (process or psutil.Process()).memory_info().rss
     except (psutil.NoSuchProcess, psutil.AccessDenied):
         return 0
 
@@ -38,10 +38,10 @@ def tree_memory(pid: int) -> dict[str, Any] | None:
         children = main.children(recursive=True)
     except psutil.NoSuchProcess:
         return None
-    rss = _rss(main)
+    rss = rss_bytes(main)
     if rss < 10 * 2**20:  # gone, a zombie, or not yet exec'd (the interpreter alone is more)
         return None
-    total = rss + sum(_rss(c) for c in children)
+    total = rss + sum(rss_bytes(c) for c in children)
     return {"rss_mib": round(total / 2**20, 2), "rss_main_mib": round(rss / 2**20, 2),
             "hwm_main_mib": round(_peak_rss(pid) / 2**20, 2), "n_processes": 1 + len(children)}
 
