@@ -78,9 +78,11 @@ def _brief(result: dict[str, Any]) -> dict[str, Any]:
 
 
 @cache
-def _manifest(folder: Path) -> dict[str, Any]:
+def _manifest(folder: Path) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
+    """A collection folder's manifest (empty without one) and its episodes by file name."""
     path = folder / MANIFEST
-    return json.loads(path.read_text()) if path.is_file() else {}
+    manifest = json.loads(path.read_text()) if path.is_file() else {}
+    return manifest, {e["file"]: e for e in manifest.get("episodes", [])}
 
 
 def video_group(folder: VideoFolder, index: int, by: str = "source") -> str:
@@ -92,8 +94,8 @@ def video_group(folder: VideoFolder, index: int, by: str = "source") -> str:
     source = parts[0] if len(parts) > 1 else folder.root.name
     if by == "source":
         return source
-    manifest = _manifest(path.parent)
-    entry = next((e for e in manifest.get("episodes", []) if e["file"] == path.name), None)
+    manifest, episodes = _manifest(path.parent)
+    entry = episodes.get(path.name)
     if entry is None or "policy" not in manifest or "source" not in manifest:
         return f"{source}/unknown"
     return f"{source}/{episode_policy(manifest['source'], manifest['policy'], entry['episode'])}"
