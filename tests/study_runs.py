@@ -6,13 +6,12 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from tiny_train import TINY_TRAIN
 
 import benchmarks.study.sample_efficiency as se
 
 ROOT = Path(__file__).resolve().parent.parent
-TINY = ["--size", "tiny", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
-        "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32",
-        "-p", "encoder_warmup_steps=0", "-p", "encoder_lr_warmup=0", "-p", "buffer_size=5000"]
+TINY = TINY_TRAIN
 DOT = "tests.envs:DotEnv"
 
 

@@ -14,6 +14,7 @@ import torch
 import yaml
 from envs import DotEnv
 from gymnasium import spaces
+from tiny_train import TINY_TRAIN
 
 from vmbrl3_sb3.app.cli import main
 from vmbrl3_sb3.common.io import atomic_save_npz
@@ -22,10 +23,7 @@ from vmbrl3_sb3.common.zoo import ZOO_DIR, sha256_of
 ROOT = Path(__file__).resolve().parent.parent
 DOT = "tests.envs:DotEnv"
 RUN = "tests.envs-DotEnv_scratch_s0"  # --pretrained none: a scratch run
-TINY = ["--size", "tiny", "--no-progress", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
-        "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32",
-        "-p", "encoder_warmup_steps=0", "-p", "encoder_lr_warmup=0", "-p", "buffer_size=5000",
-        "--eval-freq", "0"]
+TINY = [*TINY_TRAIN, "--no-progress", "--eval-freq", "0"]
 
 
 class BigDot(DotEnv):

@@ -14,6 +14,7 @@ import pytest
 import torch
 import yaml
 from envs import DotEnv
+from tiny_train import TINY_TRAIN
 
 from vmbrl3_sb3.app.cli import main
 from vmbrl3_sb3.common.images import HEADER_HEIGHT, LABEL_WIDTH, MARK
@@ -21,9 +22,7 @@ from vmbrl3_sb3.common.zoo import ZOO_DIR, sha256_of
 
 DOT = "tests.envs:DotEnv"
 RUN = "tests.envs-DotEnv_vmbrl3_s0"
-TINY = ["--size", "tiny", "--no-progress", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
-        "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32",
-        "-p", "encoder_warmup_steps=0", "-p", "encoder_lr_warmup=0", "-p", "buffer_size=5000"]
+TINY = [*TINY_TRAIN, "--no-progress"]
 SCHEDULE = ["--eval-freq", "50", "--eval-episodes", "1", "--checkpoint-freq", "100"]
 
 

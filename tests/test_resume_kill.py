@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from tiny_train import TINY_TRAIN
 
 from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer
 from vmbrl3_sb3.app.cli import main
@@ -26,10 +27,7 @@ pytestmark = pytest.mark.slow  # subprocesses killed and resumed
 ROOT = Path(__file__).resolve().parent.parent
 RUN = "tests.envs-DotEnv_scratch_s0"  # --pretrained none: a scratch run
 DOT = "tests.envs:DotEnv"  # an import path: a resume names it with --env (a run folder's is never imported alone)
-TINY = ["--size", "tiny", "--no-progress", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
-        "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32",
-        "-p", "encoder_warmup_steps=0", "-p", "encoder_lr_warmup=0", "-p", "buffer_size=5000",
-        "--env", "tests.envs:DotEnv", "--pretrained", "none", "--eval-freq", "0"]
+TINY = [*TINY_TRAIN, "--no-progress", "--env", "tests.envs:DotEnv", "--pretrained", "none", "--eval-freq", "0"]
 K = 150  # a multiple of DotEnv's 50-step episodes and of train_freq 5: the checkpoint lies on an episode boundary
 TIMING = ("time/fps", "time/time_elapsed")
 

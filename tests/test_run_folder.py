@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from tiny_train import TINY_TRAIN
 
 from vmbrl3_sb3.app.cli import main
 from vmbrl3_sb3.app.run_folder import LOCK, RunLock
@@ -17,10 +18,7 @@ from vmbrl3_sb3.app.run_folder import LOCK, RunLock
 ROOT = Path(__file__).resolve().parent.parent
 DOT = "tests.envs:DotEnv"
 RUN = "tests.envs-DotEnv_scratch_s0"  # --pretrained none: a scratch run
-TINY = ["--size", "tiny", "--no-progress", "-p", "learning_starts=100", "-p", "batch_size=4", "-p", "batch_length=16",
-        "-p", "pretrain_gradient_steps=2", "-p", "mae_batch_size=32",
-        "-p", "encoder_warmup_steps=0", "-p", "encoder_lr_warmup=0", "-p", "buffer_size=5000",
-        "--env", DOT, "--pretrained", "none", "--eval-freq", "0"]
+TINY = [*TINY_TRAIN, "--no-progress", "--env", DOT, "--pretrained", "none", "--eval-freq", "0"]
 NEWEST, BEFORE = "step_000000300", "step_000000200"
 
 
