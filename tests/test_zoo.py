@@ -147,10 +147,10 @@ def test_the_shipped_checkpoint_loads_by_name():
         assert (model.policy.world_model.task_agnostic.state_dict()[key] == value).all(), key
 
 
-@pytest.mark.parametrize("name", ["metaworld-small-mae", "metaworld-small-cnn", "dmc-small"])
+@pytest.mark.parametrize("name", ["metaworld-small-mae", "metaworld-small-cnn", "dmc-small", "metaworld-varied-small"])
 def test_the_other_small_checkpoints_load_by_name(name):
-    """The ablation's mae / cnn checkpoints and dmc-small: their sha256 and size, and an agent with their encoder
-    takes their weights (another encoder is refused)."""
+    """The ablation's mae / cnn checkpoints, dmc-small and metaworld-varied-small: their sha256 and size, and an
+    agent with their encoder takes their weights (another encoder is refused)."""
     from vmbrl3_sb3.common.checkpoint import load_pretrained
 
     entry = registry()[name]
@@ -167,14 +167,22 @@ def test_the_other_small_checkpoints_load_by_name(name):
         VMBRL3(DotEnv(), size="small", encoder=other, pretrained=name, buffer_size=1000)
 
 
-def test_dmc_small_saw_no_cheetah():
-    """dmc-small is pre-trained on DMC videos in which cheetah-run, the DMC target, does not appear."""
-    from vmbrl3_sb3.common.checkpoint import read_pretrained_config
+@pytest.mark.parametrize("name, targets", [
+    ("dmc-small", ["cheetah-run"]),
+    ("metaworld-varied-small", ["drawer-open", "lever-pull", "door-open", "button-press-topdown", "window-open",
+                                "hammer"]),
+])
+def test_the_varied_checkpoints_saw_no_target(name, targets):
+    """dmc-small and metaworld-varied-small are pre-trained on videos in which their domain's targets (cheetah-run;
+    the six Meta-world evaluation tasks) do not appear, and have the architecture of metaworld-small."""
+    from vmbrl3_sb3.common.checkpoint import load_pretrained, read_pretrained_config
 
-    entry = registry()["dmc-small"]
-    assert "cheetah-run" in entry["held_out_tasks"] and "cheetah-run" not in entry["data"]["tasks"]
-    same = read_pretrained_config(resolve_pretrained("metaworld-small"))
-    assert read_pretrained_config(resolve_pretrained("dmc-small")) == same  # the architecture of MW's default
+    entry = registry()[name]
+    path = resolve_pretrained(name)
+    seen = load_pretrained(path).info["data"]["tasks"]  # what the last stage's data folder held
+    for target in targets:
+        assert target in entry["held_out_tasks"] and target not in entry["data"]["tasks"] and target not in seen
+    assert read_pretrained_config(path) == read_pretrained_config(resolve_pretrained("metaworld-small"))
 
 
 def test_an_id_takes_the_zoos_checkpoint_and_hyperparameters():

@@ -199,6 +199,123 @@ dmc-small:
   - OMP_NUM_THREADS=1 vmbrl3 pretrain --data data/v3/dmc-mixed --out ~/.cache/vmbrl3/pretrained/dmc-small.safetensors --stage 2
     --init data/v3-ckpt/mixed-small.safetensors --steps 4000 --batch-size 16 --seq-len 50 --kl-scale 1.0 --free-nats 1.0
     --eval-every 500 --checkpoint-every 250 --seed 0
+# The same varied videos for Meta-world targets: stage 1 and the first stage 2 as dmc-small's, then stage 2 on the
+# Meta-world videos alone.
+metaworld-varied-small:
+  description: 'small preset (16x16 patches: 16 tokens per frame, 16x16 latents), ConvMAE + action-free world model
+    pre-trained on videos of the 44 Meta-world tasks that are not evaluation tasks (scripted experts with action
+    noise 0.3 on 4 cameras, and random, smooth-noise and sine policies on 2) for Meta-world targets'
+  file: metaworld-varied-small.safetensors
+  sha256: 70969479a75e7fd41fbf5e5d8d9aeb5feaa122529b17dc7711a6bdbf9e7a3083
+  bytes: 4886248
+  size: small
+  encoder: conv_mae
+  image_size: 64
+  data:
+    source: 'Meta-world, vmbrl3 collect metaworld: the scripted experts with action noise 0.3 (cameras corner, corner2,
+      corner3, topview; 2 episodes per task and camera) and the mixed policies with noise 0.1 (episode k: random,
+      smooth, sine actions in turn; corner2, topview; 3 episodes), action repeat 2; stage 1 and the first stage 2
+      also on 40,080 frames of 8 DMC domains (dmc-small''s videos)'
+    tasks:
+    - assembly
+    - basketball
+    - bin-picking
+    - box-close
+    - button-press
+    - button-press-topdown-wall
+    - button-press-wall
+    - coffee-button
+    - coffee-pull
+    - coffee-push
+    - dial-turn
+    - disassemble
+    - door-close
+    - door-lock
+    - door-unlock
+    - drawer-close
+    - faucet-close
+    - faucet-open
+    - hand-insert
+    - handle-press
+    - handle-press-side
+    - handle-pull
+    - handle-pull-side
+    - peg-insert-side
+    - peg-unplug-side
+    - pick-out-of-hole
+    - pick-place
+    - pick-place-wall
+    - plate-slide
+    - plate-slide-back
+    - plate-slide-back-side
+    - plate-slide-side
+    - push
+    - push-back
+    - push-wall
+    - reach
+    - reach-wall
+    - shelf-place
+    - soccer
+    - stick-pull
+    - stick-push
+    - sweep
+    - sweep-into
+    - window-close
+    cameras:
+    - corner
+    - corner2
+    - corner3
+    - topview
+    videos: 616
+    frames: 154616
+  held_out_tasks:
+  - drawer-open
+  - lever-pull
+  - door-open
+  - button-press-topdown
+  - window-open
+  - hammer
+  - cheetah-run
+  steps:
+    stage1: 6000
+    stage2_mixed: 15368
+    stage2_metaworld: 4000
+    batch_stage1_frames: 64
+    batch_stage2:
+    - 16
+    - 50
+  validation:
+    val_mae_loss: 0.12207
+    val_tf_rep_loss: 2.28574
+    val_tf_kl: 2.47522
+    val_open_loop_mse: 0.02275
+    val_open_loop_mse_mean: 0.01960
+    val_open_loop_mse_copy_last: 0.01989
+  validation_before_metaworld_stage:
+    val_tf_rep_loss: 2.49431
+    val_open_loop_mse_mean: 0.02265
+  note: 'the 15-step predictive mean on fresh Meta-world videos (benchmarks/results/open_loop_heldout_mw_mw.json, 54
+    videos: 12 pre-training tasks and the 6 held-out ones, new seeds) is 0.0008 above copying the last frame
+    ([+0.0002, +0.0013] over windows, [-0.0002, +0.0014] over videos; 15 of 54 videos below copying); its posterior
+    floor is 0.0030. It became Meta-world''s small default by the checkpoint probe
+    (benchmarks/results/probe_checkpoints_mw.json). The stage-2 lengths are those of dmc-small''s mixed run (stopped
+    at step 15,368 of 30,000) and of a 4,000-step fine-tune (80 min of one core); the commands remake the recipe, not
+    these bytes.'
+  commands:
+  - vmbrl3 collect dmc --out data/v3/dmc-mixed --tasks walker-walk,hopper-hop,quadruped-walk,finger-spin,reacher-easy,cartpole-swingup,acrobot-swingup,pendulum-swingup
+    --episodes-per-task 10 --policy mixed --seed 0
+  - vmbrl3 collect metaworld --out data/v3/mw-expert-noise0.3 --tasks all --exclude drawer-open,lever-pull,door-open,button-press-topdown,window-open,hammer
+    --cameras corner,corner2,corner3,topview --episodes-per-task 2 --noise 0.3 --seed 1
+  - vmbrl3 collect metaworld --out data/v3/mw-mixed --tasks all --exclude drawer-open,lever-pull,door-open,button-press-topdown,window-open,hammer
+    --cameras corner2,topview --episodes-per-task 3 --policy mixed --noise 0.1 --seed 2
+  - OMP_NUM_THREADS=1 vmbrl3 pretrain --data data/v3 --out data/v3-ckpt/stage1.safetensors --size small --stage 1
+    --steps 6000 --batch-size 64 --eval-every 1000 --checkpoint-every 500 --seed 0
+  - OMP_NUM_THREADS=1 vmbrl3 pretrain --data data/v3 --out data/v3-ckpt/mixed-small.safetensors --stage 2 --init data/v3-ckpt/stage1.safetensors
+    --steps 15368 --batch-size 16 --seq-len 50 --kl-scale 1.0 --free-nats 1.0 --eval-every 1000 --checkpoint-every 250 --seed 0
+  - mkdir -p data/v3-mw && cp -al data/v3/mw-expert-noise0.3 data/v3/mw-mixed data/v3-mw/
+  - OMP_NUM_THREADS=1 vmbrl3 pretrain --data data/v3-mw --out ~/.cache/vmbrl3/pretrained/metaworld-varied-small.safetensors
+    --stage 2 --init data/v3-ckpt/mixed-small.safetensors --steps 4000 --batch-size 16 --seq-len 50 --kl-scale 1.0
+    --free-nats 1.0 --eval-every 500 --checkpoint-every 250 --seed 0
 # The quick check's checkpoint (README: "A quick check") and the tiny preset's zoo default: small data, few steps.
 metaworld-tiny:
   description: 'tiny preset (16x16 patches: 16 tokens per frame, 8x8 latents), ConvMAE + action-free world model
