@@ -46,6 +46,7 @@ from vmbrl3_sb3.pretraining.collect import collect_dmc
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = Path(__file__).resolve().parent / "results"
+ZOO = "zoo"  # --pretrained: the zoo's checkpoint of each task, as `VMBRL3(task)` loads
 #: Each setting's VMBRL3 arguments over the default's (``--warmup`` sets the length of every warm-up).
 SETTINGS: dict[str, dict[str, Any]] = {
     "default": {},
@@ -170,7 +171,7 @@ def run(task: str, setting: str, seed: int, data: dict[str, Any], args: argparse
                  **SETTINGS.get(setting, {})}
     if setting in args.checkpoints:
         overrides["pretrained"] = args.checkpoints[setting]
-    kwargs = {"pretrained": args.pretrained, **overrides}
+    kwargs = {**({} if args.pretrained == ZOO else {"pretrained": args.pretrained}), **overrides}
     frames = sum(len(e["actions"]) + 1 for e in data["train"])
     agent = VMBRL3(task, size=args.size, seed=seed, buffer_size=frames, batch_size=args.batch_size,
                    batch_length=args.batch_length, device="cpu", **kwargs)
@@ -309,7 +310,8 @@ def main() -> None:
     a("--tasks", nargs="+", default=["DMC-cheetah-run", "MW-drawer-open"], help="target env ids")
     a("--settings", nargs="+", default=list(SETTINGS), help=f"of {list(SETTINGS)} and the --checkpoints names")
     a("--checkpoints", nargs="+", default=[], help="NAME=PATH: a row per extra pre-trained checkpoint")
-    a("--pretrained", default="metaworld-small", help="the default's checkpoint (a zoo name or a path)")
+    a("--pretrained", default=ZOO,
+      help=f"the default's checkpoint: a zoo name, a path, or {ZOO} (the zoo's for each task: zoo_configs/vmbrl3.yml)")
     a("--size", default="small", choices=("tiny", "small", "paper"), help="size preset of the agents")
     a("--seeds", nargs="+", type=int, default=[0, 1, 2])
     a("--evals", nargs="+", type=int, default=[0, 100], help="K: updates at which to probe")

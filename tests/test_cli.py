@@ -402,7 +402,8 @@ def test_zoo_list_show_and_hyperparams(zoo, capsys):
     assert main(["zoo", "hyperparams", "DMC-cheetah-run", "--size", "tiny"]) == 0
     assert yaml.safe_load(capsys.readouterr().out)["pretrained"] == "metaworld-tiny"  # the preset's checkpoint
     assert main(["zoo", "hyperparams", "MW-drawer-open"]) == 0
-    assert yaml.safe_load(capsys.readouterr().out)["concat_embed"] is False
+    merged = yaml.safe_load(capsys.readouterr().out)
+    assert merged["pretrained"] == "metaworld-varied-small" and merged["concat_embed"] is False
     _error(capsys, ["zoo", "show", "tiny-tset"], "no pre-trained checkpoint 'tiny-tset' in the zoo; nearest: tiny-test")
 
 

@@ -47,6 +47,7 @@ def test_rl_zoo_reads_the_generated_file(tmp_path):
         assert steps == 100000
     assert _rl_zoo_reads(out, "DMC-cheetah-run", tmp_path)[0]["pretrained"] == "dmc-small"
     assert _rl_zoo_reads(out, "DMC-cheetah-run", tmp_path)[0].get("concat_embed", DEFAULTS["concat_embed"]) is True
+    assert _rl_zoo_reads(out, "MW-drawer-open", tmp_path)[0]["pretrained"] == "metaworld-varied-small"
     assert _rl_zoo_reads(out, "MW-drawer-open", tmp_path)[0]["concat_embed"] is False
     other, _ = _rl_zoo_reads(out, "Pendulum-v1", tmp_path)  # an id it does not list: rl-zoo's `default`
     assert other == {"n_timesteps": 100000, "policy": "VMBRL3Policy", **zoo_arguments("Pendulum-v1", {}, DEFAULTS)}

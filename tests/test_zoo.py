@@ -81,7 +81,8 @@ def test_agent_loads_by_name_and_checks_the_config(zoo):
 
 
 #: What the zoo resolved to before its ``default`` block (18 repeats of the signature's defaults) went (5e8683c), but
-#: for DMC's ``small`` checkpoint, dmc-small since the checkpoint probe (benchmarks/results/probe_checkpoints_dmc.json).
+#: for the ``small`` checkpoints, chosen since by the checkpoint probes (benchmarks/results/probe_checkpoints_*.json):
+#: dmc-small for DMC, metaworld-varied-small for Meta-world.
 ZOO_BEFORE = {
     "default": {"size": "small", "variant": "vmbrl3", "encoder": "conv_mae", "learning_rate": 3e-4, "actor_lr": 8e-5,
                 "critic_lr": 8e-5, "buffer_size": 1_000_000, "learning_starts": 1000, "batch_size": 16,
@@ -89,7 +90,7 @@ ZOO_BEFORE = {
                 "imagination_horizon": 15, "kl_balance": 0.8, "free_nats": 1.0, "freeze_pretrained": True},
     "dmc": {"pretrained": {"tiny": "metaworld-tiny", "small": "dmc-small"}, "concat_embed": True,
             "use_continuation": False, "actor_dist": "trunc_normal"},
-    "metaworld": {"pretrained": {"tiny": "metaworld-tiny", "small": "metaworld-small"}, "concat_embed": False,
+    "metaworld": {"pretrained": {"tiny": "metaworld-tiny", "small": "metaworld-varied-small"}, "concat_embed": False,
                   "use_continuation": False, "actor_dist": "trunc_normal"},
 }
 
@@ -141,7 +142,7 @@ def test_the_shipped_checkpoint_loads_by_name():
     assert ckpt.config["size"] == "small" and ckpt.config["encoder"] == "conv_mae"
     assert set(entry["held_out_tasks"]) >= {"drawer-open", "lever-pull", "door-open", "button-press-topdown",
                                             "window-open", "hammer"}
-    model = VMBRL3.from_zoo("MW-drawer-open", env=DotEnv(), buffer_size=1000)
+    model = VMBRL3(DotEnv(), pretrained="metaworld-small", buffer_size=1000)
     assert model.frozen and model.pretrained == "metaworld-small"
     for key, value in ckpt.task_agnostic.items():
         assert (model.policy.world_model.task_agnostic.state_dict()[key] == value).all(), key
@@ -188,9 +189,9 @@ def test_the_varied_checkpoints_saw_no_target(name, targets):
 def test_an_id_takes_the_zoos_checkpoint_and_hyperparameters():
     """``VMBRL3(env_id)``, the line users copy, is the zoo's pre-trained VMBRL3; explicit arguments win."""
     model = VMBRL3("MW-drawer-open", buffer_size=1000)
-    assert model.pretrained == "metaworld-small" and model.variant == "vmbrl3" and model.frozen
+    assert model.pretrained == "metaworld-varied-small" and model.variant == "vmbrl3" and model.frozen
     assert not model.policy.world_model.concat_embed and model.learning_starts == 1000  # the zoo's MW settings
-    shipped = load_pretrained(resolve_pretrained("metaworld-small"))
+    shipped = load_pretrained(resolve_pretrained("metaworld-varied-small"))
     for key, value in shipped.task_agnostic.items():
         assert (model.policy.world_model.task_agnostic.state_dict()[key] == value).all(), key
     model = VMBRL3("MW-drawer-open", concat_embed=True, learning_starts=7, buffer_size=1000)
@@ -210,7 +211,7 @@ def test_explicit_none_and_envs_without_an_id_train_from_scratch_and_say_so():
 
 def test_the_zoo_picks_the_checkpoint_of_the_size_preset():
     assert zoo_arguments("DMC-cheetah-run", {}, VMBRL3.defaults())["pretrained"] == "dmc-small"
-    assert zoo_arguments("MW-drawer-open", {}, VMBRL3.defaults())["pretrained"] == "metaworld-small"
+    assert zoo_arguments("MW-drawer-open", {}, VMBRL3.defaults())["pretrained"] == "metaworld-varied-small"
     assert zoo_arguments("DMC-cheetah-run", {"size": "tiny"}, VMBRL3.defaults())["pretrained"] == "metaworld-tiny"
     with pytest.warns(UserWarning, match="size 'paper'"):
         paper = zoo_arguments("DMC-cheetah-run", {"size": "paper"}, VMBRL3.defaults())

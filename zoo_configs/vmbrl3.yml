@@ -11,7 +11,7 @@ dmc:
   pretrained: {tiny: metaworld-tiny, small: dmc-small}  # benchmarks/results/probe_checkpoints_dmc.json
 
 metaworld:
-  pretrained: {tiny: metaworld-tiny, small: metaworld-small}
+  pretrained: {tiny: metaworld-tiny, small: metaworld-varied-small}  # benchmarks/results/probe_checkpoints_mw.json
   concat_embed: false
 
 # Per-task entries (keyed by env id) override the groups, e.g.
