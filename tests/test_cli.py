@@ -564,3 +564,26 @@ def test_a_swallowed_sigterm_still_stops_at_the_next_checkpoint():
             request.stop()
     with StopRequest(lambda name: name) as later:  # taken over once: the next request starts clean
         assert not later.requested
+
+
+def test_a_stop_during_start_up_imports_is_held_until_they_end():
+    """``signals_held`` (around the commands' torch imports, where a raising handler inside torch's C++ start-up
+    aborts the process with SIGABRT): a SIGTERM sent inside the block is handled right after it, not in it."""
+    import os
+    import signal
+
+    from vmbrl3_sb3.common import stopping
+
+    previous = signal.signal(signal.SIGTERM, stopping.stop_now)
+    steps = 0
+    try:
+        with pytest.raises(stopping.Terminated):
+            with stopping.signals_held():
+                os.kill(os.getpid(), signal.SIGTERM)
+                while steps < 10_000:  # bytecode boundaries, where an unheld handler would have run
+                    steps += 1
+        assert steps == 10_000
+        assert signal.SIGTERM not in signal.pthread_sigmask(signal.SIG_BLOCK, [])  # the mask is as it was
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        stopping._RECEIVED.clear()  # the stop was handled here: later requests of this process start clean

@@ -19,7 +19,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from vmbrl3_sb3.common.stopping import Terminated, stop_now
+from vmbrl3_sb3.common.stopping import Terminated, signals_held, stop_now
 
 
 class UnknownName(KeyError):
@@ -93,10 +93,11 @@ def _add_train(p: argparse.ArgumentParser) -> None:
 
 
 def _run_train(args: argparse.Namespace) -> None:
-    from vmbrl3_sb3.app.envs import parse_env_kwargs
-    from vmbrl3_sb3.app.hyperparams import parse_hyperparams
-    from vmbrl3_sb3.app.train_config import TrainConfig
-    from vmbrl3_sb3.app.training import train
+    with signals_held():  # torch's start-up: a stop during its C++ initialisers would abort, not stop
+        from vmbrl3_sb3.app.envs import parse_env_kwargs
+        from vmbrl3_sb3.app.hyperparams import parse_hyperparams
+        from vmbrl3_sb3.app.train_config import TrainConfig
+        from vmbrl3_sb3.app.training import train
 
     options = {key: value for key, value in vars(args).items() if key in TrainConfig.keys()}
     if "env_kwargs" in options:
@@ -132,8 +133,9 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
 
 
 def _run_eval(args: argparse.Namespace) -> None:
-    from vmbrl3_sb3.app.envs import parse_env_kwargs
-    from vmbrl3_sb3.app.evaluation import run_eval
+    with signals_held():  # torch's start-up (see _run_train)
+        from vmbrl3_sb3.app.envs import parse_env_kwargs
+        from vmbrl3_sb3.app.evaluation import run_eval
 
     env_kwargs = None if args.env_kwargs is None else parse_env_kwargs(args.env_kwargs)
     run_eval(args.model, args.env, args.episodes, args.deterministic, args.video, args.json, args.seed, args.device,
@@ -171,7 +173,8 @@ def _add_imagine(p: argparse.ArgumentParser) -> None:
 
 
 def _run_imagine(args: argparse.Namespace) -> None:
-    from vmbrl3_sb3.app.imagine import run_imagine
+    with signals_held():  # torch's start-up (see _run_train)
+        from vmbrl3_sb3.app.imagine import run_imagine
 
     run_imagine(args.model, args.env, args.out, args.context, args.horizon, args.seed, args.device)
 
@@ -266,8 +269,9 @@ def _add_collect(p: argparse.ArgumentParser) -> None:
 
 
 def _run_collect(args: argparse.Namespace) -> None:
-    from vmbrl3_sb3.common.io import check_writable
-    from vmbrl3_sb3.pretraining.collect import run_collect
+    with signals_held():  # torch's start-up (see _run_train)
+        from vmbrl3_sb3.common.io import check_writable
+        from vmbrl3_sb3.pretraining.collect import run_collect
 
     check_writable(args.out, "--out", folder=True)
     run_collect(args)
@@ -280,7 +284,8 @@ def _add_pretrain(p: argparse.ArgumentParser) -> None:
 
 
 def _run_pretrain(args: argparse.Namespace) -> None:
-    from vmbrl3_sb3.pretraining.pretrain import run_pretrain
+    with signals_held():  # torch's start-up (see _run_train)
+        from vmbrl3_sb3.pretraining.pretrain import run_pretrain
 
     run_pretrain(args)
 

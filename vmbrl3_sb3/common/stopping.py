@@ -8,10 +8,11 @@ stop (:meth:`StopRequest.stop`); a second signal stops at once, as without it.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from types import FrameType, TracebackType
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -36,6 +37,24 @@ def stop_now(signum: int, frame: FrameType | None) -> None:
     since the next :class:`StopRequest` starts out requested."""
     _RECEIVED.append(signum)
     raise interrupt(signum)
+
+
+@contextlib.contextmanager
+def signals_held() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM back while the block runs and deliver them after it (POSIX; elsewhere a no-op).
+
+    For start-up imports: a Python handler that raises inside torch's C++ initialisers cannot unwind there and
+    aborts the process (SIGABRT, a C++ stack dump) instead of stopping it; held, the signal is handled at the
+    first Python line after the imports, as any other stop.
+    """
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 class StopRequest:
@@ -82,4 +101,4 @@ class StopRequest:
         self._previous = {}
 
 
-__all__ = ["STOP_SIGNALS", "StopRequest", "Terminated", "interrupt", "stop_now"]
+__all__ = ["STOP_SIGNALS", "StopRequest", "Terminated", "interrupt", "signals_held", "stop_now"]
