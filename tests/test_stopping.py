@@ -67,7 +67,7 @@ def test_a_stop_during_start_up_imports_is_held_until_they_end():
                 while steps < 10_000:  # bytecode boundaries, where an unheld handler would have run
                     steps += 1
         assert steps == 10_000
-        assert signal.SIGTERM not in signal.pthread_sigmask(signal.SIG_BLOCK, [])  # the mask is as it was
+        assert signal.getsignal(signal.SIGTERM) is stopping.stop_now  # the handler is as it was
     finally:
         signal.signal(signal.SIGTERM, previous)
         stopping._RECEIVED.clear()  # the stop was handled here: later requests of this process start clean

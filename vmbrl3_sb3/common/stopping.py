@@ -41,20 +41,29 @@ def stop_now(signum: int, frame: FrameType | None) -> None:
 
 @contextlib.contextmanager
 def signals_held() -> Iterator[None]:
-    """Hold SIGINT and SIGTERM back while the block runs and deliver them after it (POSIX; elsewhere a no-op).
+    """Hold SIGINT and SIGTERM back while the block runs and handle them after it, as the handlers before it would.
 
     For start-up imports: a Python handler that raises inside torch's C++ initialisers cannot unwind there and
-    aborts the process (SIGABRT, a C++ stack dump) instead of stopping it; held, the signal is handled at the
-    first Python line after the imports, as any other stop.
+    aborts the process (SIGABRT, a C++ stack dump) instead of stopping it; held, the signal is only recorded and
+    is handled at the first Python line after the imports, as any other stop. Outside the main thread (where
+    Python handles no signals) it holds nothing.
     """
-    if not hasattr(signal, "pthread_sigmask"):
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    came: list[int] = []
+    previous = {sig: signal.signal(sig, lambda signum, frame: came.append(signum)) for sig in STOP_SIGNALS}
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if came:
+            handler = previous[came[0]]
+            if callable(handler):
+                handler(came[0], None)  # e.g. stop_now or Python's Ctrl-C handler: raises the stop here
+            elif handler == signal.SIG_DFL:
+                os.kill(os.getpid(), came[0])
 
 
 class StopRequest:
