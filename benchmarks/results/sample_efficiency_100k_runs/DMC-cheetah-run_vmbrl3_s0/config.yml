@@ -83,4 +83,8 @@ versions:
   gymnasium: 1.4.0
   numpy: 2.4.6
   python: 3.11.7
-resumed: []
+resumed:
+- from: 16000
+  at: '2026-12-21T16:50:11+00:00'
+- from: 26500
+  at: '2026-12-21T18:57:57+00:00'
