@@ -16,6 +16,8 @@ mean difference: a window's neighbours are alike); ``beats_copy_last`` only when
 
     OMP_NUM_THREADS=1 python -m benchmarks.open_loop --checkpoint CKPT --data DATA \
         --out benchmarks/results/open_loop.json
+
+The PNG beside the JSON plots each group's ``per_step`` curves; ``--replot JSON`` draws it again from a report.
 """
 
 from __future__ import annotations
@@ -101,19 +103,68 @@ def video_group(folder: VideoFolder, index: int, by: str = "source") -> str:
     return f"{source}/{episode_policy(manifest['source'], manifest['policy'], entry['episode'])}"
 
 
+CURVES = {"mean": "predictive mean", "mode": "prior's mode", "copy_last": "copy the last frame",
+          "posterior": "posterior's reconstruction (floor)"}
+
+
+def plot(report: dict[str, Any], path: Path) -> None:
+    """One panel per group of ``report["results"]`` (the JSON this benchmark writes): each error (log scale) against the
+    predicted step, titled with the paired difference predictive mean - copy last and its interval over videos."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = [g for g, r in report["results"].items() if "per_step" in r]
+    if not groups:
+        raise ValueError("the report has no per_step curves to plot (written before they were recorded)")
+    cols = min(3, len(groups))
+    rows = -(-len(groups) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 3.2 * rows), dpi=110, squeeze=False)
+    for ax in axes.flat[len(groups):]:
+        ax.axis("off")
+    for ax, group in zip(axes.flat, groups, strict=False):
+        result = report["results"][group]
+        for key, label in CURVES.items():
+            curve = result["per_step"].get(key)
+            if curve is not None:
+                ax.plot(range(1, len(curve) + 1), curve, label=label, lw=1.2,
+                        ls="--" if key in ("copy_last", "posterior") else "-")
+        low, high = result.get("mean_minus_copy_last_ci95_over_videos", result["mean_minus_copy_last_ci95"])
+        verdict = "beats copying" if result["beats_copy_last"] else "does not beat copying"
+        ax.set_title(f"{group} ({result['windows']} windows)\nmean - copy {result['mean_minus_copy_last']:+.4f} "
+                     f"[{low:+.4f}, {high:+.4f}]: {verdict}", fontsize=8)
+        ax.set_xlabel("predicted step", fontsize=8)
+        ax.set_ylabel("token MSE", fontsize=8)
+        ax.set_yscale("log")
+        ax.tick_params(labelsize=7)
+    axes.flat[0].legend(fontsize=6, frameon=False)
+    fig.suptitle(f"open-loop errors: {report.get('checkpoint', '')}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     a = parser.add_argument
-    a("--checkpoint", required=True, help="a stage-1+2 checkpoint (vmbrl3 pretrain)")
-    a("--data", required=True, help="the folder it was pre-trained on")
+    a("--checkpoint", help="a stage-1+2 checkpoint (vmbrl3 pretrain)")
+    a("--data", help="the folder it was pre-trained on")
     a("--val-fraction", type=float, default=0.05, help="the pre-training run's --val-fraction")
     a("--seed", type=int, default=0, help="the pre-training run's --seed (it fixes the validation split)")
     a("--windows", type=int, default=64, help="validation windows per group")
     a("--by", choices=("source", "policy"), default="source",
       help="group the windows by source, or by source and the policy of the episode (default source)")
     a("--samples", type=int, default=SAMPLES, help="prior draws averaged into the predictive mean")
-    a("--out", type=Path, required=True, help="the JSON report")
+    a("--out", type=Path, help="the JSON report (its PNG beside it)")
+    a("--replot", type=Path, help="draw the PNG of this JSON report again (beside it) and exit")
     args = parser.parse_args()
+    if args.replot is not None:
+        plot(json.loads(args.replot.read_text()), args.replot.with_suffix(".png"))
+        return
+    missing = [f"--{name}" for name in ("checkpoint", "data", "out") if getattr(args, name) is None]
+    if missing:
+        parser.error(f"the following arguments are required: {', '.join(missing)} (or --replot JSON)")
     start = time.perf_counter()
     ckpt = load_pretrained(args.checkpoint)
     preset = get_preset(ckpt.config["size"])
@@ -152,7 +203,7 @@ def main() -> None:
                                           np.concatenate(pooled_videos)),
                       "per_step": per_step(every)}
     print("all", _brief(results["all"]))
-    write_json(args.out, {
+    report = {
         "benchmark": "open_loop",
         "command": command_line(),
         "commit": git_commit(),
@@ -163,7 +214,9 @@ def main() -> None:
         "context": CONTEXT, "horizon": HORIZON, "samples": args.samples, "by": args.by,
         "seconds": round(time.perf_counter() - start, 1),
         "results": results,
-    })
+    }
+    write_json(args.out, report)
+    plot(report, args.out.with_suffix(".png"))
 
 
 if __name__ == "__main__":

@@ -109,3 +109,38 @@ def test_the_benchmark_groups_windows_by_source_and_by_the_policy_of_each_episod
     one = VideoFolder(tmp_path / "data" / "dmc")  # the videos lie in --data itself: one source, the folder's
     assert {video_group(one, i) for i in range(len(one.videos))} == {"dmc"}
     assert video_group(one, 2, "policy") == "dmc/sine"
+
+
+def test_the_benchmark_plots_each_groups_per_step_curves_and_replots_a_report(tmp_path):
+    """The PNG has a panel per group with ``per_step`` (three groups: three panels in a row); ``--replot`` draws it
+    from the JSON alone; a report without curves (written before they were recorded) is refused by name."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import matplotlib.image
+
+    from benchmarks.open_loop import plot
+
+    def group(shift: float) -> dict:
+        steps = [0.001 * k for k in range(1, HORIZON + 1)]
+        return {"windows": 4, "mean_minus_copy_last": shift, "mean_minus_copy_last_ci95": [shift - 1, shift + 1],
+                "beats_copy_last": False, "per_step": {"mean": [x + shift for x in steps], "copy_last": steps}}
+
+    report = {"checkpoint": "ckpt.safetensors", "results": {"a": group(0.1), "b": group(-0.1), "all": group(0.0)}}
+    plot(report, tmp_path / "one.png")
+    wide = matplotlib.image.imread(tmp_path / "one.png")
+    report["results"]["b"].pop("per_step")
+    plot(report, tmp_path / "two.png")
+    narrow = matplotlib.image.imread(tmp_path / "two.png")
+    assert wide.shape[1] > 1.4 * narrow.shape[1] and wide.shape[0] == narrow.shape[0]  # 3 panels vs 2
+    (tmp_path / "report.json").write_text(json.dumps(report))
+    subprocess.run([sys.executable, "-m", "benchmarks.open_loop", "--replot", str(tmp_path / "report.json")],
+                   check=True, cwd=Path(__file__).parents[1])
+    assert (tmp_path / "report.png").is_file()
+    with pytest.raises(ValueError, match="no per_step"):
+        plot({"results": {"all": {"windows": 1}}}, tmp_path / "none.png")
+    missing = subprocess.run([sys.executable, "-m", "benchmarks.open_loop", "--data", "x"], capture_output=True,
+                             text=True, cwd=Path(__file__).parents[1])
+    assert missing.returncode == 2 and "--checkpoint, --out" in missing.stderr

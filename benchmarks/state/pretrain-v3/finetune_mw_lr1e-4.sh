@@ -12,12 +12,15 @@ export OMP_NUM_THREADS=1
 left() { echo $(( ${DEADLINE:?} - $(date +%s) )); }
 run() { local s; s=$(left); [ "$s" -gt 30 ] || { echo "deadline"; exit 0; }; echo "[$(date -Is)] $*"; timeout -s TERM "$s" "$@"; echo "[$(date -Is)] rc=$?"; }
 EX=drawer-open,lever-pull,door-open,button-press-topdown,window-open,hammer
-run vmbrl3 collect metaworld --out /work/data/heldout-mw/seen-tasks --tasks assembly,basketball,button-press,coffee-push,dial-turn,door-close,faucet-open,handle-pull,pick-place,push,reach,sweep --cameras corner2 --episodes-per-task 3 --policy mixed --noise 0.1 --seed 7 --no-progress
-run vmbrl3 collect metaworld --out /work/data/heldout-mw/held-out-tasks --tasks $EX --cameras corner2 --episodes-per-task 3 --policy mixed --noise 0.1 --seed 7 --no-progress
+# The four collections in two streams of about equal length (one core each); each resumes on its own.
+{ run vmbrl3 collect metaworld --out /work/data/heldout-mw/seen-tasks --tasks assembly,basketball,button-press,coffee-push,dial-turn,door-close,faucet-open,handle-pull,pick-place,push,reach,sweep --cameras corner2 --episodes-per-task 3 --policy mixed --noise 0.1 --seed 7 --no-progress
+  run vmbrl3 collect metaworld --out /work/data/heldout-mw/held-out-tasks --tasks $EX --cameras corner2 --episodes-per-task 3 --policy mixed --noise 0.1 --seed 7 --no-progress
+  run vmbrl3 collect metaworld --out /work/data/v3-mw/mw-mixed --tasks all --exclude $EX --cameras corner2,topview --episodes-per-task 3 --policy mixed --noise 0.1 --seed 2 --no-progress; } &
 run vmbrl3 collect metaworld --out /work/data/v3-mw/mw-expert-noise0.3 --tasks all --exclude $EX --cameras corner,corner2,corner3,topview --episodes-per-task 2 --noise 0.3 --seed 1 --no-progress
-run vmbrl3 collect metaworld --out /work/data/v3-mw/mw-mixed --tasks all --exclude $EX --cameras corner2,topview --episodes-per-task 3 --policy mixed --noise 0.1 --seed 2 --no-progress
+wait
 C=/work/data/ckpt-mw-lr1e-4
 S=/work/main/benchmarks/state/pretrain-v3
+mkdir -p $C
 [ -f $C/init.safetensors ] || cp $S/mw-small-step4000.safetensors $C/init.safetensors
 [ -f $C/mw-small.safetensors.state.pt ] || cp $S/mw-small-lr1e-4.safetensors.state.pt $C/mw-small.safetensors.state.pt
 run python -m vmbrl3_sb3.cli pretrain --data /work/data/v3-mw --out $C/mw-small.safetensors --stage 2 --init $C/init.safetensors \
