@@ -11,7 +11,7 @@ action_shape:
 - 6
 command: vmbrl3 train --env DMC-cheetah-run --variant scratch --seed 0 --size small --steps 50000 --log-dir /work/runs/study100k
   --eval-freq 2500 --eval-episodes 10 --checkpoint-freq 2500 --device cpu --no-progress --resume
-created: '2026-12-21T13:52:12+00:00'
+created: '2026-12-21T20:18:33+00:00'
 settings:
   env: DMC-cheetah-run
   env_kwargs: {}
@@ -80,8 +80,4 @@ versions:
   gymnasium: 1.4.0
   numpy: 2.4.6
   python: 3.11.7
-resumed:
-- from: 14500
-  at: '2026-12-21T16:50:11+00:00'
-- from: 24000
-  at: '2026-12-21T18:57:57+00:00'
+resumed: []
