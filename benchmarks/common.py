@@ -1,4 +1,4 @@
-"""Shared by the benchmarks: what machine ran them, how much CPU the host stole, atomic JSON output."""
+"""Shared by the benchmarks: what machine ran them, how much CPU the host stole, atomic JSON and PNG output."""
 
 from __future__ import annotations
 
@@ -10,11 +10,14 @@ import sys
 import time
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import psutil
 
-from vmbrl3_sb3.common.io import atomic_write
+from vmbrl3_sb3.common.io import atomic_write, atomic_write_bytes
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "MUJOCO_GL", "PYOPENGL_PLATFORM", "LP_NUM_THREADS")
 """Environment variables that change benchmark results; recorded when set."""
@@ -157,3 +160,26 @@ def write_json(path: str | os.PathLike, data: Any) -> Path:
     """
     text = json.dumps(data, indent=2, default=_to_json) + "\n"  # fails before any file is touched
     return atomic_write(path, lambda f: f.write(text.encode()))
+
+
+def subplots(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float], dpi: float = 110,
+             **kwargs: Any) -> tuple[Figure, Any]:
+    """``plt.subplots`` without pyplot: a figure of no GUI backend and no global figure list, so a benchmark
+    needs no ``matplotlib.use("Agg")`` and nothing to close; ``kwargs`` go to ``Figure.subplots``."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, dpi=dpi)
+    return fig, fig.subplots(nrows, ncols, **kwargs)
+
+
+def write_png(fig: Figure, path: str | os.PathLike) -> Path:
+    """``fig`` laid out tight and written as PNG to ``path`` atomically (a reader sees the old or the new image).
+
+    :return: The path written.
+    """
+    import io
+
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    return atomic_write_bytes(path, buffer.getvalue())

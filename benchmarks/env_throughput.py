@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 from dm_control import suite
 
-from benchmarks.common import StealMeter, command_line, machine_info, write_json
+from benchmarks.common import StealMeter, command_line, machine_info, subplots, write_json, write_png
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -191,15 +191,10 @@ def measure(env_id: str, rounds: int, steps: int) -> dict:
 
 def plot(results: dict, path: Path) -> None:
     """A bar chart of toolkit vs bare steps/s per env, the ratio written above each pair."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     ids = list(results)
     x = np.arange(len(ids))
     label = {"toolkit": "toolkit (wrappers.make)", "library": "library step + render", "bare": "mj_step + render"}
-    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
+    fig, ax = subplots(figsize=(5, 3.2), dpi=120)
     bars = ((-0.27, "toolkit", "tab:blue"), (0, "library", "tab:olive"), (0.27, "bare", "tab:gray"))
     for offset, name, color in bars:
         rounds = [results[i]["rounds"][f"{name}_steps_per_s"] for i in ids]
@@ -217,9 +212,7 @@ def plot(results: dict, path: Path) -> None:
     ax.set_ylim(0, ax.get_ylim()[1] * 1.15)
     ax.legend(frameon=False, fontsize=8)
     ax.set_title("Pixel env throughput: toolkit vs bare MuJoCo loop", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    write_png(fig, path)
 
 
 def main() -> None:

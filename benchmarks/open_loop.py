@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from benchmarks.common import command_line, git_commit, machine_info, write_json
+from benchmarks.common import command_line, git_commit, machine_info, subplots, write_json, write_png
 from vmbrl3_sb3.agent.world_model import TaskAgnosticModel
 from vmbrl3_sb3.app.aggregate import bootstrap_band
 from vmbrl3_sb3.common.checkpoint import load_pretrained
@@ -110,17 +110,12 @@ CURVES = {"mean": "predictive mean", "mode": "prior's mode", "copy_last": "copy 
 def plot(report: dict[str, Any], path: Path) -> None:
     """One panel per group of ``report["results"]`` (the JSON this benchmark writes): each error (log scale) against the
     predicted step, titled with the paired difference predictive mean - copy last and its interval over videos."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     groups = [g for g, r in report["results"].items() if "per_step" in r]
     if not groups:
         raise ValueError("the report has no per_step curves to plot (written before they were recorded)")
     cols = min(3, len(groups))
     rows = -(-len(groups) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 3.2 * rows), dpi=110, squeeze=False)
+    fig, axes = subplots(rows, cols, figsize=(4.4 * cols, 3.2 * rows), dpi=110, squeeze=False)
     for ax in axes.flat[len(groups):]:
         ax.axis("off")
     for ax, group in zip(axes.flat, groups, strict=False):
@@ -140,9 +135,7 @@ def plot(report: dict[str, Any], path: Path) -> None:
         ax.tick_params(labelsize=7)
     axes.flat[0].legend(fontsize=6, frameon=False)
     fig.suptitle(f"open-loop errors: {report.get('checkpoint', '')}", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    write_png(fig, path)
 
 
 def main() -> None:

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import StealMeter, command_line, machine_info, write_json
+from benchmarks.common import StealMeter, command_line, machine_info, subplots, write_json, write_png
 from benchmarks.memory import minute_extremes, pooled_slope, slope_mib_per_h, tree_memory
 from benchmarks.run_checks import (
     check_files,
@@ -379,12 +379,9 @@ def plot(report: dict[str, Any], path: Path) -> None:
     """RSS and step over time, one colour per segment, kills marked, the full-buffer part shaded."""
     import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     samples, memory = report["samples"], report["memory"]
-    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(7, 5), dpi=120, sharex=True, height_ratios=(3, 1.4))
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    fig, (ax, ax2) = subplots(2, 1, figsize=(7, 5), dpi=120, sharex=True, height_ratios=(3, 1.4))
+    colors = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
     for seg in memory["segments"]:
         own = [s for s in samples if s["segment"] == seg["segment"]]
         if not own:
@@ -411,9 +408,7 @@ def plot(report: dict[str, Any], path: Path) -> None:
                  f"{'n/a' if slope is None else f'{slope:+.1f} MiB/h'}; shaded: buffer full (slope per segment)",
                  fontsize=8)
     ax.legend(frameon=False, fontsize=7, ncol=3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    write_png(fig, path)
 
 
 def main() -> int:

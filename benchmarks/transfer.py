@@ -45,7 +45,7 @@ import numpy as np
 import torch
 
 import wrappers
-from benchmarks.common import StealMeter, command_line, machine_info, write_json
+from benchmarks.common import StealMeter, command_line, machine_info, subplots, write_json, write_png
 from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.agent.buffers import SequenceBatch, SequenceReplayBuffer
 from vmbrl3_sb3.agent.world_model import VARIANTS
@@ -224,13 +224,8 @@ def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 def plot(summary: dict[str, Any], path: Path) -> None:
     """One column per task, one row per metric; a line per (encoder, variant), mean +- std over seeds."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     tasks = list(summary)
-    fig, axes = plt.subplots(len(METRICS), len(tasks), figsize=(4.2 * len(tasks), 2.8 * len(METRICS)), dpi=110,
+    fig, axes = subplots(len(METRICS), len(tasks), figsize=(4.2 * len(tasks), 2.8 * len(METRICS)), dpi=110,
                              squeeze=False)
     for col, task in enumerate(tasks):
         for row, metric in enumerate(METRICS):
@@ -252,9 +247,7 @@ def plot(summary: dict[str, Any], path: Path) -> None:
             ax.set_xlabel("world-model updates K", fontsize=8)
             ax.set_yscale("log")
             ax.legend(fontsize=7, frameon=False)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    write_png(fig, path)
 
 
 DEFAULT_PRETRAINED = ("conv_mae=metaworld-small", "mae=metaworld-small-mae", "cnn=metaworld-small-cnn")
