@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import command_line, git_commit, machine_info, subplots, write_json, write_png
+from benchmarks.common import command_line, git_commit, machine_info, subplots, write_json
 from benchmarks.memory import rss_bytes
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -60,6 +60,8 @@ def _in_fresh_process(n: int, np_zeros: bool, written: int) -> list[dict[str, fl
 
 def plot(agents: dict[str, list[dict[str, float]]], path: Path) -> None:
     """Seconds to make each agent and the RSS after it, per layout."""
+    from vmbrl3_sb3.app.plotting import save_figure
+
     fig, (left, right) = subplots(1, 2, figsize=(7, 3), dpi=120)
     for name, rows in agents.items():
         n = range(1, len(rows) + 1)
@@ -69,7 +71,7 @@ def plot(agents: dict[str, list[dict[str, float]]], path: Path) -> None:
     right.set(xlabel="agent made in the process", ylabel="process RSS after it (GiB)")
     left.legend(frameon=False, fontsize=8)
     fig.suptitle("Agents one after another in one process (default replay buffer)", fontsize=9)
-    write_png(fig, path)
+    save_figure(fig, path)
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

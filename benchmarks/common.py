@@ -1,4 +1,4 @@
-"""Shared by the benchmarks: what machine ran them, how much CPU the host stole, atomic JSON and PNG output."""
+"""Shared by the benchmarks: what machine ran them, how much CPU the host stole, atomic JSON, figures without pyplot."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import psutil
 
-from vmbrl3_sb3.common.io import atomic_write, atomic_write_bytes
+from vmbrl3_sb3.common.io import atomic_write
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -164,22 +164,10 @@ def write_json(path: str | os.PathLike, data: Any) -> Path:
 
 def subplots(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float], dpi: float = 110,
              **kwargs: Any) -> tuple[Figure, Any]:
-    """``plt.subplots`` without pyplot: a figure of no GUI backend and no global figure list, so a benchmark
-    needs no ``matplotlib.use("Agg")`` and nothing to close; ``kwargs`` go to ``Figure.subplots``."""
+    """``plt.subplots`` without pyplot: a figure laid out tight when drawn, of no GUI backend and no global figure
+    list, so a benchmark needs no ``matplotlib.use("Agg")`` and nothing to close (write it with
+    ``vmbrl3_sb3.app.plotting.save_figure``); ``kwargs`` go to ``Figure.subplots``."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=figsize, dpi=dpi)
+    fig = Figure(figsize=figsize, dpi=dpi, layout="tight")
     return fig, fig.subplots(nrows, ncols, **kwargs)
-
-
-def write_png(fig: Figure, path: str | os.PathLike) -> Path:
-    """``fig`` laid out tight and written as PNG to ``path`` atomically (a reader sees the old or the new image).
-
-    :return: The path written.
-    """
-    import io
-
-    fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png")
-    return atomic_write_bytes(path, buffer.getvalue())

@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 from dm_control import suite
 
-from benchmarks.common import StealMeter, command_line, machine_info, subplots, write_json, write_png
+from benchmarks.common import StealMeter, command_line, machine_info, subplots, write_json
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -191,6 +191,8 @@ def measure(env_id: str, rounds: int, steps: int) -> dict:
 
 def plot(results: dict, path: Path) -> None:
     """A bar chart of toolkit vs bare steps/s per env, the ratio written above each pair."""
+    from vmbrl3_sb3.app.plotting import save_figure
+
     ids = list(results)
     x = np.arange(len(ids))
     label = {"toolkit": "toolkit (wrappers.make)", "library": "library step + render", "bare": "mj_step + render"}
@@ -212,7 +214,7 @@ def plot(results: dict, path: Path) -> None:
     ax.set_ylim(0, ax.get_ylim()[1] * 1.15)
     ax.legend(frameon=False, fontsize=8)
     ax.set_title("Pixel env throughput: toolkit vs bare MuJoCo loop", fontsize=9)
-    write_png(fig, path)
+    save_figure(fig, path)
 
 
 def main() -> None:

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from benchmarks.common import command_line, git_commit, machine_info, subplots, write_json, write_png
+from benchmarks.common import command_line, git_commit, machine_info, subplots, write_json
 from vmbrl3_sb3.agent.world_model import TaskAgnosticModel
 from vmbrl3_sb3.app.aggregate import bootstrap_band
 from vmbrl3_sb3.common.checkpoint import load_pretrained
@@ -110,6 +110,8 @@ CURVES = {"mean": "predictive mean", "mode": "prior's mode", "copy_last": "copy 
 def plot(report: dict[str, Any], path: Path) -> None:
     """One panel per group of ``report["results"]`` (the JSON this benchmark writes): each error (log scale) against the
     predicted step, titled with the paired difference predictive mean - copy last and its interval over videos."""
+    from vmbrl3_sb3.app.plotting import save_figure
+
     groups = [g for g, r in report["results"].items() if "per_step" in r]
     if not groups:
         raise ValueError("the report has no per_step curves to plot (written before they were recorded)")
@@ -135,7 +137,7 @@ def plot(report: dict[str, Any], path: Path) -> None:
         ax.tick_params(labelsize=7)
     axes.flat[0].legend(fontsize=6, frameon=False)
     fig.suptitle(f"open-loop errors: {report.get('checkpoint', '')}", fontsize=9)
-    write_png(fig, path)
+    save_figure(fig, path)
 
 
 def main() -> None:

@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 import wrappers
-from benchmarks.common import StealMeter, command_line, git_commit, machine_info, subplots, write_json, write_png
+from benchmarks.common import StealMeter, command_line, git_commit, machine_info, subplots, write_json
 from benchmarks.transfer import collect, episodes, evaluate, fill, fine_tune, held_out_windows
 from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.common.io import atomic_write_bytes
@@ -252,6 +252,8 @@ def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:
 def plot(summary: dict[str, Any], path: Path) -> None:
     """Per task, the last K's held-out R^2 of each state part from each representation, a bar per setting
     (mean +- std over seeds), and the reward error and token drift."""
+    from vmbrl3_sb3.app.plotting import save_figure
+
     tasks = list(summary)
     parts = sorted({k.split("_")[1] for t in tasks for s in summary[t].values() for k in s["curve"][-1]
                     if k.startswith("r2_") and not k.endswith("_std")})
@@ -283,7 +285,7 @@ def plot(summary: dict[str, Any], path: Path) -> None:
         ax.set_xticks(range(len(settings)), settings, rotation=30, ha="right", fontsize=7)
         ax.set_title(f"{task}: open-loop reward error, token drift", fontsize=9)
         ax.legend(fontsize=7, frameon=False)
-    write_png(fig, path)
+    save_figure(fig, path)
 
 
 def _checkpoints(items: list[str]) -> dict[str, str]:

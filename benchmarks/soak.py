@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import StealMeter, command_line, machine_info, subplots, write_json, write_png
+from benchmarks.common import StealMeter, command_line, machine_info, subplots, write_json
 from benchmarks.memory import minute_extremes, pooled_slope, slope_mib_per_h, tree_memory
 from benchmarks.run_checks import (
     check_files,
@@ -379,6 +379,8 @@ def plot(report: dict[str, Any], path: Path) -> None:
     """RSS and step over time, one colour per segment, kills marked, the full-buffer part shaded."""
     import matplotlib
 
+    from vmbrl3_sb3.app.plotting import save_figure
+
     samples, memory = report["samples"], report["memory"]
     fig, (ax, ax2) = subplots(2, 1, figsize=(7, 5), dpi=120, sharex=True, height_ratios=(3, 1.4))
     colors = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
@@ -408,7 +410,7 @@ def plot(report: dict[str, Any], path: Path) -> None:
                  f"{'n/a' if slope is None else f'{slope:+.1f} MiB/h'}; shaded: buffer full (slope per segment)",
                  fontsize=8)
     ax.legend(frameon=False, fontsize=7, ncol=3)
-    write_png(fig, path)
+    save_figure(fig, path)
 
 
 def main() -> int:

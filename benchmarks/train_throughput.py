@@ -45,7 +45,7 @@ from gymnasium import spaces  # noqa: E402
 from torch.profiler import ProfilerActivity, profile  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
-from benchmarks.common import StealMeter, command_line, git_commit, machine_info, subplots, write_json, write_png  # noqa: E402
+from benchmarks.common import StealMeter, command_line, git_commit, machine_info, subplots, write_json  # noqa: E402
 from vmbrl3_sb3 import VMBRL3, presets  # noqa: E402
 
 PARTS = ("sample", "encoder_update", "features", "world_model_update", "task_agnostic", "task_conditional_scan",
@@ -410,6 +410,8 @@ def memory_probe(size: str, frames: int) -> dict:
 
 
 def plot(results: list[dict], path: Path) -> None:
+    from vmbrl3_sb3.app.plotting import save_figure
+
     fig, axes = subplots(1, len(results), figsize=(4.5 * len(results), 3.6), squeeze=False)
     for ax, res in zip(axes[0], results, strict=True):
         parts = ["encoder_update", "features", "world_model_update", "behavior_update"]
@@ -418,7 +420,7 @@ def plot(results: list[dict], path: Path) -> None:
                      f"eff {res['flop_efficiency']:.2f}", fontsize=9)
         ax.set_ylabel("seconds")
         ax.tick_params(axis="x", rotation=30, labelsize=7)
-    write_png(fig, path)
+    save_figure(fig, path)
 
 
 def main() -> None:

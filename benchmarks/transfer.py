@@ -45,7 +45,7 @@ import numpy as np
 import torch
 
 import wrappers
-from benchmarks.common import StealMeter, command_line, machine_info, subplots, write_json, write_png
+from benchmarks.common import StealMeter, command_line, machine_info, subplots, write_json
 from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.agent.buffers import SequenceBatch, SequenceReplayBuffer
 from vmbrl3_sb3.agent.world_model import VARIANTS
@@ -224,6 +224,8 @@ def summarize(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 def plot(summary: dict[str, Any], path: Path) -> None:
     """One column per task, one row per metric; a line per (encoder, variant), mean +- std over seeds."""
+    from vmbrl3_sb3.app.plotting import save_figure
+
     tasks = list(summary)
     fig, axes = subplots(len(METRICS), len(tasks), figsize=(4.2 * len(tasks), 2.8 * len(METRICS)), dpi=110,
                              squeeze=False)
@@ -247,7 +249,7 @@ def plot(summary: dict[str, Any], path: Path) -> None:
             ax.set_xlabel("world-model updates K", fontsize=8)
             ax.set_yscale("log")
             ax.legend(fontsize=7, frameon=False)
-    write_png(fig, path)
+    save_figure(fig, path)
 
 
 DEFAULT_PRETRAINED = ("conv_mae=metaworld-small", "mae=metaworld-small-mae", "cnn=metaworld-small-cnn")

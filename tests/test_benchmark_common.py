@@ -5,17 +5,18 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from benchmarks.common import subplots, write_json, write_png
+from benchmarks.common import subplots, write_json
+from vmbrl3_sb3.app.plotting import save_figure
 
 
-def test_a_benchmark_figure_needs_no_pyplot_and_is_written_whole(tmp_path):
+def test_a_benchmark_figure_needs_no_pyplot_and_is_written_whole_at_its_dpi(tmp_path):
     fig, axes = subplots(1, 2, figsize=(4.0, 2.0), dpi=50, squeeze=False)
     assert axes.shape == (1, 2)
     axes[0, 0].plot([0, 1], [1, 0])
     out = tmp_path / "missing" / "fig.png"
-    assert write_png(fig, out) == out
+    assert save_figure(fig, out) == out
     assert matplotlib.image.imread(out).shape == (100, 200, 4)
-    write_png(fig, out)  # replaces the image, leaves no temporary file beside it
+    save_figure(fig, out)  # replaces the image, leaves no temporary file beside it
     assert [p.name for p in out.parent.iterdir()] == ["fig.png"]
     assert "matplotlib.pyplot" not in sys.modules or not sys.modules["matplotlib.pyplot"].get_fignums()
 

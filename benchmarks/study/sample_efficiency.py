@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import io
 import os
 import re
 import shlex
@@ -67,7 +66,7 @@ from benchmarks.study.runner import (
     steps_done,
 )
 from benchmarks.study.summary import TARGET_VARIANT, summarize_tasks, summary_line
-from vmbrl3_sb3.app.plotting import Curve, figure, load_curve
+from vmbrl3_sb3.app.plotting import Curve, figure, load_curve, save_figure
 from vmbrl3_sb3.app.run import Run
 from vmbrl3_sb3.app.run_folder import run_name
 
@@ -235,8 +234,6 @@ def write_png(curves: list[Curve], tasks: dict[str, dict[str, Any]], path: Path,
               returns: Sequence[Curve] = (), target: str = TARGET_VARIANT) -> Path | None:
     """The curves (plotting.figure), then the ``returns`` in panels of their own, with each panel's target as a
     dashed line; None without curves."""
-    from vmbrl3_sb3.common.io import atomic_write_bytes
-
     if not curves:
         return None
     fig = figure([*curves, *_return_panels(list(returns))])
@@ -247,9 +244,7 @@ def write_png(curves: list[Curve], tasks: dict[str, dict[str, Any]], path: Path,
             continue
         ax.axhline(task["target"]["score"], color="0.4", linestyle="--", linewidth=1, label=f"target: {target} final")
         ax.legend(loc="best", fontsize="small")
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png")
-    return atomic_write_bytes(path, buffer.getvalue())
+    return save_figure(fig, path)
 
 
 def aggregate(args: argparse.Namespace,

@@ -207,16 +207,18 @@ def find_runs(paths: Sequence[str | Path]) -> list[Path]:
     return runs
 
 
-def _image_bytes(fig: Figure, out: Path) -> bytes:
-    """The figure in the format of ``out``'s suffix (png, pdf, svg, ...)."""
+def save_figure(fig: Figure, out: str | Path) -> Path:
+    """Write ``fig`` at its own dpi atomically to ``out``, in the format of its suffix (png, pdf, svg, ...); a
+    suffix matplotlib does not write is a ValueError that lists those it does. Returns the path."""
+    out = Path(out)
     kind = out.suffix.lower().lstrip(".")
     supported = fig.canvas.get_supported_filetypes()
     if kind not in supported:
         raise ValueError(f"--out {out}: {kind or 'no suffix'} is not an image format matplotlib writes; "
                          f"end it in one of {', '.join('.' + k for k in sorted(supported))}")
     buffer = io.BytesIO()
-    fig.savefig(buffer, format=kind, dpi=DPI)
-    return buffer.getvalue()
+    fig.savefig(buffer, format=kind)
+    return atomic_write_bytes(out, buffer.getvalue())
 
 
 def plot_runs(run_dirs: Sequence[str | Path], out: str | Path, table: bool = False,
@@ -227,11 +229,11 @@ def plot_runs(run_dirs: Sequence[str | Path], out: str | Path, table: bool = Fal
         raise ValueError("vmbrl3 plot needs at least one run folder")
     out = Path(out)
     curves = [load_curve(d) for d in find_runs(run_dirs)]
-    written = {"curves": atomic_write_bytes(out, _image_bytes(figure(curves), out))}
+    written = {"curves": save_figure(figure(curves), out)}
     print(f"curves of {len(curves)} run(s): {out}")
     if profile:
         path = out.with_name(f"{out.stem}_profile{out.suffix}")
-        written["profile"] = atomic_write_bytes(path, _image_bytes(profile_figure(curves), path))
+        written["profile"] = save_figure(profile_figure(curves), path)
         print(f"performance profile: {path}")
     if table:
         text = score_table(curves)
