@@ -217,7 +217,7 @@ def save_figure(fig: Figure, out: str | Path) -> Path:
         raise ValueError(f"--out {out}: {kind or 'no suffix'} is not an image format matplotlib writes; "
                          f"end it in one of {', '.join('.' + k for k in sorted(supported))}")
     buffer = io.BytesIO()
-    fig.savefig(buffer, format=kind)
+    fig.savefig(buffer, format=kind, dpi="figure")  # its own dpi, whatever matplotlibrc says of savefig.dpi
     return atomic_write_bytes(out, buffer.getvalue())
 
 
