@@ -1,5 +1,6 @@
-"""Keep a study's curves where git keeps them: each run's config, evaluations and progress, its subprocess log and
-the ledger, copied from a runs dir (which holds gigabytes of checkpoints and replay) into a small folder.
+"""Keep a study's curves where git keeps them: each run's config, evaluations, progress and representation
+diagnostics, its subprocess log and the ledger, copied from a runs dir (which holds gigabytes of checkpoints and
+replay) into a small folder.
 
 A study runs for days on a machine that may be replaced; this is what its report is rebuilt from and what a
 reader checks it against. Copies are atomic, a run at a time; rerun it as the runs go on (it overwrites).
@@ -14,9 +15,11 @@ import sys
 from pathlib import Path
 
 from benchmarks.study.runner import LEDGER, LOGS
+from benchmarks.study.summary import REPRESENTATION_FILE
 from vmbrl3_sb3.common.io import atomic_write_bytes
 
-RUN_FILES = ("config.yml", "evaluations.npz", "progress.csv")  # what the curves and the diagnostics are read from
+#: What the curves and the diagnostics are read from.
+RUN_FILES = ("config.yml", "evaluations.npz", "progress.csv", REPRESENTATION_FILE)
 RUN_LOG = "train.log"  # the run's subprocess log (RUNS_DIR/logs/<run>.log), beside its files
 
 

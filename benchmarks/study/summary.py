@@ -7,6 +7,7 @@ summary. The study (:mod:`benchmarks.study.sample_efficiency`) loads the curves 
 from __future__ import annotations
 
 import csv
+import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,10 @@ TARGET_VARIANT = "scratch"
 # (each variant predicts its own encoder's tokens), so it is left out.
 TRAIN_KEYS = ("train/reward_loss", "train/kl", "train/actor_entropy", "train/value_mean", "train/imagined_reward_mean",
               "train/n_updates")
+#: What became of a run's pre-trained representation (:mod:`benchmarks.study.representation` writes it into the
+#: run folder): these of its values are read into ``final_train`` beside the logged metrics.
+REPRESENTATION_FILE = "representation.json"
+REPRESENTATION_KEYS = ("token_drift", "task_agnostic_r2_pretrained", "task_agnostic_r2")
 
 
 def frames_to_target(frames: np.ndarray, mean: np.ndarray, target: float) -> float | None:
@@ -46,11 +51,24 @@ def last_logged(run_dir: Path, keys: Sequence[str] = TRAIN_KEYS) -> dict[str, fl
     return last
 
 
+def representation(run_dir: Path) -> dict[str, float]:
+    """The :data:`REPRESENTATION_KEYS` values the run's :data:`REPRESENTATION_FILE` holds (none: not measured, or
+    no pre-trained checkpoint; a key it holds as null is left out)."""
+    try:
+        record = json.loads((Path(run_dir) / REPRESENTATION_FILE).read_text())
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(record, dict):
+        return {}
+    return {k: float(record[k]) for k in REPRESENTATION_KEYS if isinstance(record.get(k), (int, float))}
+
+
 def _train_means(runs: list[Curve]) -> dict[str, float]:
-    """The mean over seeds of each :data:`TRAIN_KEYS` value at the end of the runs that logged it."""
+    """The mean over seeds of each :data:`TRAIN_KEYS` value at the end of the runs that logged it, and of each
+    :data:`REPRESENTATION_KEYS` value of the runs it was measured for."""
     values: dict[str, list[float]] = {}
     for curve in runs:
-        for key, value in last_logged(curve.run_dir).items():
+        for key, value in {**last_logged(curve.run_dir), **representation(curve.run_dir)}.items():
             values.setdefault(key, []).append(value)
     return {key.removeprefix("train/"): float(np.mean(v)) for key, v in values.items()}
 

@@ -1,0 +1,203 @@
+"""What became of a study run's pre-trained representation: how far its tokens drifted, how well the task-agnostic
+model fits the run's own frames at the start and at the end.
+
+Diagnostics the study reports where a goal is missed, for each run that started from a pre-trained checkpoint
+(``vmbrl3``, ``naive_finetune``; ``scratch`` has none), on the frames the run trained on (its replay), with the
+run's model (its final model when complete, else its newest checkpoint) and the checkpoint it started from (the
+path and sha256 its ``config.yml`` recorded, else the zoo name there, verified by the same sha256):
+
+- ``token_drift``: ||tokens - tokens_0|| / ||tokens_0|| over ``--frames`` frames taken evenly over the replay, the
+  run's MAE against the checkpoint's (the probe's measure, :mod:`benchmarks.probe`): a fine-tune that moves the
+  tokens far may have lost what pre-training learned.
+- ``task_agnostic_r2_pretrained``: the R^2 of the checkpoint's task-agnostic model's reconstruction of its own
+  MAE's tokens (the posterior's representation prediction, filtered over windows of the replay), against each
+  token's mean over the frames: what pre-training's model knows of this task's frames (1: all of it; 0 or below:
+  no more than a constant frame).
+- ``task_agnostic_r2``: the same with the run's MAE and the run's task-agnostic model (frozen by default, so
+  fitting tokens that moved): what the stack's lower model makes of the tokens it is fed at the end. Stacked
+  runs (``vmbrl3``) only.
+
+It writes ``representation.json`` into the run folder; the study's report reads it into each arm's
+``final_train`` and :mod:`benchmarks.study.save_runs` keeps it. It needs the run's checkpoint and replay, so it
+runs on the machine that holds them; rerun it as the runs go on (it overwrites), before ``save_runs``::
+
+    OMP_NUM_THREADS=1 python -m benchmarks.study.representation --runs-dir runs/study100k
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+
+from benchmarks.common import git_commit, write_json
+from benchmarks.study.summary import REPRESENTATION_FILE
+from vmbrl3_sb3 import VMBRL3
+from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer
+from vmbrl3_sb3.agent.world_model import TaskAgnosticModel
+from vmbrl3_sb3.app.resume import FINAL_MODEL, latest_checkpoint
+from vmbrl3_sb3.common.checkpoint import load_pretrained
+from vmbrl3_sb3.common.presets import get_preset
+from vmbrl3_sb3.common.zoo import resolve_pretrained, sha256_of
+
+FRAMES = 512  # frames of the token drift: enough for 3 digits, a few seconds of the small MAE
+WINDOWS, WINDOW_LENGTH = 64, 50  # the task-agnostic fit: 16 windows of 20 frames gave 0.13 and 0.50 in two halves
+
+
+def starting_checkpoint(config: dict[str, Any], run_dir: Path) -> Path:
+    """The pre-trained checkpoint a run started from: the file its config recorded, else its zoo name's file,
+    either only with the recorded sha256."""
+    recorded = config["pretrained"]
+    path, name, sha256 = Path(recorded["path"]), str(recorded["name"]), recorded["sha256"]
+    if path.is_file() and sha256_of(path) == sha256:
+        return path
+    try:
+        found = resolve_pretrained(name)
+    except (FileNotFoundError, ValueError):
+        found = None
+    if found is not None and sha256_of(found) == sha256:
+        return found
+    raise FileNotFoundError(f"{run_dir.name} started from {name!r} (sha256 {sha256[:12]}...), which is neither at "
+                            f"{path} nor by that name in the zoo with that digest: put that file back at {path}")
+
+
+def _chronological(buffer: SequenceReplayBuffer, env: int) -> np.ndarray:
+    """Slots of ``env``'s stored frames, oldest first."""
+    count = int(buffer._counts[env])
+    return (buffer._written[env] - count + np.arange(count)) % buffer.buffer_size
+
+
+def replay_frames(buffer: SequenceReplayBuffer, count: int) -> np.ndarray:
+    """``count`` frames (N, C, H, W) uint8 taken evenly over every frame the buffer holds."""
+    stored = np.concatenate([buffer.observations[env, _chronological(buffer, env)] for env in range(buffer.n_envs)])
+    if not len(stored):
+        raise ValueError("the replay holds no frames")
+    return stored[np.linspace(0, len(stored) - 1, min(count, len(stored))).round().astype(np.int64)]
+
+
+def replay_windows(buffer: SequenceReplayBuffer, count: int = WINDOWS, length: int = WINDOW_LENGTH) -> np.ndarray:
+    """Up to ``count`` windows (B, T, C, H, W) uint8 of ``length`` consecutive frames of one episode each, their
+    starts spread evenly over env 0's replay."""
+    slots = _chronological(buffer, 0)
+    episodes = buffer.episode_ids[0, slots]
+    starts = np.nonzero(episodes[: len(slots) - length + 1] == episodes[length - 1:])[0]
+    if not len(starts):
+        raise ValueError(f"the replay holds no episode of {length} frames")
+    chosen = np.unique(starts[np.linspace(0, len(starts) - 1, count).round().astype(np.int64)])
+    return np.stack([buffer.observations[0, slots[s:s + length]] for s in chosen])
+
+
+@torch.no_grad()
+def tokens_of(encoder: torch.nn.Module, frames: np.ndarray) -> torch.Tensor:
+    """The encoder's unmasked tokens of uint8 frames (..., C, H, W): (..., L, D) float32, in eval mode."""
+    was_training = encoder.training
+    encoder.eval()
+    try:
+        return encoder.features(torch.as_tensor(frames)).float()
+    finally:
+        encoder.train(was_training)
+
+
+def relative_drift(tokens: torch.Tensor, tokens_0: torch.Tensor) -> float:
+    """||tokens - tokens_0|| / ||tokens_0|| over every element."""
+    return float(torch.linalg.vector_norm((tokens - tokens_0).double()) / torch.linalg.vector_norm(tokens_0.double()))
+
+
+@torch.no_grad()
+def task_agnostic_r2(model: TaskAgnosticModel, tokens: torch.Tensor) -> float:
+    """R^2 of the model's filtered reconstruction of ``tokens`` (B, T, L, D) against each token element's mean over
+    the B * T frames: 1 - mean squared error / mean variance. The posterior's samples are drawn from a fixed seed
+    (the global generator is left as it was), so the same run gives the same figure."""
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.random.fork_rng():
+            torch.manual_seed(0)
+            states, _, _, _ = model.observe(tokens)
+        error = (model.representation(states.feat()) - tokens).double().pow(2).mean()
+    finally:
+        model.train(was_training)
+    variance = (tokens - tokens.mean((0, 1), keepdim=True)).double().pow(2).mean()
+    return float(1.0 - error / variance)
+
+
+def representation_record(run_dir: Path, frames: int = FRAMES) -> dict[str, Any] | None:
+    """The run's record (see the module's text), or None for a run without a pre-trained checkpoint."""
+    config = yaml.safe_load((run_dir / "config.yml").read_text())
+    if not config.get("pretrained"):
+        return None
+    checkpoint = latest_checkpoint(run_dir)
+    if checkpoint is None:
+        raise FileNotFoundError(f"{run_dir.name} has no complete checkpoint yet (its replay holds the frames)")
+    complete = (run_dir / FINAL_MODEL).is_file()
+    model_path = run_dir / FINAL_MODEL if complete else checkpoint / "model.zip"
+    start = time.perf_counter()
+    model = VMBRL3.load(model_path, device="cpu")
+    encoder = model.policy.encoder
+    started_from = starting_checkpoint(config, run_dir)
+    pretrained = load_pretrained(started_from)
+    encoder_0 = copy.deepcopy(encoder)
+    task_agnostic_0 = TaskAgnosticModel(encoder.num_tokens, encoder.token_dim, get_preset(model.size))
+    try:
+        encoder_0.load_state_dict(pretrained.encoder)
+        task_agnostic_0.load_state_dict(pretrained.task_agnostic)
+    except RuntimeError as err:
+        raise ValueError(f"{started_from} does not fit {run_dir.name}'s model: {err}") from err
+    buffer = SequenceReplayBuffer.load(checkpoint / "replay.npz", device="cpu")
+    sample, windows = replay_frames(buffer, frames), replay_windows(buffer)
+    task_agnostic = model.policy.world_model.task_agnostic
+    return {
+        "run": run_dir.name,
+        "token_drift": relative_drift(tokens_of(encoder, sample), tokens_of(encoder_0, sample)),
+        "task_agnostic_r2_pretrained": task_agnostic_r2(task_agnostic_0, tokens_of(encoder_0, windows)),
+        "task_agnostic_r2": None if task_agnostic is None else task_agnostic_r2(task_agnostic, tokens_of(encoder,
+                                                                                                        windows)),
+        "num_timesteps": int(model.num_timesteps),
+        "complete": complete,
+        "model": str(model_path.relative_to(run_dir)),
+        "frames_from": str((checkpoint / "replay.npz").relative_to(run_dir)),
+        "frames": len(sample),
+        "windows": list(windows.shape[:2]),
+        "pretrained": {"name": config["pretrained"]["name"], "sha256": config["pretrained"]["sha256"]},
+        "commit": git_commit(),
+        "seconds": round(time.perf_counter() - start, 1),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs-dir", type=Path, required=True, help="the study's --runs-dir")
+    parser.add_argument("--frames", type=int, default=FRAMES, help=f"frames of the token drift (default {FRAMES})")
+    args = parser.parse_args(argv)
+    if not args.runs_dir.is_dir():
+        parser.error(f"--runs-dir {args.runs_dir} is not a folder: pass the study's --runs-dir")
+    if args.frames < 1:
+        parser.error(f"--frames {args.frames}: give at least 1")
+    failed = 0
+    for run_dir in sorted(p for p in args.runs_dir.iterdir() if (p / "config.yml").is_file()):
+        try:
+            record = representation_record(run_dir, args.frames)
+        except (OSError, ValueError, KeyError) as err:
+            print(f"{run_dir.name}: {err}", file=sys.stderr)
+            failed += 1
+            continue
+        if record is None:
+            print(f"{run_dir.name}: no pre-trained checkpoint, nothing to compare")
+            continue
+        write_json(run_dir / REPRESENTATION_FILE, record)
+        r2 = record["task_agnostic_r2"]
+        print(f"{run_dir.name} at step {record['num_timesteps']} ({record['model']}): token drift "
+              f"{record['token_drift']:.4f}, task-agnostic R^2 {record['task_agnostic_r2_pretrained']:.3f} at the "
+              f"start" + ("" if r2 is None else f", {r2:.3f} now") + f" ({record['seconds']} s)", flush=True)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

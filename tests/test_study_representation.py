@@ -1,0 +1,89 @@
+"""benchmarks.study.representation: each pre-trained run's token drift and task-agnostic fit against the checkpoint
+it started from, in its folder and in the study's report (and kept by save_runs); none for scratch; a missing
+starting checkpoint named."""
+
+import copy
+import json
+import shutil
+
+import numpy as np
+import pytest
+import yaml
+from study_runs import DOT, ROOT, TINY
+
+from benchmarks.study.representation import main as representation_main
+from benchmarks.study.representation import replay_frames, tokens_of
+from benchmarks.study.sample_efficiency import main as study_main
+from benchmarks.study.save_runs import main as save_main
+from vmbrl3_sb3 import VMBRL3
+from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer
+from vmbrl3_sb3.common.checkpoint import load_pretrained
+
+pytestmark = pytest.mark.slow  # a benchmark
+
+RUN = "tests.envs-DotEnv_{}_s0"
+
+
+def test_each_pretrained_runs_representation_reaches_the_report(tmp_path, tiny_checkpoint, monkeypatch, capsys):
+    monkeypatch.chdir(ROOT)  # tests.envs:DotEnv imports from the repository root
+    runs, out = tmp_path / "runs", tmp_path / "se.json"
+    argv = ["--tasks", DOT, "--arms", "tuned=vmbrl3", "fixed=vmbrl3:finetune_encoder=false", "scratch=scratch",
+            "--seeds", "0", "--steps", "200", "--eval-freq", "100", "--eval-episodes", "1",
+            "--pretrained", str(tiny_checkpoint), "--runs-dir", str(runs), "--out", str(out), *TINY]
+    assert study_main(argv) == 0
+    assert json.loads(out.read_text())["status"]["study_complete"]
+
+    assert representation_main(["--runs-dir", str(runs)]) == 0
+    printed = capsys.readouterr().out
+    assert f"{RUN.format('scratch')}: no pre-trained checkpoint, nothing to compare" in printed
+    assert not (runs / RUN.format("scratch") / "representation.json").exists()
+    tuned, fixed = (json.loads((runs / RUN.format(arm) / "representation.json").read_text())
+                    for arm in ("tuned", "fixed"))
+    # The encoder held fixed and the task-agnostic model frozen: the tokens and the fit are the checkpoint's.
+    assert fixed["token_drift"] == 0.0 and fixed["task_agnostic_r2"] == fixed["task_agnostic_r2_pretrained"]
+    assert tuned["task_agnostic_r2"] != tuned["task_agnostic_r2_pretrained"]  # its tokens moved under the model
+    assert tuned["windows"][1] == 50 and 1 < tuned["windows"][0] <= 64  # windows inside its 4 short episodes
+    assert tuned["complete"] and tuned["model"] == "final_model.zip" and tuned["num_timesteps"] == 200
+
+    # The same number by hand: the final model's tokens of the replay's frames against the checkpoint's encoder's.
+    run_dir = runs / RUN.format("tuned")
+    model = VMBRL3.load(run_dir / "final_model.zip", device="cpu")
+    frames = replay_frames(SequenceReplayBuffer.load(run_dir / tuned["frames_from"], device="cpu"), 512)
+    assert len(frames) == tuned["frames"] > 100 and frames.dtype == np.uint8
+    reference = copy.deepcopy(model.policy.encoder)
+    reference.load_state_dict(load_pretrained(tiny_checkpoint).encoder)
+    tokens, tokens_0 = tokens_of(model.policy.encoder, frames).numpy(), tokens_of(reference, frames).numpy()
+    assert tuned["token_drift"] == pytest.approx(np.linalg.norm(tokens - tokens_0) / np.linalg.norm(tokens_0),
+                                                 rel=1e-5)
+    assert tuned["token_drift"] > 1e-4  # the fine-tuned encoder moved
+
+    assert study_main([*argv, "--aggregate-only"]) == 0
+    variants = json.loads(out.read_text())["tasks"][DOT]["variants"]
+    for arm, record in (("tuned", tuned), ("fixed", fixed)):
+        for key in ("token_drift", "task_agnostic_r2_pretrained", "task_agnostic_r2"):
+            assert variants[arm]["final_train"][key] == pytest.approx(record[key]), (arm, key)
+    assert not {"token_drift", "task_agnostic_r2"} & set(variants["scratch"]["final_train"])
+    assert "reward_loss" in variants["tuned"]["final_train"]  # beside the logged metrics
+
+    saved = tmp_path / "saved"
+    assert save_main(["--runs-dir", str(runs), "--to", str(saved)]) == 0
+    kept = saved / RUN.format("tuned") / "representation.json"
+    assert kept.read_bytes() == (run_dir / "representation.json").read_bytes()
+
+
+def test_a_run_whose_starting_checkpoint_is_gone_is_named(tmp_path, tiny_checkpoint, monkeypatch, capsys):
+    monkeypatch.chdir(ROOT)
+    ckpt = tmp_path / "moved.safetensors"
+    shutil.copy(tiny_checkpoint, ckpt)
+    runs = tmp_path / "runs"
+    assert study_main(["--tasks", DOT, "--variants", "vmbrl3", "--target", "vmbrl3", "--seeds", "0", "--steps",
+                       "100", "--eval-freq", "100", "--eval-episodes", "1", "--pretrained", str(ckpt),
+                       "--runs-dir", str(runs), "--out", str(tmp_path / "se.json"), *TINY]) == 0
+    config = yaml.safe_load((runs / RUN.format("vmbrl3") / "config.yml").read_text())
+    assert config["pretrained"]["path"] == str(ckpt.resolve())
+    ckpt.write_bytes(b"other bytes")  # the recorded file no longer has the recorded digest
+
+    assert representation_main(["--runs-dir", str(runs)]) == 1
+    err = capsys.readouterr().err
+    assert f"{RUN.format('vmbrl3')} started from" in err and f"put that file back at {ckpt.resolve()}" in err
+    assert not (runs / RUN.format("vmbrl3") / "representation.json").exists()
