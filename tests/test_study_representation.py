@@ -27,7 +27,8 @@ RUN = "tests.envs-DotEnv_{}_s0"
 def test_each_pretrained_runs_representation_reaches_the_report(tmp_path, tiny_checkpoint, monkeypatch, capsys):
     monkeypatch.chdir(ROOT)  # tests.envs:DotEnv imports from the repository root
     runs, out = tmp_path / "runs", tmp_path / "se.json"
-    argv = ["--tasks", DOT, "--arms", "tuned=vmbrl3", "fixed=vmbrl3:finetune_encoder=false", "scratch=scratch",
+    argv = ["--tasks", DOT, "--arms", "tuned=vmbrl3", "fixed=vmbrl3:finetune_encoder=false", "naive=naive_finetune",
+            "scratch=scratch",
             "--seeds", "0", "--steps", "200", "--eval-freq", "100", "--eval-episodes", "1",
             "--pretrained", str(tiny_checkpoint), "--runs-dir", str(runs), "--out", str(out), *TINY]
     assert study_main(argv) == 0
@@ -37,13 +38,16 @@ def test_each_pretrained_runs_representation_reaches_the_report(tmp_path, tiny_c
     printed = capsys.readouterr().out
     assert f"{RUN.format('scratch')}: no pre-trained checkpoint, nothing to compare" in printed
     assert not (runs / RUN.format("scratch") / "representation.json").exists()
-    tuned, fixed = (json.loads((runs / RUN.format(arm) / "representation.json").read_text())
-                    for arm in ("tuned", "fixed"))
+    tuned, fixed, naive = (json.loads((runs / RUN.format(arm) / "representation.json").read_text())
+                           for arm in ("tuned", "fixed", "naive"))
     # The encoder held fixed and the task-agnostic model frozen: the tokens and the fit are the checkpoint's.
     assert fixed["token_drift"] == 0.0 and fixed["task_agnostic_r2"] == fixed["task_agnostic_r2_pretrained"]
     assert tuned["task_agnostic_r2"] != tuned["task_agnostic_r2_pretrained"]  # its tokens moved under the model
     assert tuned["windows"][1] == 50 and 1 < tuned["windows"][0] <= 64  # windows inside its 4 short episodes
     assert tuned["complete"] and tuned["model"] == "final_model.zip" and tuned["num_timesteps"] == 200
+    # No stack: the checkpoint's fit to the run's frames, and none at the end (its one model is no task-agnostic one).
+    assert naive["task_agnostic_r2"] is None and isinstance(naive["task_agnostic_r2_pretrained"], float)
+    assert naive["token_drift"] > 1e-4
 
     # The same number by hand: the final model's tokens of the replay's frames against the checkpoint's encoder's.
     run_dir = runs / RUN.format("tuned")
@@ -63,6 +67,8 @@ def test_each_pretrained_runs_representation_reaches_the_report(tmp_path, tiny_c
         for key in ("token_drift", "task_agnostic_r2_pretrained", "task_agnostic_r2"):
             assert variants[arm]["final_train"][key] == pytest.approx(record[key]), (arm, key)
     assert not {"token_drift", "task_agnostic_r2"} & set(variants["scratch"]["final_train"])
+    assert "task_agnostic_r2" not in variants["naive"]["final_train"]
+    assert variants["naive"]["final_train"]["token_drift"] == pytest.approx(naive["token_drift"])
     assert "reward_loss" in variants["tuned"]["final_train"]  # beside the logged metrics
 
     saved = tmp_path / "saved"
