@@ -11,8 +11,8 @@ import pytest
 import yaml
 from study_runs import DOT, ROOT, TINY
 
+from benchmarks.study.representation import HISTORY_KEYS, replay_frames, tokens_of
 from benchmarks.study.representation import main as representation_main
-from benchmarks.study.representation import replay_frames, tokens_of
 from benchmarks.study.sample_efficiency import main as study_main
 from benchmarks.study.save_runs import main as save_main
 from vmbrl3_sb3 import VMBRL3
@@ -70,6 +70,20 @@ def test_each_pretrained_runs_representation_reaches_the_report(tmp_path, tiny_c
     assert "task_agnostic_r2" not in variants["naive"]["final_train"]
     assert variants["naive"]["final_train"]["token_drift"] == pytest.approx(naive["token_drift"])
     assert "reward_loss" in variants["tuned"]["final_train"]  # beside the logged metrics
+
+    # A rerun skips what is up to date; one at a newer model keeps the earlier steps' figures in its history.
+    assert representation_main(["--runs-dir", str(runs)]) == 0
+    assert f"{RUN.format('tuned')}: up to date" in capsys.readouterr().out
+    assert json.loads((run_dir / "representation.json").read_text()) == tuned
+    assert tuned["history"] == [{k: tuned[k] for k in HISTORY_KEYS}]
+    earlier = {**tuned, "complete": False, "num_timesteps": 100, "token_drift": 0.5}
+    (run_dir / "representation.json").write_text(json.dumps({**earlier, "history": [
+        {k: earlier[k] for k in HISTORY_KEYS}]}))
+    assert representation_main(["--runs-dir", str(runs)]) == 0
+    again = json.loads((run_dir / "representation.json").read_text())
+    steps = [(e["num_timesteps"], e["token_drift"]) for e in again["history"]]
+    assert steps == [(100, 0.5), (200, tuned["token_drift"])]
+    assert again["token_drift"] == tuned["token_drift"] and again["complete"]
 
     saved = tmp_path / "saved"
     assert save_main(["--runs-dir", str(runs), "--to", str(saved)]) == 0

@@ -19,7 +19,10 @@ path and sha256 its ``config.yml`` recorded, else the zoo name there, verified b
 
 It writes ``representation.json`` into the run folder; the study's report reads it into each arm's
 ``final_train`` and :mod:`benchmarks.study.save_runs` keeps it. It needs the run's checkpoint and replay, so it
-runs on the machine that holds them; rerun it as the runs go on (it overwrites), before ``save_runs``::
+runs on the machine that holds them; rerun it as the runs go on, before ``save_runs``: each rerun at a newer
+checkpoint adds its figures to the file's ``history`` (one entry per step; a run whose file is up to date is
+skipped), so running it while the study trains (e.g. every 10 minutes: a checkpoint comes every 2,500 steps)
+gives how the representation moved over training::
 
     OMP_NUM_THREADS=1 python -m benchmarks.study.representation --runs-dir runs/study100k
 """
@@ -28,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import json
 import sys
 import time
 from pathlib import Path
@@ -42,13 +46,14 @@ from benchmarks.study.summary import REPRESENTATION_FILE
 from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer
 from vmbrl3_sb3.agent.world_model import TaskAgnosticModel
-from vmbrl3_sb3.app.resume import FINAL_MODEL, latest_checkpoint
+from vmbrl3_sb3.app.resume import FINAL_MODEL, latest_checkpoint, latest_step
 from vmbrl3_sb3.common.checkpoint import load_pretrained
 from vmbrl3_sb3.common.presets import get_preset
 from vmbrl3_sb3.common.zoo import resolve_pretrained, sha256_of
 
 FRAMES = 512  # frames of the token drift: enough for 3 digits, a few seconds of the small MAE
 WINDOWS, WINDOW_LENGTH = 64, 50  # the task-agnostic fit: 16 windows of 20 frames gave 0.13 and 0.50 in two halves
+HISTORY_KEYS = ("num_timesteps", "token_drift", "task_agnostic_r2_pretrained", "task_agnostic_r2")  # per step
 
 
 def starting_checkpoint(config: dict[str, Any], run_dir: Path) -> Path:
@@ -171,6 +176,28 @@ def representation_record(run_dir: Path, frames: int = FRAMES) -> dict[str, Any]
     }
 
 
+def up_to_date(run_dir: Path) -> bool:
+    """Whether the run's file already holds its newest model (its final one, or its newest checkpoint)."""
+    try:
+        previous = json.loads((run_dir / REPRESENTATION_FILE).read_text())
+        if (run_dir / FINAL_MODEL).is_file():
+            return previous["complete"] is True
+        return previous["complete"] is False and previous["num_timesteps"] == latest_step(run_dir)
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
+def with_history(record: dict[str, Any], run_dir: Path) -> dict[str, Any]:
+    """``record`` with ``history``: the run file's earlier entries and this record's, one per step, oldest first."""
+    try:
+        earlier = json.loads((run_dir / REPRESENTATION_FILE).read_text())["history"]
+    except (OSError, ValueError, KeyError, TypeError):
+        earlier = []
+    entries = {int(e["num_timesteps"]): e for e in earlier if isinstance(e, dict) and "num_timesteps" in e}
+    entries[record["num_timesteps"]] = {k: record[k] for k in HISTORY_KEYS}
+    return {**record, "history": [entries[step] for step in sorted(entries)]}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs-dir", type=Path, required=True, help="the study's --runs-dir")
@@ -182,6 +209,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--frames {args.frames}: give at least 1")
     failed = 0
     for run_dir in sorted(p for p in args.runs_dir.iterdir() if (p / "config.yml").is_file()):
+        if up_to_date(run_dir):
+            print(f"{run_dir.name}: up to date")
+            continue
         try:
             record = representation_record(run_dir, args.frames)
         except (OSError, ValueError, KeyError) as err:
@@ -191,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
         if record is None:
             print(f"{run_dir.name}: no pre-trained checkpoint, nothing to compare")
             continue
-        write_json(run_dir / REPRESENTATION_FILE, record)
+        write_json(run_dir / REPRESENTATION_FILE, with_history(record, run_dir))
         r2 = record["task_agnostic_r2"]
         print(f"{run_dir.name} at step {record['num_timesteps']} ({record['model']}): token drift "
               f"{record['token_drift']:.4f}, task-agnostic R^2 {record['task_agnostic_r2_pretrained']:.3f} at the "
