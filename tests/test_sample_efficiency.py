@@ -67,6 +67,7 @@ def test_aggregation_frames_to_target_and_ratio(tmp_path, capsys):
     assert task["variants"]["vmbrl3"]["sample_efficiency_ratio"] == pytest.approx(2.0)
     assert "naive_finetune" not in task["variants"]
     assert "return" not in task  # the return is its main metric
+    assert task["variants"]["vmbrl3"]["separate_from_target_at"] is None  # 1 seed each here: no spread to judge
 
     by_return = report["tasks"][mw]["return"]  # the returns of the success-rate task are all 0 here: trivial
     assert by_return["metric"] == "return" and by_return["target_trivial"] is True
@@ -147,11 +148,12 @@ def test_success_rate_task_also_summarized_by_return(tmp_path, capsys):
     assert by_return["variants"]["scratch"]["frames_to_target"] == 8000
     assert by_return["variants"]["vmbrl3"]["frames_to_target"] == 4000
     assert by_return["variants"]["vmbrl3"]["sample_efficiency_ratio"] == pytest.approx(2.0)
-    assert by_return["variants"]["vmbrl3"]["separate_from_target_at"] == [2000, 4000, 6000, 8000]  # 1 seed each
+    assert by_return["variants"]["vmbrl3"]["separate_from_target_at"] is None  # 1 seed each: no spread to judge
     out_text = capsys.readouterr().out
     assert f"{mw} return: target 400; vmbrl3 final 500, target at 4000 frames (ratio 2.00);" in out_text
-    # the success rates are the same everywhere: the summary says the ratio is within the spread
-    assert "vmbrl3 final 0, target at 2000 frames (ratio 1.00), 95% bands overlap scratch's everywhere" in out_text
+    # the success rates are the same everywhere, but one seed each has no spread: the summary claims no overlap
+    assert "vmbrl3 final 0, target at 2000 frames (ratio 1.00), 0.5 at never" in out_text
+    assert "bands overlap" not in out_text
     assert out.with_suffix(".png").stat().st_size > 0
 
 

@@ -310,12 +310,13 @@ def write_report(args: argparse.Namespace, command: str, machine: dict[str, Any]
         "final mean score as the target, the first evaluation frames at which each variant's mean curve reaches "
         "it, and the sample-efficiency ratio = scratch's frames to target / the variant's (> 1: fewer frames); "
         "separate_from_target_at: the frames where a variant's 95% band and scratch's do not overlap (empty: the "
-        "difference is within the spread over seeds); final_train: the last logged training metrics, mean over "
-        "seeds, with the token drift and the task-agnostic model's fit (benchmarks.study.representation) where "
-        "measured; final_score_iqm: the interquartile mean of the seeds' final scores; frames_to_target and the "
-        "ratio also per seed (per_seed, sample_efficiency_ratio_per_seed: the spread over seeds); frames_to_level: "
-        "the frames to the task's fixed level (settings.levels); with --arms, \"variants\" holds the arms "
-        "(settings.arms: each arm's variant and -p items) and the target is settings.target's",
+        "difference is within the spread over seeds; null: either has one seed, so no spread to compare); "
+        "final_train: the last logged training metrics, mean over seeds, with the token drift and the "
+        "task-agnostic model's fit (benchmarks.study.representation) where measured; final_score_iqm: the "
+        "interquartile mean of the seeds' final scores; frames_to_target and the ratio also per seed (per_seed, "
+        "sample_efficiency_ratio_per_seed: the spread over seeds); frames_to_level: the frames to the task's "
+        "fixed level (settings.levels); with --arms, \"variants\" holds the arms (settings.arms: each arm's "
+        "variant and -p items) and the target is settings.target's",
         "machine": machine,
         "budget": {"steps": args.steps, "frames": frames, "eval_freq_steps": args.eval_freq,
                    "eval_every_frames": {t: args.eval_freq * s["action_repeat"] for t, s in parts["tasks"].items()},

@@ -26,6 +26,8 @@ TARGET_VARIANT = "scratch"
 # (each variant predicts its own encoder's tokens), so it is left out.
 TRAIN_KEYS = ("train/reward_loss", "train/kl", "train/actor_entropy", "train/value_mean", "train/imagined_reward_mean",
               "train/n_updates")
+#: Seeds each of two curves needs before their bands are compared: one seed's band is its own score, no spread.
+MIN_SEEDS_TO_SEPARATE = 2
 #: What became of a run's pre-trained representation (:mod:`benchmarks.study.representation` writes it into the
 #: run folder): these of its values are read into ``final_train`` beside the logged metrics.
 REPRESENTATION_FILE = "representation.json"
@@ -141,7 +143,8 @@ def _task_summary(variants: dict[str, list[Curve]], complete: dict[tuple[str, in
             summary["sample_efficiency_ratio"] = _ratio(base, own)
             summary["sample_efficiency_ratio_per_seed"] = [_ratio(base, seed["frames_to_target"])
                                                            for seed in summary["per_seed"]]
-            summary["separate_from_target_at"] = separate_from(summary["curve"], scratch["curve"])
+            if min(len(summary["seeds"]), seeds) >= MIN_SEEDS_TO_SEPARATE:
+                summary["separate_from_target_at"] = separate_from(summary["curve"], scratch["curve"])
     if level is not None:
         for summary in summaries.values():
             summary["frames_to_level"] = _reach(summary["curve"], level)
