@@ -1,0 +1,109 @@
+"""A study report as Markdown tables, for the README: per task and metric, each arm's seeds, final score with
+its 95% band and interquartile mean, frames to the target and to the fixed level, the ratios (of the mean curves
+and per seed), the training and representation diagnostics at the end, and the mean curves with their bands.
+
+Every figure comes from the report (:mod:`benchmarks.study.sample_efficiency` writes it), so none is typed by
+hand; paste the output under the README's section and say what it means beside it::
+
+    python -m benchmarks.study.table benchmarks/results/sample_efficiency_100k.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+#: Diagnostics shown (keys of each arm's ``final_train``) and their column heads.
+DIAGNOSTICS = (("reward_loss", "reward loss"), ("kl", "KL"), ("actor_entropy", "actor entropy"),
+               ("token_drift", "token drift"), ("task_agnostic_r2_pretrained", "task-agnostic R^2 start"),
+               ("task_agnostic_r2", "task-agnostic R^2 end"))
+
+
+def _number(value: float | None, digits: int = 3) -> str:
+    return "-" if value is None else f"{value:.{digits}g}"
+
+
+def _frames(value: float | None) -> str:
+    return "never" if value is None else f"{value / 1000:g}k"
+
+
+def _ratio(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
+def arms_table(summary: dict[str, Any]) -> list[str]:
+    """One row per arm of one task's summary of one metric."""
+    level = summary.get("level")
+    heads = ["arm", "seeds (complete)", "frames", "final mean [95% band]", "final IQM", "frames to target",
+             "ratio (per seed)", *([f"frames to {level:g}"] if level is not None else []),
+             *(head for _, head in DIAGNOSTICS)]
+    rows = ["| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+    for arm, v in summary["variants"].items():
+        curve = v["curve"]
+        per_seed = ", ".join(_ratio(r) for r in v["sample_efficiency_ratio_per_seed"] or [])
+        cells = [f"`{arm}`", f"{len(v['seeds'])} ({v['seeds_complete']})", _frames(v["final_frames"]),
+                 f"{_number(v['final_score_mean'])} [{_number(curve['ci95_low'][-1])}, "
+                 f"{_number(curve['ci95_high'][-1])}]",
+                 _number(v["final_score_iqm"]), _frames(v["frames_to_target"]),
+                 f"{_ratio(v['sample_efficiency_ratio'])} ({per_seed or '-'})",
+                 *([_frames(v["frames_to_level"])] if level is not None else []),
+                 *(_number(v["final_train"].get(key)) for key, _ in DIAGNOSTICS)]
+        rows.append("| " + " | ".join(cells) + " |")
+    return rows
+
+
+def curves_table(summary: dict[str, Any]) -> list[str]:
+    """The mean curves: a row per evaluation frame, a column per arm (mean [95% band]; blank where unreached)."""
+    arms = list(summary["variants"])
+    by_arm = {arm: {f: (m, lo, hi) for f, m, lo, hi in zip(v["curve"]["frames"], v["curve"]["mean"],
+                                                             v["curve"]["ci95_low"], v["curve"]["ci95_high"],
+                                                             strict=True)}
+              for arm, v in summary["variants"].items()}
+    frames = sorted({f for points in by_arm.values() for f in points})
+    rows = ["| frames | " + " | ".join(f"`{arm}`" for arm in arms) + " |", "|" + "---|" * (len(arms) + 1)]
+    for f in frames:
+        cells = [f"{_number(by_arm[a][f][0])} [{_number(by_arm[a][f][1])}, {_number(by_arm[a][f][2])}]"
+                 if f in by_arm[a] else "" for a in arms]
+        rows.append(f"| {_frames(f)} | " + " | ".join(cells) + " |")
+    return rows
+
+
+def report_tables(report: dict[str, Any]) -> str:
+    """Every task's tables of a report, with a heading per task and metric."""
+    status = report["status"]
+    out = [f"{status['complete']} of {status['total']} runs complete ({report['budget']['steps']} agent steps each, "
+           f"`{report['budget']['size']}`); commits: "
+           + "; ".join(f"{task} {', '.join(c[:7] for c in commits) or '-'}"
+                       for task, commits in report.get("commits", {}).items())]
+    for task, summary in report["tasks"].items():
+        parts = [(summary["metric"], summary)] + ([("return", summary["return"])] if "return" in summary else [])
+        for metric, part in parts:
+            target = part["target"]
+            told = "no target run" if target is None else (
+                f"target: `{target['variant']}`'s final mean {_number(target['score'])} at "
+                f"{_frames(target['frames'])} frames, {target['seeds']} seed{'s' * (target['seeds'] != 1)}"
+                f"{'' if target['complete'] else ', unfinished'}")
+            out += ["", f"**{task}, {metric}** ({told})", "", *arms_table(part), "", *curves_table(part)]
+    return "\n".join(out) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("report", type=Path, help="a study's JSON report")
+    args = parser.parse_args(argv)
+    try:
+        report = json.loads(args.report.read_text())
+        text = report_tables(report)
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        print(f"{parser.prog}: error: {args.report} is not a readable study report ({type(err).__name__}: {err}); "
+              "give the --out JSON of benchmarks.study.sample_efficiency", file=sys.stderr)
+        return 2
+    sys.stdout.write(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
