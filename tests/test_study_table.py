@@ -6,7 +6,7 @@ import pytest
 from study_runs import fake_run
 
 from benchmarks.study.sample_efficiency import main as study_main
-from benchmarks.study.table import main
+from benchmarks.study.table import main, markers
 
 pytestmark = pytest.mark.slow  # a benchmark
 
@@ -45,3 +45,22 @@ def test_a_file_that_is_no_report_is_named(tmp_path, capsys):
     bad.write_text("{}")
     assert main([str(bad)]) == 2
     assert f"{bad} is not a readable study report" in capsys.readouterr().err
+
+
+def test_into_writes_between_the_reports_markers_only(tmp_path, capsys):
+    report = tmp_path / "se.json"
+    report.write_text(json.dumps({"status": {"complete": 1, "total": 2}, "budget": {"steps": 10, "size": "tiny"},
+                                  "commits": {}, "tasks": {}}))
+    readme = tmp_path / "README.md"
+    begin, end = markers(report.as_posix())
+    readme.write_text(f"# A\nbefore\n{begin}\nold tables\n{end}\nafter\n")
+    assert main([str(report), "--into", str(readme)]) == 0
+    tables = "1 of 2 runs complete (10 agent steps each, `tiny`)\n"  # no tasks yet, no commits
+    assert readme.read_text() == f"# A\nbefore\n{begin}\n{tables}{end}\nafter\n"
+    assert main([str(report), "--into", str(readme)]) == 0  # again: the same file
+    assert readme.read_text().count("runs complete") == 1
+
+    other = tmp_path / "OTHER.md"
+    other.write_text("no markers\n")
+    assert main([str(report), "--into", str(other)]) == 2
+    assert "add them where the tables go" in capsys.readouterr().err and other.read_text() == "no markers\n"

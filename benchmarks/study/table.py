@@ -3,9 +3,10 @@ its 95% band and interquartile mean, frames to the target and to the fixed level
 and per seed), the training and representation diagnostics at the end, and the mean curves with their bands.
 
 Every figure comes from the report (:mod:`benchmarks.study.sample_efficiency` writes it), so none is typed by
-hand; paste the output under the README's section and say what it means beside it::
+hand. ``--into FILE`` writes the tables between the two marker lines of FILE that name the report (the README's
+study section has them), atomically; without it they are printed::
 
-    python -m benchmarks.study.table benchmarks/results/sample_efficiency_100k.json
+    python -m benchmarks.study.table benchmarks/results/sample_efficiency_100k.json --into README.md
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ import json
 import sys
 from pathlib import Path
 from typing import Any
+
+from vmbrl3_sb3.common.io import atomic_write_bytes
 
 #: Diagnostics shown (keys of each arm's ``final_train``) and their column heads.
 DIAGNOSTICS = (("reward_loss", "reward loss"), ("kl", "KL"), ("actor_entropy", "actor entropy"),
@@ -74,10 +77,10 @@ def curves_table(summary: dict[str, Any]) -> list[str]:
 def report_tables(report: dict[str, Any]) -> str:
     """Every task's tables of a report, with a heading per task and metric."""
     status = report["status"]
+    commits = "; ".join(f"{task} {', '.join(c[:7] for c in commits) or '-'}"
+                        for task, commits in report.get("commits", {}).items())
     out = [f"{status['complete']} of {status['total']} runs complete ({report['budget']['steps']} agent steps each, "
-           f"`{report['budget']['size']}`); commits: "
-           + "; ".join(f"{task} {', '.join(c[:7] for c in commits) or '-'}"
-                       for task, commits in report.get("commits", {}).items())]
+           f"`{report['budget']['size']}`)" + (f"; commits: {commits}" if commits else "")]
     for task, summary in report["tasks"].items():
         parts = [(summary["metric"], summary)] + ([("return", summary["return"])] if "return" in summary else [])
         for metric, part in parts:
@@ -90,9 +93,29 @@ def report_tables(report: dict[str, Any]) -> str:
     return "\n".join(out) + "\n"
 
 
+def markers(report: str) -> tuple[str, str]:
+    """The lines that enclose a report's tables in a Markdown file (HTML comments: not shown)."""
+    return f"<!-- benchmarks.study.table {report} begin -->", f"<!-- benchmarks.study.table {report} end -->"
+
+
+def replace_between(text: str, begin: str, end: str, body: str) -> str:
+    """``text`` with the lines between the ``begin`` and ``end`` lines replaced by ``body``; a ValueError naming the
+    missing marker lines when ``text`` lacks them."""
+    lines = text.splitlines(keepends=True)
+    try:
+        first = next(i for i, line in enumerate(lines) if line.strip() == begin)
+        last = next(i for i, line in enumerate(lines) if i > first and line.strip() == end)
+    except StopIteration:
+        raise ValueError(f"no lines {begin!r} and {end!r} (in that order) to write between: add them where the "
+                         "tables go") from None
+    return "".join([*lines[:first + 1], body, *lines[last:]])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("report", type=Path, help="a study's JSON report")
+    parser.add_argument("--into", type=Path, default=None, metavar="FILE",
+                        help="write the tables between FILE's marker lines for this report (printed otherwise)")
     args = parser.parse_args(argv)
     try:
         report = json.loads(args.report.read_text())
@@ -101,7 +124,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{parser.prog}: error: {args.report} is not a readable study report ({type(err).__name__}: {err}); "
               "give the --out JSON of benchmarks.study.sample_efficiency", file=sys.stderr)
         return 2
-    sys.stdout.write(text)
+    if args.into is None:
+        sys.stdout.write(text)
+        return 0
+    begin, end = markers(args.report.as_posix())
+    try:
+        updated = replace_between(args.into.read_text(), begin, end, text)
+    except (OSError, ValueError) as err:
+        print(f"{parser.prog}: error: --into {args.into}: {err}", file=sys.stderr)
+        return 2
+    atomic_write_bytes(args.into, updated.encode())
+    print(f"wrote {args.report}'s tables into {args.into}")
     return 0
 
 
