@@ -73,30 +73,22 @@ def starting_checkpoint(config: dict[str, Any], run_dir: Path) -> Path:
                             f"{path} nor by that name in the zoo with that digest: put that file back at {path}")
 
 
-def _chronological(buffer: SequenceReplayBuffer, env: int) -> np.ndarray:
-    """Slots of ``env``'s stored frames, oldest first."""
-    count = int(buffer._counts[env])
-    return (buffer._written[env] - count + np.arange(count)) % buffer.buffer_size
-
-
 def replay_frames(buffer: SequenceReplayBuffer, count: int) -> np.ndarray:
     """``count`` frames (N, C, H, W) uint8 taken evenly over every frame the buffer holds."""
-    stored = np.concatenate([buffer.observations[env, _chronological(buffer, env)] for env in range(buffer.n_envs)])
+    stored = np.concatenate([buffer.observations[env, :n] for env, n in enumerate(buffer._counts)])
     if not len(stored):
         raise ValueError("the replay holds no frames")
     return stored[np.linspace(0, len(stored) - 1, min(count, len(stored))).round().astype(np.int64)]
 
 
 def replay_windows(buffer: SequenceReplayBuffer, count: int = WINDOWS, length: int = WINDOW_LENGTH) -> np.ndarray:
-    """Up to ``count`` windows (B, T, C, H, W) uint8 of ``length`` consecutive frames of one episode each, their
-    starts spread evenly over env 0's replay."""
-    slots = _chronological(buffer, 0)
-    episodes = buffer.episode_ids[0, slots]
-    starts = np.nonzero(episodes[: len(slots) - length + 1] == episodes[length - 1:])[0]
+    """Up to ``count`` windows (B, T, C, H, W) uint8 of ``length`` consecutive frames of one episode each (the
+    windows training samples from), their starts spread evenly over env 0's replay."""
+    starts = buffer._valid_starts(0, length)
     if not len(starts):
         raise ValueError(f"the replay holds no episode of {length} frames")
     chosen = np.unique(starts[np.linspace(0, len(starts) - 1, count).round().astype(np.int64)])
-    return np.stack([buffer.observations[0, slots[s:s + length]] for s in chosen])
+    return np.stack([buffer.observations[0, (start + np.arange(length)) % buffer.buffer_size] for start in chosen])
 
 
 @torch.no_grad()
