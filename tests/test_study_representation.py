@@ -11,7 +11,14 @@ import pytest
 import yaml
 from study_runs import DOT, ROOT, TINY
 
-from benchmarks.study.representation import HISTORY_KEYS, replay_frames, tokens_of
+from benchmarks.study.representation import (
+    HISTORY_KEYS,
+    reliance_ratio,
+    replay_frames,
+    replay_windows,
+    task_agnostic_reliance,
+    tokens_of,
+)
 from benchmarks.study.representation import main as representation_main
 from benchmarks.study.sample_efficiency import main as study_main
 from benchmarks.study.save_runs import main as save_main
@@ -47,6 +54,7 @@ def test_each_pretrained_runs_representation_reaches_the_report(tmp_path, tiny_c
     assert tuned["complete"] and tuned["model"] == "final_model.zip" and tuned["num_timesteps"] == 200
     # No stack: the checkpoint's fit to the run's frames, and none at the end (its one model is no task-agnostic one).
     assert naive["task_agnostic_r2"] is None and isinstance(naive["task_agnostic_r2_pretrained"], float)
+    assert naive["task_agnostic_reliance"] is None and naive["posterior_losses"] is None
     assert naive["token_drift"] > 1e-4
 
     # The same number by hand: the final model's tokens of the replay's frames against the checkpoint's encoder's.
@@ -61,11 +69,24 @@ def test_each_pretrained_runs_representation_reaches_the_report(tmp_path, tiny_c
                                                  rel=1e-5)
     assert tuned["token_drift"] > 1e-4  # the fine-tuned encoder moved
 
+    # The mean ablations change what the posterior sees (each loss moves), and leave the model as it was.
+    buffer = SequenceReplayBuffer.load(run_dir / tuned["frames_from"], device="cpu")
+    first = task_agnostic_reliance(model, replay_windows(buffer))
+    assert first == task_agnostic_reliance(model, replay_windows(buffer))  # restored, and seeded
+    losses = first["losses"]
+    assert losses == tuned["posterior_losses"] and first["task_agnostic_reliance"] == tuned["task_agnostic_reliance"]
+    for part in ("task_agnostic_mean", "embedding_mean"):
+        assert losses[part]["rep_loss"] != losses["trained"]["rep_loss"], part
+    assert tuned["task_agnostic_reliance"] == reliance_ratio(losses)
+
     assert study_main([*argv, "--aggregate-only"]) == 0
     variants = json.loads(out.read_text())["tasks"][DOT]["variants"]
     for arm, record in (("tuned", tuned), ("fixed", fixed)):
-        for key in ("token_drift", "task_agnostic_r2_pretrained", "task_agnostic_r2"):
-            assert variants[arm]["final_train"][key] == pytest.approx(record[key]), (arm, key)
+        for key in ("token_drift", "task_agnostic_r2_pretrained", "task_agnostic_r2", "task_agnostic_reliance"):
+            if record[key] is None:
+                assert key not in variants[arm]["final_train"], (arm, key)
+            else:
+                assert variants[arm]["final_train"][key] == pytest.approx(record[key]), (arm, key)
     assert not {"token_drift", "task_agnostic_r2"} & set(variants["scratch"]["final_train"])
     assert "task_agnostic_r2" not in variants["naive"]["final_train"]
     assert variants["naive"]["final_train"]["token_drift"] == pytest.approx(naive["token_drift"])
@@ -107,3 +128,12 @@ def test_a_run_whose_starting_checkpoint_is_gone_is_named(tmp_path, tiny_checkpo
     err = capsys.readouterr().err
     assert f"{RUN.format('vmbrl3')} started from" in err and f"put that file back at {ckpt.resolve()}" in err
     assert not (runs / RUN.format("vmbrl3") / "representation.json").exists()
+
+
+def test_the_reliance_is_the_ratio_of_the_two_ablations_costs():
+    losses = {"trained": {"rep_loss": 7.0, "reward_loss": 0.5},
+              "task_agnostic_mean": {"rep_loss": 8.0, "reward_loss": 0.5},
+              "embedding_mean": {"rep_loss": 11.0, "reward_loss": 1.5}}
+    assert reliance_ratio(losses) == pytest.approx(1.0 / 5.0)
+    assert reliance_ratio({**losses, "embedding_mean": {"rep_loss": 6.0, "reward_loss": 0.5}}) is None  # no yardstick
+    assert reliance_ratio({k: v for k, v in losses.items() if k != "embedding_mean"}) is None  # no concat_embed

@@ -18,7 +18,8 @@ def test_the_tables_carry_the_reports_figures(tmp_path, capsys):
         fake_run(runs, dmc, "scratch", seed, [0.0, 10.0, 20.0, 40.0], True, False)
         fake_run(runs, dmc, "vmbrl3", seed, [0.0, 40.0 + seed, 60.0, 80.0], True, False)
     (runs / f"{dmc}_vmbrl3_s0" / "representation.json").write_text(json.dumps(
-        {"token_drift": 1.25, "task_agnostic_r2_pretrained": 0.5, "task_agnostic_r2": -0.25}))
+        {"token_drift": 1.25, "task_agnostic_r2_pretrained": 0.5, "task_agnostic_r2": -0.25,
+         "task_agnostic_reliance": 0.001}))
     fake_run(runs, mw, "scratch", 0, [0.0, 0.2, 0.2, 0.4], False, True, returns=[10.0, 20.0, 30.0, 40.0])
     fake_run(runs, mw, "vmbrl3", 0, [0.0, 0.4, 0.6], False, True, returns=[10.0, 30.0, 50.0])
     assert study_main(["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", dmc, mw,
@@ -32,7 +33,7 @@ def test_the_tables_carry_the_reports_figures(tmp_path, capsys):
     assert f"**{dmc}, return** (target: `scratch`'s final mean 40 at 8k frames, 2 seeds)" in text
     vmbrl3 = next(line for line in text.splitlines() if line.startswith("| `vmbrl3`"))  # DMC's, the first task
     assert vmbrl3.startswith("| `vmbrl3` | 2 (2) | 8k | 80 [80, 80] | 80 | 4k | 2.00 (2.00, 2.00) | never |")
-    assert vmbrl3.endswith("| 1.25 | 0.5 | -0.25 |")  # the one seed measured
+    assert vmbrl3.endswith("| 1.25 | 0.5 | -0.25 | 0.001 |")  # the one seed measured
     assert "| 4k | 40.5 [40, 41] | 10 [10, 10] |" in text  # the curves: mean [band] per arm
     # Meta-world: the success rate with its fixed level, then the return; the unfinished target says so
     assert f"**{mw}, success rate** (target: `scratch`'s final mean 0.4 at 8k frames, 1 seed, unfinished)" in text

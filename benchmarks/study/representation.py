@@ -1,5 +1,5 @@
 """What became of a study run's pre-trained representation: how far its tokens drifted, how well the task-agnostic
-model fits the run's own frames at the start and at the end.
+model fits the run's own frames at the start and at the end, and whether the stack uses it.
 
 Diagnostics the study reports where a goal is missed, for each run that started from a pre-trained checkpoint
 (``vmbrl3``, ``naive_finetune``; ``scratch`` has none), on the frames the run trained on (its replay), with the
@@ -15,7 +15,11 @@ path and sha256 its ``config.yml`` recorded, else the zoo name there, verified b
   no more than a constant frame).
 - ``task_agnostic_r2``: the same with the run's MAE and the run's task-agnostic model (frozen by default, so
   fitting tokens that moved): what the stack's lower model makes of the tokens it is fed at the end. Stacked
-  runs (``vmbrl3``) only.
+  runs (``vmbrl3``) only, as is the next.
+- ``task_agnostic_reliance``: whether the task-conditional posterior uses the task-agnostic model at all: the
+  increase of its representation + reward loss on the same windows when the task-agnostic feature is replaced by
+  its mean, over the increase when the embedding is (``posterior_losses`` holds the losses): 0 is a stack whose
+  pre-trained dynamics go unused.
 
 It writes ``representation.json`` into the run folder; the study's report reads it into each arm's
 ``final_train`` and :mod:`benchmarks.study.save_runs` keeps it. It needs the run's checkpoint and replay, so it
@@ -30,10 +34,12 @@ gives how the representation moved over training::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import json
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -44,16 +50,18 @@ import yaml
 from benchmarks.common import git_commit, write_json
 from benchmarks.study.summary import REPRESENTATION_FILE
 from vmbrl3_sb3 import VMBRL3
-from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer
-from vmbrl3_sb3.agent.world_model import TaskAgnosticModel
+from vmbrl3_sb3.agent.buffers import SequenceBatch, SequenceReplayBuffer
+from vmbrl3_sb3.agent.world_model import TaskAgnosticModel, WorldModel
 from vmbrl3_sb3.app.resume import FINAL_MODEL, latest_checkpoint, latest_step
 from vmbrl3_sb3.common.checkpoint import load_pretrained
 from vmbrl3_sb3.common.presets import get_preset
 from vmbrl3_sb3.common.zoo import resolve_pretrained, sha256_of
+from vmbrl3_sb3.nets.rssm import State
 
 FRAMES = 512  # frames of the token drift: enough for 3 digits, a few seconds of the small MAE
 WINDOWS, WINDOW_LENGTH = 64, 50  # the task-agnostic fit: 16 windows of 20 frames gave 0.13 and 0.50 in two halves
-HISTORY_KEYS = ("num_timesteps", "token_drift", "task_agnostic_r2_pretrained", "task_agnostic_r2")  # per step
+HISTORY_KEYS = ("num_timesteps", "token_drift", "task_agnostic_r2_pretrained", "task_agnostic_r2",  # per step
+                "task_agnostic_reliance")
 
 
 def starting_checkpoint(config: dict[str, Any], run_dir: Path) -> Path:
@@ -81,14 +89,14 @@ def replay_frames(buffer: SequenceReplayBuffer, count: int) -> np.ndarray:
     return stored[np.linspace(0, len(stored) - 1, min(count, len(stored))).round().astype(np.int64)]
 
 
-def replay_windows(buffer: SequenceReplayBuffer, count: int = WINDOWS, length: int = WINDOW_LENGTH) -> np.ndarray:
-    """Up to ``count`` windows (B, T, C, H, W) uint8 of ``length`` consecutive frames of one episode each (the
-    windows training samples from), their starts spread evenly over env 0's replay."""
+def replay_windows(buffer: SequenceReplayBuffer, count: int = WINDOWS, length: int = WINDOW_LENGTH) -> SequenceBatch:
+    """Up to ``count`` windows (B, T) of ``length`` consecutive frames of one episode each (the windows training
+    samples from), their starts spread evenly over env 0's replay."""
     starts = buffer._valid_starts(0, length)
     if not len(starts):
         raise ValueError(f"the replay holds no episode of {length} frames")
     chosen = np.unique(starts[np.linspace(0, len(starts) - 1, count).round().astype(np.int64)])
-    return np.stack([buffer.observations[0, (start + np.arange(length)) % buffer.buffer_size] for start in chosen])
+    return buffer._get_samples((chosen[:, None] + np.arange(length)) % buffer.buffer_size)  # env 0's slots
 
 
 @torch.no_grad()
@@ -125,6 +133,63 @@ def task_agnostic_r2(model: TaskAgnosticModel, tokens: torch.Tensor) -> float:
     return float(1.0 - error / variance)
 
 
+@contextlib.contextmanager
+def _mean_of(world_model: WorldModel, part: str) -> Iterator[None]:
+    """Within the block, the task-conditional posterior sees ``part`` ("task_agnostic": the task-agnostic feature;
+    "embedding") replaced by its mean over the batch's frames: a mean ablation of that input."""
+    def posterior_input(embed: torch.Tensor, task_agnostic_states: State | None) -> torch.Tensor:
+        if part == "embedding":
+            embed = embed.mean((0, 1), keepdim=True).expand_as(embed)
+        feat = task_agnostic_states.feat()
+        if part == "task_agnostic":
+            feat = feat.mean((0, 1), keepdim=True).expand_as(feat)
+        return torch.cat([feat, embed], -1) if world_model.concat_embed else feat
+
+    world_model.posterior_input = posterior_input  # the instance's, over the class's method
+    try:
+        yield
+    finally:
+        del world_model.posterior_input
+
+
+@torch.no_grad()
+def task_agnostic_reliance(model: VMBRL3, batch: SequenceBatch) -> dict[str, Any]:
+    """How much the stacked task-conditional posterior uses the task-agnostic model: its representation and reward
+    losses on ``batch`` as trained, with the task-agnostic feature replaced by its mean, and with the embedding
+    replaced by its mean (with ``concat_embed``); ``task_agnostic_reliance`` = the loss increase of the first
+    ablation over that of the second (0: the task-agnostic feature goes unused; 1: as needed as the embedding)."""
+    world_model, encoder = model.policy.world_model, model.policy.encoder
+    was_training = world_model.training
+    world_model.eval()
+    tokens = tokens_of(encoder, batch.obs.numpy())
+
+    def losses() -> dict[str, float]:
+        with torch.random.fork_rng():
+            torch.manual_seed(0)
+            _, metrics, _ = world_model.loss(tokens, batch.action, batch.reward, batch.is_terminal, frozen=True)
+        return {key: metrics[key] for key in ("rep_loss", "reward_loss")}
+
+    try:
+        trained = losses()
+        ablated = {}
+        for part in ("task_agnostic", "embedding") if world_model.concat_embed else ("task_agnostic",):
+            with _mean_of(world_model, part):
+                ablated[part] = losses()
+    finally:
+        world_model.train(was_training)
+    losses = {"trained": trained, **{f"{part}_mean": v for part, v in ablated.items()}}
+    return {"losses": losses, "task_agnostic_reliance": reliance_ratio(losses)}
+
+
+def reliance_ratio(losses: dict[str, dict[str, float]]) -> float | None:
+    """The summed losses' increase without the task-agnostic feature over that without the embedding; None where
+    the embedding was not ablated or its ablation cost nothing (no yardstick)."""
+    total = {name: sum(values.values()) for name, values in losses.items()}
+    if "embedding_mean" not in total or total["embedding_mean"] <= total["trained"]:
+        return None
+    return (total["task_agnostic_mean"] - total["trained"]) / (total["embedding_mean"] - total["trained"])
+
+
 def representation_record(run_dir: Path, frames: int = FRAMES) -> dict[str, Any] | None:
     """The run's record (see the module's text), or None for a run without a pre-trained checkpoint."""
     config = yaml.safe_load((run_dir / "config.yml").read_text())
@@ -148,14 +213,18 @@ def representation_record(run_dir: Path, frames: int = FRAMES) -> dict[str, Any]
     except RuntimeError as err:
         raise ValueError(f"{started_from} does not fit {run_dir.name}'s model: {err}") from err
     buffer = SequenceReplayBuffer.load(checkpoint / "replay.npz", device="cpu")
-    sample, windows = replay_frames(buffer, frames), replay_windows(buffer)
+    sample, batch = replay_frames(buffer, frames), replay_windows(buffer)
+    windows = batch.obs.numpy()
     task_agnostic = model.policy.world_model.task_agnostic
+    stacked = task_agnostic is not None
+    reliance = task_agnostic_reliance(model, batch) if stacked else {"losses": None, "task_agnostic_reliance": None}
     return {
         "run": run_dir.name,
         "token_drift": relative_drift(tokens_of(encoder, sample), tokens_of(encoder_0, sample)),
         "task_agnostic_r2_pretrained": task_agnostic_r2(task_agnostic_0, tokens_of(encoder_0, windows)),
-        "task_agnostic_r2": None if task_agnostic is None else task_agnostic_r2(task_agnostic, tokens_of(encoder,
-                                                                                                        windows)),
+        "task_agnostic_r2": task_agnostic_r2(task_agnostic, tokens_of(encoder, windows)) if stacked else None,
+        "task_agnostic_reliance": reliance["task_agnostic_reliance"],
+        "posterior_losses": reliance["losses"],
         "num_timesteps": int(model.num_timesteps),
         "complete": complete,
         "model": str(model_path.relative_to(run_dir)),

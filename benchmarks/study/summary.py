@@ -31,7 +31,7 @@ MIN_SEEDS_TO_SEPARATE = 2
 #: What became of a run's pre-trained representation (:mod:`benchmarks.study.representation` writes it into the
 #: run folder): these of its values are read into ``final_train`` beside the logged metrics.
 REPRESENTATION_FILE = "representation.json"
-REPRESENTATION_KEYS = ("token_drift", "task_agnostic_r2_pretrained", "task_agnostic_r2")
+REPRESENTATION_KEYS = ("token_drift", "task_agnostic_r2_pretrained", "task_agnostic_r2", "task_agnostic_reliance")
 
 
 def frames_to_target(frames: np.ndarray, mean: np.ndarray, target: float) -> float | None:
