@@ -16,10 +16,10 @@ path and sha256 its ``config.yml`` recorded, else the zoo name there, verified b
 - ``task_agnostic_r2``: the same with the run's MAE and the run's task-agnostic model (frozen by default, so
   fitting tokens that moved): what the stack's lower model makes of the tokens it is fed at the end. Stacked
   runs (``vmbrl3``) only, as is the next.
-- ``task_agnostic_reliance``: whether the task-conditional posterior uses the task-agnostic model at all: the
+- ``task_agnostic_reliance``: whether the task-conditional posterior needs the task-agnostic model: the
   increase of its representation + reward loss on the same windows when the task-agnostic feature is replaced by
-  its mean, over the increase when the embedding is (``posterior_losses`` holds the losses): 0 is a stack whose
-  pre-trained dynamics go unused.
+  its mean, over the increase when the embedding is (``posterior_losses`` holds the losses). Near 0: the
+  posterior gets nothing from the pre-trained dynamics that the embedding does not give it.
 
 It writes ``representation.json`` into the run folder; the study's report reads it into each arm's
 ``final_train`` and :mod:`benchmarks.study.save_runs` keeps it. It needs the run's checkpoint and replay, so it
@@ -157,7 +157,7 @@ def task_agnostic_reliance(model: VMBRL3, batch: SequenceBatch) -> dict[str, Any
     """How much the stacked task-conditional posterior uses the task-agnostic model: its representation and reward
     losses on ``batch`` as trained, with the task-agnostic feature replaced by its mean, and with the embedding
     replaced by its mean (with ``concat_embed``); ``task_agnostic_reliance`` = the loss increase of the first
-    ablation over that of the second (0: the task-agnostic feature goes unused; 1: as needed as the embedding)."""
+    ablation over that of the second (0: nothing the embedding does not give; 1: as needed as the embedding)."""
     world_model, encoder = model.policy.world_model, model.policy.encoder
     was_training = world_model.training
     world_model.eval()
