@@ -99,15 +99,26 @@ def replay_windows(buffer: SequenceReplayBuffer, count: int = WINDOWS, length: i
     return buffer._get_samples((chosen[:, None] + np.arange(length)) % buffer.buffer_size)  # env 0's slots
 
 
+@contextlib.contextmanager
+def _evaluating(module: torch.nn.Module, seed: int | None = None) -> Iterator[None]:
+    """Within the block: ``module`` in eval mode and, with ``seed``, the global generator seeded (both put back
+    after)."""
+    was_training = module.training
+    module.eval()
+    try:
+        with torch.random.fork_rng():
+            if seed is not None:
+                torch.manual_seed(seed)
+            yield
+    finally:
+        module.train(was_training)
+
+
 @torch.no_grad()
 def tokens_of(encoder: torch.nn.Module, frames: np.ndarray) -> torch.Tensor:
     """The encoder's unmasked tokens of uint8 frames (..., C, H, W): (..., L, D) float32, in eval mode."""
-    was_training = encoder.training
-    encoder.eval()
-    try:
+    with _evaluating(encoder):
         return encoder.features(torch.as_tensor(frames)).float()
-    finally:
-        encoder.train(was_training)
 
 
 def relative_drift(tokens: torch.Tensor, tokens_0: torch.Tensor) -> float:
@@ -120,15 +131,9 @@ def task_agnostic_r2(model: TaskAgnosticModel, tokens: torch.Tensor) -> float:
     """R^2 of the model's filtered reconstruction of ``tokens`` (B, T, L, D) against each token element's mean over
     the B * T frames: 1 - mean squared error / mean variance. The posterior's samples are drawn from a fixed seed
     (the global generator is left as it was), so the same run gives the same figure."""
-    was_training = model.training
-    model.eval()
-    try:
-        with torch.random.fork_rng():
-            torch.manual_seed(0)
-            states, _, _, _ = model.observe(tokens)
+    with _evaluating(model, seed=0):
+        states, _, _, _ = model.observe(tokens)
         error = (model.representation(states.feat()) - tokens).double().pow(2).mean()
-    finally:
-        model.train(was_training)
     variance = (tokens - tokens.mean((0, 1), keepdim=True)).double().pow(2).mean()
     return float(1.0 - error / variance)
 
@@ -158,27 +163,20 @@ def task_agnostic_reliance(model: VMBRL3, batch: SequenceBatch) -> dict[str, Any
     losses on ``batch`` as trained, with the task-agnostic feature replaced by its mean, and with the embedding
     replaced by its mean (with ``concat_embed``); ``task_agnostic_reliance`` = the loss increase of the first
     ablation over that of the second (0: nothing the embedding does not give; 1: as needed as the embedding)."""
-    world_model, encoder = model.policy.world_model, model.policy.encoder
-    was_training = world_model.training
-    world_model.eval()
-    tokens = tokens_of(encoder, batch.obs.numpy())
+    world_model = model.policy.world_model
+    tokens = tokens_of(model.policy.encoder, batch.obs.numpy())
 
     def losses() -> dict[str, float]:
-        with torch.random.fork_rng():
-            torch.manual_seed(0)
+        with _evaluating(world_model, seed=0):
             _, metrics, _ = world_model.loss(tokens, batch.action, batch.reward, batch.is_terminal, frozen=True)
         return {key: metrics[key] for key in ("rep_loss", "reward_loss")}
 
-    try:
-        trained = losses()
-        ablated = {}
-        for part in ("task_agnostic", "embedding") if world_model.concat_embed else ("task_agnostic",):
-            with _mean_of(world_model, part):
-                ablated[part] = losses()
-    finally:
-        world_model.train(was_training)
-    losses = {"trained": trained, **{f"{part}_mean": v for part, v in ablated.items()}}
-    return {"losses": losses, "task_agnostic_reliance": reliance_ratio(losses)}
+    trained, ablated = losses(), {}
+    for part in ("task_agnostic", "embedding") if world_model.concat_embed else ("task_agnostic",):
+        with _mean_of(world_model, part):
+            ablated[part] = losses()
+    measured = {"trained": trained, **{f"{part}_mean": v for part, v in ablated.items()}}
+    return {"losses": measured, "task_agnostic_reliance": reliance_ratio(measured)}
 
 
 def reliance_ratio(losses: dict[str, dict[str, float]]) -> float | None:
