@@ -33,6 +33,10 @@ def _frames(value: float | None) -> str:
     return "never" if value is None else f"{value / 1000:g}k"
 
 
+def _band(mean: float, low: float, high: float) -> str:
+    return f"{_number(mean)} [{_number(low)}, {_number(high)}]"
+
+
 def _ratio(value: float | None) -> str:
     return "-" if value is None else f"{value:.2f}"
 
@@ -48,8 +52,7 @@ def arms_table(summary: dict[str, Any]) -> list[str]:
         curve = v["curve"]
         per_seed = ", ".join(_ratio(r) for r in v["sample_efficiency_ratio_per_seed"] or [])
         cells = [f"`{arm}`", f"{len(v['seeds'])} ({v['seeds_complete']})", _frames(v["final_frames"]),
-                 f"{_number(v['final_score_mean'])} [{_number(curve['ci95_low'][-1])}, "
-                 f"{_number(curve['ci95_high'][-1])}]",
+                 _band(v["final_score_mean"], curve["ci95_low"][-1], curve["ci95_high"][-1]),
                  _number(v["final_score_iqm"]), _frames(v["frames_to_target"]),
                  f"{_ratio(v['sample_efficiency_ratio'])} ({per_seed or '-'})",
                  *([_frames(v["frames_to_level"])] if level is not None else []),
@@ -68,8 +71,7 @@ def curves_table(summary: dict[str, Any]) -> list[str]:
     frames = sorted({f for points in by_arm.values() for f in points})
     rows = ["| frames | " + " | ".join(f"`{arm}`" for arm in arms) + " |", "|" + "---|" * (len(arms) + 1)]
     for f in frames:
-        cells = [f"{_number(by_arm[a][f][0])} [{_number(by_arm[a][f][1])}, {_number(by_arm[a][f][2])}]"
-                 if f in by_arm[a] else "" for a in arms]
+        cells = [_band(*by_arm[a][f]) if f in by_arm[a] else "" for a in arms]
         rows.append(f"| {_frames(f)} | " + " | ".join(cells) + " |")
     return rows
 
