@@ -38,7 +38,9 @@ def test_aggregation_frames_to_target_and_ratio(tmp_path, capsys):
             "--eval-freq", "1000"]
     assert main(argv) == 0
     report = json.loads(out.read_text())
-    assert "sample_efficiency: 7/12 runs complete" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "sample_efficiency: 7/12 runs complete" in printed
+    assert "naive_finetune final 0.2, target at never, 95% bands overlap scratch's everywhere" in printed  # 2 seeds
 
     task = report["tasks"][mw]
     assert task["metric"] == "success rate" and task["action_repeat"] == 2
