@@ -71,8 +71,10 @@ def test_each_pretrained_runs_representation_reaches_the_report(tmp_path, tiny_c
 
     # The mean ablations change what the posterior sees (each loss moves), and leave the model as it was.
     buffer = SequenceReplayBuffer.load(run_dir / tuned["frames_from"], device="cpu")
-    first = task_agnostic_reliance(model, replay_windows(buffer))
-    assert first == task_agnostic_reliance(model, replay_windows(buffer))  # restored, and seeded
+    batch = replay_windows(buffer)
+    tokens = tokens_of(model.policy.encoder, batch.obs.numpy())
+    first = task_agnostic_reliance(model.policy.world_model, tokens, batch)
+    assert first == task_agnostic_reliance(model.policy.world_model, tokens, batch)  # restored, and seeded
     losses = first["losses"]
     assert losses == tuned["posterior_losses"] and first["task_agnostic_reliance"] == tuned["task_agnostic_reliance"]
     for part in ("task_agnostic_mean", "embedding_mean"):

@@ -158,13 +158,12 @@ def _mean_of(world_model: WorldModel, part: str) -> Iterator[None]:
 
 
 @torch.no_grad()
-def task_agnostic_reliance(model: VMBRL3, batch: SequenceBatch) -> dict[str, Any]:
+def task_agnostic_reliance(world_model: WorldModel, tokens: torch.Tensor, batch: SequenceBatch) -> dict[str, Any]:
     """How much the stacked task-conditional posterior uses the task-agnostic model: its representation and reward
-    losses on ``batch`` as trained, with the task-agnostic feature replaced by its mean, and with the embedding
-    replaced by its mean (with ``concat_embed``); ``task_agnostic_reliance`` = the loss increase of the first
-    ablation over that of the second (0: nothing the embedding does not give; 1: as needed as the embedding)."""
-    world_model = model.policy.world_model
-    tokens = tokens_of(model.policy.encoder, batch.obs.numpy())
+    losses on ``batch`` (its frames' tokens: ``tokens``, (B, T, L, D)) as trained, with the task-agnostic feature
+    replaced by its mean, and with the embedding replaced by its mean (with ``concat_embed``);
+    ``task_agnostic_reliance`` = the loss increase of the first ablation over that of the second (0: nothing the
+    embedding does not give; 1: as needed as the embedding)."""
 
     def losses() -> dict[str, float]:
         with _evaluating(world_model, seed=0):
@@ -213,14 +212,16 @@ def representation_record(run_dir: Path, frames: int = FRAMES) -> dict[str, Any]
     buffer = SequenceReplayBuffer.load(checkpoint / "replay.npz", device="cpu")
     sample, batch = replay_frames(buffer, frames), replay_windows(buffer)
     windows = batch.obs.numpy()
-    task_agnostic = model.policy.world_model.task_agnostic
-    stacked = task_agnostic is not None
-    reliance = task_agnostic_reliance(model, batch) if stacked else {"losses": None, "task_agnostic_reliance": None}
+    world_model = model.policy.world_model
+    stacked = world_model.task_agnostic is not None
+    run_tokens = tokens_of(encoder, windows) if stacked else None  # the end fit and the ablations read them
+    reliance = (task_agnostic_reliance(world_model, run_tokens, batch) if stacked
+                else {"losses": None, "task_agnostic_reliance": None})
     return {
         "run": run_dir.name,
         "token_drift": relative_drift(tokens_of(encoder, sample), tokens_of(encoder_0, sample)),
         "task_agnostic_r2_pretrained": task_agnostic_r2(task_agnostic_0, tokens_of(encoder_0, windows)),
-        "task_agnostic_r2": task_agnostic_r2(task_agnostic, tokens_of(encoder, windows)) if stacked else None,
+        "task_agnostic_r2": task_agnostic_r2(world_model.task_agnostic, run_tokens) if stacked else None,
         "task_agnostic_reliance": reliance["task_agnostic_reliance"],
         "posterior_losses": reliance["losses"],
         "num_timesteps": int(model.num_timesteps),
