@@ -8,29 +8,19 @@ import platform
 import shlex
 import sys
 import time
-from importlib import metadata
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import psutil
 
 from vmbrl3_sb3.common.io import atomic_write
+from vmbrl3_sb3.common.machine import cpu_model, package_versions
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "MUJOCO_GL", "PYOPENGL_PLATFORM", "LP_NUM_THREADS")
 """Environment variables that change benchmark results; recorded when set."""
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def machine_info(packages: tuple[str, ...] = ("torch", "numpy", "mujoco", "gymnasium")) -> dict[str, Any]:
@@ -41,15 +31,10 @@ def machine_info(packages: tuple[str, ...] = ("torch", "numpy", "mujoco", "gymna
     :return: CPU model, logical cores (all and usable by this process), memory, Python, OS, the package
         versions, the set :data:`ENV_VARS` and the time.
     """
-    versions = {}
-    for name in packages:
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            versions[name] = None
+    versions = package_versions(packages)
     memory_gib = round(psutil.virtual_memory().total / 2**30, 1)
     return {
-        "cpu_model": _cpu_model(),
+        "cpu_model": cpu_model(),
         "cpu_count": os.cpu_count(),
         "cpus_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
         "memory_gib": memory_gib,

@@ -3,10 +3,13 @@
 import json
 
 import pytest
-from study_runs import fake_run
+from study_runs import DOT, TINY, fake_run
 
+from benchmarks.study.restore_runs import main as restore_main
+from benchmarks.study.runner import FINISHED, run_finished, steps_done
 from benchmarks.study.sample_efficiency import main as study_main
 from benchmarks.study.save_runs import main
+from vmbrl3_sb3.app.cli import main as cli
 
 pytestmark = pytest.mark.slow  # a benchmark
 
@@ -47,3 +50,42 @@ def test_the_saved_curves_rebuild_the_report(tmp_path, capsys):
 def test_a_missing_runs_dir_is_a_clear_error(tmp_path, capsys):
     assert main(["--runs-dir", str(tmp_path / "nope"), "--to", str(tmp_path / "saved")]) == 2
     assert "is not a folder: pass the study's --runs-dir" in capsys.readouterr().err
+
+
+def test_carried_runs_come_back_on_another_machine(tmp_path, capsys):
+    """save_runs --carry, then restore_runs into an empty runs dir: the unfinished run resumes from its checkpoint,
+    the finished one counts as finished, and their logs and the ledger are back."""
+    runs, saved, fresh = tmp_path / "runs", tmp_path / "saved", tmp_path / "fresh"
+    train = [*TINY, "--no-progress", "--env", DOT, "--pretrained", "none", "--eval-freq", "50", "--eval-episodes", "1",
+             "--checkpoint-freq", "50", "--log-dir", str(runs)]
+    assert cli(["train", *train, "--steps", "100", "--seed", "0"]) == 0
+    assert cli(["train", *train, "--steps", "100", "--seed", "1"]) == 0
+    stopped, finished = runs / "tests.envs-DotEnv_scratch_s0", runs / "tests.envs-DotEnv_scratch_s1"
+    (stopped / "final_model.zip").unlink()  # as a run stopped at its checkpoint leaves it
+    (runs / "logs").mkdir()
+    (runs / "logs" / f"{stopped.name}.log").write_text("=== the stopped run's log\n")
+    (runs / "ledger.json").write_text(json.dumps({"runs": {}, "sessions": [{"workers": 2}]}))
+
+    assert main(["--runs-dir", str(runs), "--to", str(saved), "--carry"]) == 0
+    out = capsys.readouterr().out
+    assert f"{stopped.name}: carried at step 100" in out and f"{finished.name}: finished" in out
+    assert json.loads((saved / stopped.name / "carry" / "carry.json").read_text())["num_timesteps"] == 100
+    assert not (saved / finished.name / "carry").exists()
+    assert json.loads((saved / finished.name / FINISHED).read_text())["num_timesteps"] == 100
+    assert main(["--runs-dir", str(runs), "--to", str(saved), "--carry"]) == 0
+    assert f"{stopped.name}: carry at step 100 already" in capsys.readouterr().out
+
+    assert restore_main(["--from", str(saved), "--runs-dir", str(fresh), "--env", DOT]) == 0
+    out = capsys.readouterr().out
+    assert f"{stopped.name}: resumes from step 100" in out and "100.00% identical" in out
+    assert steps_done(fresh / stopped.name) == 100 and not run_finished(fresh / stopped.name, 100)
+    assert run_finished(fresh / finished.name, 100) and not run_finished(fresh / finished.name, 200)
+    assert steps_done(fresh / finished.name) == 100
+    assert (fresh / "logs" / f"{stopped.name}.log").read_text() == "=== the stopped run's log\n"
+    assert (fresh / "ledger.json").read_text() == (runs / "ledger.json").read_text()
+    restored = (fresh / stopped.name / "evaluations.npz").read_bytes()
+    assert restored == (stopped / "evaluations.npz").read_bytes()
+    assert restore_main(["--from", str(saved), "--runs-dir", str(fresh), "--env", DOT]) == 0
+    assert "kept (the runs dir has it)" in capsys.readouterr().out
+    assert cli(["train", "--resume", str(fresh / stopped.name), "--env", DOT, "--steps", "150", "--no-progress"]) == 0
+    assert steps_done(fresh / stopped.name) == 150

@@ -38,6 +38,8 @@ ROOT = Path(__file__).resolve().parents[2]  # the repository (on the runs' PYTHO
 LEDGER = "ledger.json"
 LOGS = "logs"
 LOCK = ".study.lock"
+#: A finished run's record where its folder lacks the final model and checkpoints (restored from git).
+FINISHED = "finished.json"
 POLL_S = 0.5
 TAIL_LINES = 30
 STOPPED_CODES = (130, 143, -signal.SIGINT, -signal.SIGTERM)
@@ -64,16 +66,29 @@ class PlannedRun:
     arm: str | None = None
 
 
-def steps_done(run_dir: Path) -> int:
-    """The step of the run's newest complete checkpoint (0 when there is none or it is unreadable)."""
+def finished_step(run_dir: Path) -> int | None:
+    """The step in the run folder's ``finished.json`` (a finished run restored without its checkpoints and final
+    model: :mod:`benchmarks.study.restore_runs`), or None."""
     try:
-        return int(Run(run_dir).latest_step() or 0)
+        return int(json.loads((run_dir / FINISHED).read_text())["num_timesteps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def steps_done(run_dir: Path) -> int:
+    """The step of the run's newest complete checkpoint, else of its ``finished.json`` (0 when neither is there or
+    readable)."""
+    try:
+        step = Run(run_dir).latest_step()
     except (OSError, ValueError, KeyError):
-        return 0
+        step = None
+    return int(step if step is not None else finished_step(run_dir) or 0)
 
 
 def run_finished(run_dir: Path, steps: int) -> bool:
-    """Whether a run has its final model and a checkpoint at ``steps`` or more."""
+    """Whether a run reached ``steps``: its final model and a checkpoint there or later, or a ``finished.json``."""
+    if (finished_step(run_dir) or 0) >= steps:
+        return True
     return Run(run_dir).final_model.is_file() and steps_done(run_dir) >= steps
 
 

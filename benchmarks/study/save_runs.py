@@ -1,42 +1,97 @@
 """Keep a study's curves where git keeps them: each run's config, evaluations, progress and representation
 diagnostics, its subprocess log and the ledger, copied from a runs dir (which holds gigabytes of checkpoints and
-replay) into a small folder.
+replay) into a small folder; with ``--carry``, also each unfinished run's newest checkpoint without its replay's
+frames (``vmbrl3 pack``), so that :mod:`benchmarks.study.restore_runs` can go on with it on another machine.
 
-A study runs for days on a machine that may be replaced; this is what its report is rebuilt from and what a
-reader checks it against. Copies are atomic, a run at a time; rerun it as the runs go on (it overwrites).
+A study runs for days on a machine that may be replaced; this is what its report is rebuilt from, what a reader
+checks it against and, carried, what the next machine resumes. Copies are atomic, a run at a time; rerun it as the
+runs go on (it overwrites). A finished run (its final model written) gets ``finished.json`` (its step and the final
+model's sha256) instead of a carry; a run that is training (its folder locked) keeps the carry it had.
 
     python -m benchmarks.study.save_runs --runs-dir runs/study100k --to benchmarks/results/sample_efficiency_100k_runs
+    python -m benchmarks.study.save_runs --runs-dir runs/study100k --to ... --carry
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
+import shutil
 import sys
 from pathlib import Path
 
-from benchmarks.study.runner import LEDGER, LOGS
+from benchmarks.study.runner import FINISHED, LEDGER, LOGS, steps_done
 from benchmarks.study.summary import REPRESENTATION_FILE
+from vmbrl3_sb3.app.portable import CARRIED, pack, read_manifest
+from vmbrl3_sb3.app.run import Run
+from vmbrl3_sb3.app.run_folder import RunFolderBusy
 from vmbrl3_sb3.common.io import atomic_write_bytes
 
 #: What the curves and the diagnostics are read from.
-RUN_FILES = ("config.yml", "evaluations.npz", "progress.csv", REPRESENTATION_FILE)
+RUN_FILES = ("config.yml", "evaluations.npz", "progress.csv", REPRESENTATION_FILE, CARRIED)
 RUN_LOG = "train.log"  # the run's subprocess log (RUNS_DIR/logs/<run>.log), beside its files
+CARRY = "carry"  # a saved run's vmbrl3 pack bundle
+#: What a carry leaves out: files a resumed run does not need (it writes its own events and strip again).
+CARRY_WITHOUT = ("best_model.zip", "final_model.zip", "imagination.png", "events.out.tfevents.*")
 
 
-def save_runs(runs_dir: Path, to: Path) -> list[str]:
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _carry(folder: Path, saved: Path) -> str:
+    """Pack ``folder``'s newest checkpoint into ``saved/carry`` (unless it holds that step already); what was done."""
+    target = saved / CARRY
+    step = steps_done(folder)
+    if target.is_dir():
+        try:
+            if read_manifest(target)["num_timesteps"] == step:
+                return f"carry at step {step} already"
+        except ValueError:
+            pass
+    fresh = saved / f".{CARRY}.new"
+    shutil.rmtree(fresh, ignore_errors=True)
+    try:
+        pack(folder, fresh, CARRY_WITHOUT)
+    except RunFolderBusy:
+        return "training now: its carry is left as it was"
+    shutil.rmtree(target, ignore_errors=True)
+    fresh.rename(target)
+    return f"carried at step {step}"
+
+
+def save_runs(runs_dir: Path, to: Path, carry: bool = False) -> dict[str, str]:
     """Copy the curve files of every run folder of ``runs_dir`` (those with a ``config.yml``) and its ledger into
-    ``to``; returns the runs copied."""
+    ``to``, with ``carry`` each unfinished run's newest checkpoint too; returns {run: what was kept}."""
     if not runs_dir.is_dir():
         raise FileNotFoundError(f"--runs-dir {runs_dir} is not a folder: pass the study's --runs-dir")
-    saved = []
+    saved: dict[str, str] = {}
     for folder in sorted(p for p in runs_dir.iterdir() if (p / "config.yml").is_file()):
+        target = to / folder.name
         for name in RUN_FILES:
             if (folder / name).is_file():
-                atomic_write_bytes(to / folder.name / name, (folder / name).read_bytes())
+                atomic_write_bytes(target / name, (folder / name).read_bytes())
         log = runs_dir / LOGS / f"{folder.name}.log"
         if log.is_file():
-            atomic_write_bytes(to / folder.name / RUN_LOG, log.read_bytes())
-        saved.append(folder.name)
+            atomic_write_bytes(target / RUN_LOG, log.read_bytes())
+        run = Run(folder)
+        if run.final_model.is_file():
+            record = {"num_timesteps": steps_done(folder), "final_model_sha256": _sha256(run.final_model)}
+            atomic_write_bytes(target / FINISHED, json.dumps(record, indent=1).encode())
+            shutil.rmtree(target / CARRY, ignore_errors=True)
+            saved[folder.name] = "finished"
+        elif (folder / FINISHED).is_file():
+            atomic_write_bytes(target / FINISHED, (folder / FINISHED).read_bytes())
+            saved[folder.name] = "finished (restored)"
+        elif carry and run.latest_checkpoint() is not None:
+            saved[folder.name] = _carry(folder, target)
+        else:
+            saved[folder.name] = "curves"
     if (runs_dir / LEDGER).is_file():
         atomic_write_bytes(to / LEDGER, (runs_dir / LEDGER).read_bytes())
     return saved
@@ -46,13 +101,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs-dir", type=Path, required=True, help="the study's --runs-dir")
     parser.add_argument("--to", type=Path, required=True, help="the folder to copy into (made if missing)")
+    parser.add_argument("--carry", action="store_true",
+                        help="also each unfinished run's newest checkpoint, without its replay's frames (vmbrl3 pack)")
     args = parser.parse_args(argv)
     try:
-        saved = save_runs(args.runs_dir, args.to)
-    except (FileNotFoundError, OSError) as err:
+        saved = save_runs(args.runs_dir, args.to, args.carry)
+    except (FileNotFoundError, OSError, ValueError) as err:
         print(f"{parser.prog}: error: {err}", file=sys.stderr)
         return 2
-    print(f"{len(saved)} runs' curves and the ledger copied to {args.to}: {', '.join(saved) or 'no runs'}")
+    kept = "; ".join(f"{name}: {what}" for name, what in saved.items())
+    print(f"{len(saved)} runs' curves and the ledger copied to {args.to}: {kept or 'no runs'}")
     return 0
 
 

@@ -184,6 +184,25 @@ class SequenceReplayBuffer(BaseBuffer):
         """Frames stored, over all envs."""
         return int(self._counts.sum())
 
+    @property
+    def frames_stored(self) -> np.ndarray:
+        """Frames stored per env, (n_envs,) int64: each env's slots ``0 .. count - 1`` hold data."""
+        return self._counts.copy()
+
+    @property
+    def episodes_started(self) -> np.ndarray:
+        """Episodes begun per env, (n_envs,) int64 (the next one gets this id)."""
+        return self._episodes.copy()
+
+    def stored_episodes(self, env: int) -> list[tuple[int, np.ndarray]]:
+        """``env``'s stored episodes, oldest first: (episode id, its ring slots in time order, int64). The oldest
+        one of a wrapped ring may have lost its first frames (its first slot then has ``is_first`` False)."""
+        count = int(min(self._written[env], self.buffer_size))
+        chrono = (self._written[env] - count + np.arange(count, dtype=np.int64)) % self.buffer_size
+        ids = self.episode_ids[env, chrono]
+        bounds = [0, *(np.flatnonzero(np.diff(ids)) + 1).tolist(), count]
+        return [(int(ids[a]), chrono[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+
     def size(self) -> int:
         """SB3 semantics: rows per env, ``num_frames // n_envs`` (equals ``buffer_size`` once all rings are full)."""
         return self.num_frames // self.n_envs

@@ -400,14 +400,18 @@ class VMBRL3(OffPolicyAlgorithm, metaclass=_ZooForIds):
     def _sample_action(
         self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Random actions while prefilling, then the actor, carrying the latent state across steps."""
+        """Random actions while prefilling, then the actor, carrying the latent state across steps.
+
+        The env gets ``unscale_action(scaled)``, the action the replay stores (as SB3's ``_sample_action``), so the
+        stored actions replay the episodes exactly (:mod:`vmbrl3_sb3.app.portable` renders frames again from them).
+        """
         if self.num_timesteps < learning_starts:
             return super()._sample_action(learning_starts, action_noise, n_envs)
         action, self._rollout_state = self.predict(
             self._last_obs, self._rollout_state, self._rollout_starts, deterministic=False
         )
-        scaled = self.policy.scale_action(action)
-        return action, scaled
+        scaled = self.policy.scale_action(action)  # VMBRL3 acts in Box spaces only
+        return self.policy.unscale_action(scaled), scaled
 
     def _store_transition(self, replay_buffer, buffer_action, new_obs, reward, dones, infos) -> None:  # type: ignore[override]
         bad = ~np.isfinite(reward)

@@ -1,4 +1,4 @@
-"""The ``vmbrl3`` command: collect, pretrain, train, eval, plot, imagine, zoo.
+"""The ``vmbrl3`` command: collect, pretrain, train, eval, plot, imagine, pack, unpack, zoo.
 
 Only the chosen subcommand's module is imported, so ``vmbrl3 --help`` is fast. Mistakes a user can fix
 (unknown env id, missing file, bad ``-p``, a model for another frame size) end with one line
@@ -179,6 +179,47 @@ def _run_imagine(args: argparse.Namespace) -> None:
     run_imagine(args.model, args.env, args.out, args.context, args.horizon, args.seed, args.device)
 
 
+# ------------------------------------------------------------------------------------------ pack, unpack
+
+
+def _add_pack(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", metavar="RUN_DIR", help="a vmbrl3 train run folder (not while it trains)")
+    p.add_argument("--out", required=True, metavar="BUNDLE", help="the bundle folder to make (new or empty)")
+    p.add_argument("--without", nargs="+", default=[], metavar="PATTERN",
+                   help="glob patterns of the run folder's files to leave out, e.g. best_model.zip 'events.out.*'")
+
+
+def _run_pack(args: argparse.Namespace) -> None:
+    with signals_held():  # torch's start-up (see _run_train)
+        from vmbrl3_sb3.app.portable import pack
+
+    manifest = pack(args.run, args.out, tuple(args.without))
+    frames = manifest["frames"]
+    print(f"packed {manifest['run']} at step {manifest['num_timesteps']} into {args.out}: {frames['blanked']} of "
+          f"{frames['stored']} replay frames left to render again ({frames['kept']} kept); "
+          f"`vmbrl3 unpack {args.out} --run RUN_DIR` makes the run again")
+
+
+def _add_unpack(p: argparse.ArgumentParser) -> None:
+    p.add_argument("bundle", metavar="BUNDLE", help="a folder made by vmbrl3 pack")
+    p.add_argument("--run", required=True, metavar="RUN_DIR", help="the run folder to make (new or empty)")
+    p.add_argument("--env", default=None, help=f"{ENV_HELP} (default: the run's; needed when that is an import path)")
+
+
+def _run_unpack(args: argparse.Namespace) -> None:
+    with signals_held():  # torch's start-up (see _run_train)
+        from vmbrl3_sb3.app.portable import unpack
+        from vmbrl3_sb3.app.run_folder import resume_command
+
+    record = unpack(args.bundle, args.run, args.env)
+    differ = record["versions_differ"]
+    print(f"unpacked step {record['num_timesteps']} into {args.run}: {record['frames_rendered']} frames rendered "
+          f"again in {record['seconds']} s, {record['frames_identical_fraction']:.2%} identical to the packed ones, "
+          f"rewards within {record['reward_max_abs_diff']:.3g}"
+          + (f"; versions differ from the pack's: {differ}" if differ else "")
+          + f"; `{resume_command(args.run)}` continues it")
+
+
 # ------------------------------------------------------------------------------------------ zoo
 
 
@@ -324,6 +365,14 @@ COMMANDS: tuple[Command, ...] = (
         "observed frames beside what the world model imagines from the same actions",
         "vmbrl3 imagine --model runs/DMC-cheetah-run_vmbrl3_s0 --out strip.png",
         "vmbrl3 imagine --model agent.zip --env DMC-cheetah-run --out strip.png --context 5 --horizon 30")),
+    ("pack", _add_pack, _run_pack, (
+        "carry a run to another machine: its newest checkpoint without the replay's frames, which unpack renders again",
+        "vmbrl3 pack runs/DMC-cheetah-run_vmbrl3_s0 --out cheetah.pack",
+        "vmbrl3 pack runs/DMC-cheetah-run_vmbrl3_s0 --out cheetah.pack --without best_model.zip 'events.out.*'")),
+    ("unpack", _add_unpack, _run_unpack, (
+        "make a run folder from a vmbrl3 pack bundle, the replay's frames rendered again from its seeds and actions",
+        "vmbrl3 unpack cheetah.pack --run runs/DMC-cheetah-run_vmbrl3_s0",
+        "vmbrl3 unpack dot.pack --run runs/dot --env my_pkg.envs:MyPixelEnv")),
     ("zoo", _add_zoo, _run_zoo, (
         "what the zoo holds: pre-trained checkpoints and hyperparameters",
         "vmbrl3 zoo list",

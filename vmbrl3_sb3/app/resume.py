@@ -332,10 +332,15 @@ def _write_checkpoint(model: Any, run_dir: Path, folder: Path, step: int, evalua
     }
     atomic_write_bytes(folder / "state.json", json.dumps(state).encode())
     older = [f for f in checkpoint_candidates(run_dir)[0] if f.name < folder.name]
-    pointer = {"dir": folder.name, "num_timesteps": step, "files": list(FILES)}
-    atomic_write_bytes(run_dir / CHECKPOINTS / LATEST, json.dumps(pointer, indent=1).encode())
+    write_pointer(run_dir, folder, step)
     prune_checkpoints(run_dir, folder, older[0] if older else None)  # the one before stays until the next is complete
     return folder
+
+
+def write_pointer(run_dir: Path, folder: Path, step: int) -> None:
+    """Point ``latest.json`` at the complete checkpoint ``folder`` (taken at ``step``), atomically."""
+    pointer = {"dir": folder.name, "num_timesteps": step, "files": list(FILES)}
+    atomic_write_bytes(run_dir / CHECKPOINTS / LATEST, json.dumps(pointer, indent=1).encode())
 
 
 class CheckpointEveryCallback(BaseCallback):
@@ -451,5 +456,5 @@ __all__ = [
     "CHECKPOINTS", "CheckpointEveryCallback", "Evaluation", "at_episode_boundary", "checkpoint_candidates",
     "clear_outputs", "disk_full", "remove_temp_files",
     "latest_checkpoint", "latest_step", "make_logger", "prune_checkpoints", "restore_checkpoint", "restore_newest",
-    "resume_hint", "save_checkpoint", "set_aside", "set_pending_logs", "step_of",
+    "resume_hint", "save_checkpoint", "set_aside", "set_pending_logs", "step_of", "write_pointer",
 ]

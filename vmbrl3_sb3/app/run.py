@@ -20,6 +20,7 @@ A run lives in ``LOG_DIR/<env>_<variant>_s<seed>/`` (another run of the same fla
       latest.json         pointer to the newest complete checkpoint, written last (the one before it is kept
                           until the next is complete)
     final_model.zip
+    carried.json          each ``vmbrl3 unpack`` that made the folder (:mod:`vmbrl3_sb3.app.portable`)
     .vmbrl3.lock          the run's lock, held by the ``vmbrl3 train`` writing it (its pid inside)
 """
 
