@@ -84,11 +84,18 @@ def test_unpack_stops_where_the_env_does_not_repeat(tmp_path):
     pack(half, bundle)
     path = bundle / CHECKPOINT / "replay.npz"
     replay = SequenceReplayBuffer.load(path)
+    paid = float(replay.rewards[0, 60])
     replay.rewards[0, 60] += 0.5  # a step of the second episode: as if the env had paid another reward
     replay.save(path, compress=True)
-    with pytest.raises(ValueError, match="episode 1 of tests.envs:DotEnv does not repeat"):
+    with pytest.raises(ValueError, match="episode 1 of tests.envs:DotEnv does not repeat .*--allow-divergence"):
         unpack(bundle, tmp_path / "c", env=DOT)
     assert not (tmp_path / "c").exists() and not list(tmp_path.glob(".c.partial"))  # nothing half made
+
+    record = unpack(bundle, tmp_path / "c", env=DOT, allow_divergence=True)
+    assert record["episodes_diverged"] == 1 and record["episodes_rendered"] == 3
+    assert record["reward_max_abs_diff"] == pytest.approx(0.5) and record["frames_identical_fraction"] == 1.0
+    kept = _replay(tmp_path / "c", K)
+    assert float(kept.rewards[0, 60]) == paid  # the re-simulation's reward, not the one it disagreed with
 
 
 def test_pack_and_unpack_name_what_is_wrong(tmp_path):

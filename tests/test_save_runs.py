@@ -7,8 +7,10 @@ from study_runs import DOT, TINY, fake_run
 
 from benchmarks.study.restore_runs import main as restore_main
 from benchmarks.study.runner import FINISHED, run_finished, steps_done
+from benchmarks.study.sample_efficiency import carried
 from benchmarks.study.sample_efficiency import main as study_main
 from benchmarks.study.save_runs import main
+from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer
 from vmbrl3_sb3.app.cli import main as cli
 
 pytestmark = pytest.mark.slow  # a benchmark
@@ -79,6 +81,9 @@ def test_carried_runs_come_back_on_another_machine(tmp_path, capsys):
     out = capsys.readouterr().out
     assert f"{stopped.name}: resumes from step 100" in out and "100.00% identical" in out
     assert steps_done(fresh / stopped.name) == 100 and not run_finished(fresh / stopped.name, 100)
+    moves = carried(fresh / stopped.name)  # what the study's report says of the move
+    assert [(m["num_timesteps"], m["frames_identical_fraction"], m["episodes_diverged"]) for m in moves] == [
+        (100, 1.0, 0)]
     assert run_finished(fresh / finished.name, 100) and not run_finished(fresh / finished.name, 200)
     assert steps_done(fresh / finished.name) == 100
     assert (fresh / "logs" / f"{stopped.name}.log").read_text() == "=== the stopped run's log\n"
@@ -89,3 +94,15 @@ def test_carried_runs_come_back_on_another_machine(tmp_path, capsys):
     assert "kept (the runs dir has it)" in capsys.readouterr().out
     assert cli(["train", "--resume", str(fresh / stopped.name), "--env", DOT, "--steps", "150", "--no-progress"]) == 0
     assert steps_done(fresh / stopped.name) == 150
+
+    bundled = saved / stopped.name / "carry" / "checkpoint" / "replay.npz"
+    replay = SequenceReplayBuffer.load(bundled)
+    replay.rewards[0, 10] += 0.5  # as another simulator would pay it
+    replay.save(bundled, compress=True)
+    other = tmp_path / "other"
+    assert restore_main(["--from", str(saved), "--runs-dir", str(other), "--env", DOT]) == 1
+    out = capsys.readouterr().out
+    assert f"{stopped.name}: cannot be unpacked: " in out and run_finished(other / finished.name, 100)
+    assert not (other / stopped.name).exists()
+    assert restore_main(["--from", str(saved), "--runs-dir", str(other), "--env", DOT, "--allow-divergence"]) == 0
+    assert "1 episodes re-simulated" in capsys.readouterr().out and steps_done(other / stopped.name) == 100

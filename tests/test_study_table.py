@@ -20,6 +20,9 @@ def test_the_tables_carry_the_reports_figures(tmp_path, capsys):
     (runs / f"{dmc}_vmbrl3_s0" / "representation.json").write_text(json.dumps(
         {"token_drift": 1.25, "task_agnostic_r2_pretrained": 0.5, "task_agnostic_r2": -0.25,
          "task_agnostic_reliance": 0.001}))
+    (runs / f"{dmc}_scratch_s1" / "carried.json").write_text(json.dumps([{  # as vmbrl3 unpack records it
+        "num_timesteps": 2000, "frames_identical_fraction": 1.0, "episodes_diverged": 0,
+        "packed": {"machine": {"cpu_model": "CPU A"}}, "unpacked": {"machine": {"cpu_model": "CPU B"}}}]))
     fake_run(runs, mw, "scratch", 0, [0.0, 0.2, 0.2, 0.4], False, True, returns=[10.0, 20.0, 30.0, 40.0])
     fake_run(runs, mw, "vmbrl3", 0, [0.0, 0.4, 0.6], False, True, returns=[10.0, 30.0, 50.0])
     assert study_main(["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", dmc, mw,
@@ -30,6 +33,8 @@ def test_the_tables_carry_the_reports_figures(tmp_path, capsys):
     assert main([str(out)]) == 0
     text = capsys.readouterr().out
     assert text.startswith("4 of 8 runs complete (4000 agent steps each, `small`)")
+    assert (f"Carried to another machine (`vmbrl3 unpack`): `{dmc}_scratch_s1` at step 2000 (CPU A to CPU B, 100.0% "
+            "of the replay's frames identical, 0 episodes re-simulated)") in text
     assert f"**{dmc}, return** (target: `scratch`'s final mean 40 at 8k frames, 2 seeds)" in text
     vmbrl3 = next(line for line in text.splitlines() if line.startswith("| `vmbrl3`"))  # DMC's, the first task
     assert vmbrl3.startswith("| `vmbrl3` | 2 (2) | 8k | 80 [80, 80] | 80 | 4k | 2.00 (2.00, 2.00) | never |")

@@ -21,11 +21,17 @@ from benchmarks.study.runner import FINISHED, LEDGER, LOGS
 from benchmarks.study.save_runs import CARRY, RUN_FILES, RUN_LOG
 from vmbrl3_sb3.app.portable import unpack
 
+FAILED = "cannot be unpacked"
 
-def restore_runs(saved: Path, runs_dir: Path, env: str | None = None) -> dict[str, str]:
-    """Restore every run of ``saved`` that ``runs_dir`` lacks; returns {run: what was done}.
+
+def restore_runs(saved: Path, runs_dir: Path, env: str | None = None,
+                 allow_divergence: bool = False) -> dict[str, str]:
+    """Restore every run of ``saved`` that ``runs_dir`` lacks; returns {run: what was done}. A carried run that
+    cannot be unpacked is named (``cannot be unpacked: ...``) and the others go on.
 
     :param env: the env to render carried runs with where theirs is an import path (``vmbrl3 unpack --env``)
+    :param allow_divergence: keep re-simulated episodes whose rewards do not repeat (``vmbrl3 unpack
+        --allow-divergence``: another CPU or simulator version)
     """
     if not saved.is_dir():
         raise FileNotFoundError(f"--from {saved} is not a folder: pass the folder save_runs wrote (its --to)")
@@ -39,9 +45,15 @@ def restore_runs(saved: Path, runs_dir: Path, env: str | None = None) -> dict[st
             done[folder.name] = "kept (the runs dir has it)"
             continue
         if (folder / CARRY).is_dir():
-            record = unpack(folder / CARRY, target, env)
+            try:
+                record = unpack(folder / CARRY, target, env, allow_divergence)
+            except ValueError as err:
+                done[folder.name] = f"{FAILED}: {err}"
+                continue
+            diverged = f", {record['episodes_diverged']} episodes re-simulated" if record["episodes_diverged"] else ""
             done[folder.name] = (f"resumes from step {record['num_timesteps']} ({record['frames_rendered']} frames "
-                                 f"rendered again, {record['frames_identical_fraction']:.2%} identical)")
+                                 f"rendered again in {record['seconds']} s, {record['frames_identical_fraction']:.2%} "
+                                 f"identical{diverged})")
         elif (folder / FINISHED).is_file():
             target.mkdir()
             for name in (*RUN_FILES, FINISHED):
@@ -64,16 +76,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs-dir", type=Path, required=True, help="the study's --runs-dir (made if missing)")
     parser.add_argument("--env", default=None,
                         help="the env of carried runs whose env is an import path (imported only when named here)")
+    parser.add_argument("--allow-divergence", action="store_true",
+                        help="keep re-simulated episodes whose rewards do not repeat here (vmbrl3 unpack's flag)")
     args = parser.parse_args(argv)
     try:
-        done = restore_runs(args.saved, args.runs_dir, args.env)
+        done = restore_runs(args.saved, args.runs_dir, args.env, args.allow_divergence)
     except (FileNotFoundError, OSError, ValueError) as err:
         print(f"{parser.prog}: error: {err}", file=sys.stderr)
         return 2
     for name, what in done.items():
         print(f"{name}: {what}")
     print(f"{len(done)} saved runs looked at; the study command with --runs-dir {args.runs_dir} goes on from them")
-    return 0
+    return 1 if any(what.startswith(FAILED) for what in done.values()) else 0
 
 
 if __name__ == "__main__":

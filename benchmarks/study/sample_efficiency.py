@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import re
 import shlex
@@ -67,6 +68,7 @@ from benchmarks.study.runner import (
 )
 from benchmarks.study.summary import TARGET_VARIANT, summarize_tasks, summary_line
 from vmbrl3_sb3.app.plotting import Curve, figure, load_curve, save_figure
+from vmbrl3_sb3.app.portable import CARRIED
 from vmbrl3_sb3.app.run import Run
 from vmbrl3_sb3.app.run_folder import run_name
 
@@ -206,8 +208,22 @@ def _run_statuses(runs_dir: Path, plan: list[tuple[str, str, int]], steps: int, 
             "invocations": len(invocations), "commits": run_commits(entry), "last_exit_code": code,
             "stopped_by": last.get("stopped_by"),
             "error_tail": last.get("error_tail") if failed else None, "train_command": last.get("command"),
+            "carried": carried(run_dir),
         })
     return statuses, found
+
+
+def carried(run_dir: Path) -> list[dict[str, Any]]:
+    """Each time the run was carried to another machine (its ``carried.json``: ``vmbrl3 unpack``): at which step,
+    from and to which CPU, how many of the replay's frames came back identical and how many episodes diverged."""
+    try:
+        records = json.loads((run_dir / CARRIED).read_text())
+    except (OSError, ValueError):
+        return []
+    return [{"num_timesteps": r["num_timesteps"], "from": r["packed"]["machine"].get("cpu_model"),
+             "to": r["unpacked"]["machine"].get("cpu_model"),
+             "frames_identical_fraction": r["frames_identical_fraction"],
+             "episodes_diverged": r.get("episodes_diverged", 0)} for r in records if isinstance(r, dict)]
 
 
 def _load_curves(found: dict[str, tuple[Path, str]]) -> tuple[list[Curve], list[Curve]]:

@@ -62,7 +62,13 @@ def _carry(folder: Path, saved: Path) -> str:
         return "training now: its carry is left as it was"
     shutil.rmtree(target, ignore_errors=True)
     fresh.rename(target)
-    return f"carried at step {step}"
+    checkpoint = Run(folder).latest_checkpoint()
+    size = sum(p.stat().st_size for p in checkpoint.iterdir()) if checkpoint is not None else 0
+    return f"carried at step {step} ({_megabytes(target)} MB; its checkpoint {size / 1e6:.0f} MB)"
+
+
+def _megabytes(folder: Path) -> str:
+    return f"{sum(p.stat().st_size for p in folder.rglob('*') if p.is_file()) / 1e6:.1f}"
 
 
 def save_runs(runs_dir: Path, to: Path, carry: bool = False) -> dict[str, str]:

@@ -83,6 +83,12 @@ def report_tables(report: dict[str, Any]) -> str:
                         for task, commits in report.get("commits", {}).items())
     out = [f"{status['complete']} of {status['total']} runs complete ({report['budget']['steps']} agent steps each, "
            f"`{report['budget']['size']}`)" + (f"; commits: {commits}" if commits else "")]
+    moves = [f"`{run['run']}` at step {c['num_timesteps']} ({c['from']} to {c['to']}, "
+             f"{c['frames_identical_fraction']:.1%} of the replay's frames identical, {c['episodes_diverged']} "
+             "episodes re-simulated)" for run in report.get("runs", []) for c in run.get("carried") or []]
+    if moves:
+        out.append("")
+        out.append("Carried to another machine (`vmbrl3 unpack`): " + "; ".join(moves))
     for task, summary in report["tasks"].items():
         parts = [(summary["metric"], summary)] + ([("return", summary["return"])] if "return" in summary else [])
         for metric, part in parts:

@@ -204,6 +204,9 @@ def _add_unpack(p: argparse.ArgumentParser) -> None:
     p.add_argument("bundle", metavar="BUNDLE", help="a folder made by vmbrl3 pack")
     p.add_argument("--run", required=True, metavar="RUN_DIR", help="the run folder to make (new or empty)")
     p.add_argument("--env", default=None, help=f"{ENV_HELP} (default: the run's; needed when that is an import path)")
+    p.add_argument("--allow-divergence", action="store_true",
+                   help="keep episodes whose rewards do not repeat here (another CPU or simulator version) as "
+                   "re-simulated, instead of stopping")
 
 
 def _run_unpack(args: argparse.Namespace) -> None:
@@ -211,11 +214,13 @@ def _run_unpack(args: argparse.Namespace) -> None:
         from vmbrl3_sb3.app.portable import unpack
         from vmbrl3_sb3.app.run_folder import resume_command
 
-    record = unpack(args.bundle, args.run, args.env)
+    record = unpack(args.bundle, args.run, args.env, args.allow_divergence)
     differ = record["versions_differ"]
     print(f"unpacked step {record['num_timesteps']} into {args.run}: {record['frames_rendered']} frames rendered "
           f"again in {record['seconds']} s, {record['frames_identical_fraction']:.2%} identical to the packed ones, "
           f"rewards within {record['reward_max_abs_diff']:.3g}"
+          + (f" ({record['episodes_diverged']} episodes re-simulated as they came out here)"
+             if record["episodes_diverged"] else "")
           + (f"; versions differ from the pack's: {differ}" if differ else "")
           + f"; `{resume_command(args.run)}` continues it")
 

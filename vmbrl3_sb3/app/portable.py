@@ -202,36 +202,40 @@ def _channel_first(frames: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     return np.ascontiguousarray(frames.transpose(0, 3, 1, 2))
 
 
-def render_episode(env: gym.Env, episode: int, actions: np.ndarray, rewards: np.ndarray,
-                   space: spaces.Space, shape: tuple[int, ...]) -> tuple[np.ndarray, float]:
+def render_episode(env: gym.Env, episode: int, actions: np.ndarray, space: spaces.Space,
+                   shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
     """Step ``env`` (a :func:`~vmbrl3_sb3.app.envs.monitored_env` with a seed) through SeededEpisodes episode
-    ``episode`` with the stored ``actions`` (K, A); returns its K + 1 frames (channel-first, as stored) and the
-    largest difference of its rewards from the stored ``rewards`` (K,)."""
+    ``episode`` with the stored ``actions`` (K, A); returns its K + 1 frames (channel-first, as stored) and its K
+    rewards (float32)."""
     env.get_wrapper_attr("set_next_episode")(episode)
     obs, _ = env.reset()
-    frames, worst = [obs], 0.0
-    for t, (action, stored) in enumerate(zip(actions, rewards, strict=True)):
+    frames, rewards = [obs], []
+    for t, action in enumerate(actions):
         obs, reward, terminated, truncated, _ = env.step(_env_action(action, space))
         frames.append(obs)
-        worst = max(worst, abs(float(np.float32(reward)) - float(stored)))
+        rewards.append(reward)
         if (terminated or truncated) and t + 1 < len(actions):
             raise ValueError(f"episode {episode} ended after {t + 1} steps where the replay holds {len(actions)}: "
                              "the env does not repeat it")
-    return _channel_first(np.stack(frames), shape), worst
+    return _channel_first(np.stack(frames), shape), np.asarray(rewards, dtype=np.float32)
 
 
-def unpack(bundle: str | Path, run_dir: str | Path, env: str | None = None) -> dict[str, Any]:
+def unpack(bundle: str | Path, run_dir: str | Path, env: str | None = None,
+           allow_divergence: bool = False) -> dict[str, Any]:
     """Make the new run folder ``run_dir`` from ``bundle``, its episodes' frames rendered again; returns the
     figures of the unpack (also appended to ``run_dir/carried.json``).
 
     :param env: the env to render with (``--env``): needed only when the run's env is an import path
+    :param allow_divergence: keep an episode whose rewards do not repeat (another CPU's floating point, another
+        simulator version) with the re-simulation's frames and rewards, counted in ``episodes_diverged``, instead
+        of stopping: the replay then holds what the stored actions give here, not quite what the run saw
     """
     bundle, run_dir = Path(bundle), Path(run_dir)
     manifest = read_manifest(bundle)
     env_id = run_env(manifest["env"], bundle / RUN_FILES, env)
     partial = _new_folder(run_dir, "--run")
     try:
-        record = _unpack_into(bundle, manifest, env_id, partial)
+        record = _unpack_into(bundle, manifest, env_id, partial, allow_divergence)
         _finish_folder(partial, run_dir)
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
@@ -239,7 +243,8 @@ def unpack(bundle: str | Path, run_dir: str | Path, env: str | None = None) -> d
     return record
 
 
-def _unpack_into(bundle: Path, manifest: dict[str, Any], env_id: str, partial: Path) -> dict[str, Any]:
+def _unpack_into(bundle: Path, manifest: dict[str, Any], env_id: str, partial: Path,
+                 allow_divergence: bool) -> dict[str, Any]:
     started = time.monotonic()
     source = bundle / CHECKPOINT
     replay = SequenceReplayBuffer.load(source / "replay.npz", device="cpu")
@@ -250,20 +255,26 @@ def _unpack_into(bundle: Path, manifest: dict[str, Any], env_id: str, partial: P
     offsets, seed = manifest["offsets"], manifest["seed"]
     blanked = {(int(e), int(i)) for e, i in manifest["episodes_blanked"]}
     envs: dict[int, gym.Env] = {}
-    identical, rendered, worst = 0, 0, 0.0
+    identical, rendered, diverged, worst = 0, 0, 0, 0.0
     try:
         for index, episode, slots in _replayable(replay):
             if (index, episode) not in blanked:
                 continue
             if index not in envs:
                 envs[index] = monitored_env(env_id, seed, index, env_kwargs)
-            frames, diff = render_episode(envs[index], episode + offsets[index], replay.actions[index, slots[1:]],
-                                          replay.rewards[index, slots[1:]], replay.action_space, replay.obs_shape)
+            number = episode + offsets[index]
+            frames, rewards = render_episode(envs[index], number, replay.actions[index, slots[1:]],
+                                             replay.action_space, replay.obs_shape)
+            diff = float(np.abs(rewards - replay.rewards[index, slots[1:]]).max(initial=0.0))
             if diff > REWARD_ATOL:
-                raise ValueError(
-                    f"{bundle}: env {index}'s episode {episode + offsets[index]} of {env_id} does not repeat (a reward "
-                    f"differs by {diff:.3g} from the stored one): unpack where the simulator is as it was at pack "
-                    f"({_version_text(manifest['versions'])})")
+                if not allow_divergence:
+                    raise ValueError(
+                        f"{bundle}: env {index}'s episode {number} of {env_id} does not repeat (a reward differs by "
+                        f"{diff:.3g} from the stored one): unpack where the simulator is as it was at pack "
+                        f"({_version_text(manifest['versions'])}; packed on {manifest['machine']['cpu_model']}), or "
+                        "allow the divergence (--allow-divergence) to keep the re-simulated episodes")
+                replay.rewards[index, slots[1:]] = rewards
+                diverged += 1
             replay.observations[index, slots] = frames
             identical += int((frame_digests(frames) == digests[f"env_{index}"][slots]).sum())
             rendered += len(slots)
@@ -288,6 +299,8 @@ def _unpack_into(bundle: Path, manifest: dict[str, Any], env_id: str, partial: P
         "frames_identical_fraction": identical / rendered if rendered else 1.0,
         "frames_kept": int(manifest["frames"]["kept"]),
         "reward_max_abs_diff": worst,
+        "episodes_rendered": len(blanked),
+        "episodes_diverged": diverged,
         "packed": {"machine": manifest["machine"], "versions": manifest["versions"], "time": manifest["packed"]},
         "unpacked": {"machine": _machine(),
                      "versions": now, "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
