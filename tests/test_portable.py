@@ -126,12 +126,13 @@ def test_pack_and_unpack_name_what_is_wrong(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_dmc_run_mid_episode_renders_back_identical(tmp_path):
-    """Real MuJoCo physics and rendering, a checkpoint in the middle of an episode (cheetah's are 500 steps)."""
-    args = [*TINY_TRAIN, "--no-progress", "--env", "DMC-cheetah-run", "--pretrained", "none", "--eval-freq", "0",
+@pytest.mark.parametrize("env_id", ["DMC-cheetah-run", "MW-drawer-open"])
+def test_a_real_run_mid_episode_renders_back_identical(tmp_path, env_id):
+    """Real MuJoCo physics and rendering, a checkpoint in the middle of an episode (500 and 250 steps long)."""
+    args = [*TINY_TRAIN, "--no-progress", "--env", env_id, "--pretrained", "none", "--eval-freq", "0",
             "--steps", "120", "--checkpoint-freq", "60", "--log-dir", str(tmp_path / "runs")]
     assert main(["train", *args]) == 0
-    run = tmp_path / "runs" / "DMC-cheetah-run_scratch_s0"
+    run = tmp_path / "runs" / f"{env_id}_scratch_s0"
     step = json.loads((run / "checkpoints" / "latest.json").read_text())["num_timesteps"]
     pack(run, tmp_path / "bundle")
     record = unpack(tmp_path / "bundle", tmp_path / "carried")
