@@ -15,7 +15,6 @@ model's sha256) instead of a carry; a run that is training (its folder locked) k
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import shutil
 import sys
@@ -27,6 +26,7 @@ from vmbrl3_sb3.app.portable import CARRIED, pack, read_manifest
 from vmbrl3_sb3.app.run import Run
 from vmbrl3_sb3.app.run_folder import RunFolderBusy
 from vmbrl3_sb3.common.io import atomic_write_bytes
+from vmbrl3_sb3.common.zoo import sha256_of
 
 #: What the curves and the diagnostics are read from.
 RUN_FILES = ("config.yml", "evaluations.npz", "progress.csv", REPRESENTATION_FILE, CARRIED)
@@ -34,14 +34,6 @@ RUN_LOG = "train.log"  # the run's subprocess log (RUNS_DIR/logs/<run>.log), bes
 CARRY = "carry"  # a saved run's vmbrl3 pack bundle
 #: What a carry leaves out: files a resumed run does not need (it writes its own events and strip again).
 CARRY_WITHOUT = ("best_model.zip", "final_model.zip", "imagination.png", "events.out.tfevents.*")
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _carry(folder: Path, saved: Path) -> str:
@@ -87,7 +79,7 @@ def save_runs(runs_dir: Path, to: Path, carry: bool = False) -> dict[str, str]:
             atomic_write_bytes(target / RUN_LOG, log.read_bytes())
         run = Run(folder)
         if run.final_model.is_file():
-            record = {"num_timesteps": steps_done(folder), "final_model_sha256": _sha256(run.final_model)}
+            record = {"num_timesteps": steps_done(folder), "final_model_sha256": sha256_of(run.final_model)}
             atomic_write_bytes(target / FINISHED, json.dumps(record, indent=1).encode())
             shutil.rmtree(target / CARRY, ignore_errors=True)
             saved[folder.name] = "finished"

@@ -21,6 +21,7 @@ A bundle is a folder::
 
 from __future__ import annotations
 
+import contextlib
 import fnmatch
 import hashlib
 import json
@@ -28,6 +29,7 @@ import os
 import platform
 import shutil
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -94,20 +96,23 @@ def _run_files(run_dir: Path, without: tuple[str, ...]) -> list[Path]:
                   if p.is_file() and not p.name.endswith(".tmp") and not any(fnmatch.fnmatch(p.name, s) for s in skip))
 
 
-def _new_folder(path: Path, flag: str) -> Path:
-    """``path``'s temporary sibling to build in (renamed onto ``path`` when complete); ``path`` must not hold files."""
+@contextlib.contextmanager
+def _new_folder(path: Path, flag: str) -> Iterator[Path]:
+    """Build ``path`` (new, or an empty folder) in a temporary sibling, renamed onto it when the block ends well and
+    removed when it fails: nothing half made is left."""
     if path.exists() and (not path.is_dir() or any(path.iterdir())):
         raise ValueError(f"{flag} {path} exists and is not an empty folder: give a new one")
     partial = path.with_name(f".{path.name}.partial")
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir(parents=True)
-    return partial
-
-
-def _finish_folder(partial: Path, path: Path) -> None:
-    if path.exists():
-        path.rmdir()  # empty (checked before the work)
-    os.replace(partial, path)
+    try:
+        yield partial
+        if path.exists():
+            path.rmdir()  # empty (checked before the work)
+        os.replace(partial, path)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
 
 
 def pack(run_dir: str | Path, out: str | Path, without: tuple[str, ...] = ()) -> dict[str, Any]:
@@ -118,15 +123,8 @@ def pack(run_dir: str | Path, out: str | Path, without: tuple[str, ...] = ()) ->
     run, out = Run(Path(run_dir)), Path(out)
     if not run.exists():
         raise FileNotFoundError(f"{run.path} is not a vmbrl3 train run folder (it has no config.yml)")
-    partial = _new_folder(out, "--out")
-    try:
-        with run.lock():
-            manifest = _pack_into(run, partial, without)
-        _finish_folder(partial, out)
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
-    return manifest
+    with _new_folder(out, "--out") as partial, run.lock():
+        return _pack_into(run, partial, without)
 
 
 def _pack_into(run: Run, partial: Path, without: tuple[str, ...]) -> dict[str, Any]:
@@ -233,14 +231,8 @@ def unpack(bundle: str | Path, run_dir: str | Path, env: str | None = None,
     bundle, run_dir = Path(bundle), Path(run_dir)
     manifest = read_manifest(bundle)
     env_id = run_env(manifest["env"], bundle / RUN_FILES, env)
-    partial = _new_folder(run_dir, "--run")
-    try:
-        record = _unpack_into(bundle, manifest, env_id, partial, allow_divergence)
-        _finish_folder(partial, run_dir)
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
-    return record
+    with _new_folder(run_dir, "--run") as partial:
+        return _unpack_into(bundle, manifest, env_id, partial, allow_divergence)
 
 
 def _unpack_into(bundle: Path, manifest: dict[str, Any], env_id: str, partial: Path,
