@@ -80,4 +80,6 @@ versions:
   gymnasium: 1.4.0
   numpy: 2.4.6
   python: 3.11.7
-resumed: []
+resumed:
+- from: 12500
+  at: '2026-12-22T12:02:14+00:00'
