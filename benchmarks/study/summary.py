@@ -32,6 +32,11 @@ MIN_SEEDS_TO_SEPARATE = 2
 #: run folder): these of its values are read into ``final_train`` beside the logged metrics.
 REPRESENTATION_FILE = "representation.json"
 REPRESENTATION_KEYS = ("token_drift", "task_agnostic_r2_pretrained", "task_agnostic_r2", "task_agnostic_reliance")
+#: Whether a finished DMC run's policy keeps its body upright (:mod:`benchmarks.study.posture`), the same way.
+POSTURE_FILE = "posture.json"
+POSTURE_KEYS = ("upside_down_episodes",)
+#: The diagnostics files a run folder may hold, with the values ``final_train`` reads from each.
+DIAGNOSTICS_FILES = ((REPRESENTATION_FILE, REPRESENTATION_KEYS), (POSTURE_FILE, POSTURE_KEYS))
 
 
 def frames_to_target(frames: np.ndarray, mean: np.ndarray, target: float) -> float | None:
@@ -53,24 +58,27 @@ def last_logged(run_dir: Path, keys: Sequence[str] = TRAIN_KEYS) -> dict[str, fl
     return last
 
 
-def representation(run_dir: Path) -> dict[str, float]:
-    """The :data:`REPRESENTATION_KEYS` values the run's :data:`REPRESENTATION_FILE` holds (none: not measured, or
-    no pre-trained checkpoint; a key it holds as null is left out)."""
+def measured(run_dir: Path, file: str, keys: Sequence[str]) -> dict[str, float]:
+    """The ``keys`` values a run's diagnostics ``file`` holds (none: not measured, or not measurable for the run,
+    as the representation of a run without a pre-trained checkpoint; a key it holds as null is left out)."""
     try:
-        record = json.loads((Path(run_dir) / REPRESENTATION_FILE).read_text())
+        record = json.loads((Path(run_dir) / file).read_text())
     except (OSError, ValueError):
         return {}
     if not isinstance(record, dict):
         return {}
-    return {k: float(record[k]) for k in REPRESENTATION_KEYS if isinstance(record.get(k), (int, float))}
+    return {k: float(record[k]) for k in keys if isinstance(record.get(k), (int, float))}
 
 
 def _train_means(runs: list[Curve]) -> dict[str, float]:
     """The mean over seeds of each :data:`TRAIN_KEYS` value at the end of the runs that logged it, and of each
-    :data:`REPRESENTATION_KEYS` value of the runs it was measured for."""
+    value of :data:`DIAGNOSTICS_FILES` of the runs it was measured for."""
     values: dict[str, list[float]] = {}
     for curve in runs:
-        for key, value in {**last_logged(curve.run_dir), **representation(curve.run_dir)}.items():
+        found = last_logged(curve.run_dir)
+        for file, keys in DIAGNOSTICS_FILES:
+            found.update(measured(curve.run_dir, file, keys))
+        for key, value in found.items():
             values.setdefault(key, []).append(value)
     return {key.removeprefix("train/"): float(np.mean(v)) for key, v in values.items()}
 

@@ -22,7 +22,8 @@ from vmbrl3_sb3.common.io import atomic_write_bytes
 #: Diagnostics shown (keys of each arm's ``final_train``) and their column heads.
 DIAGNOSTICS = (("reward_loss", "reward loss"), ("kl", "KL"), ("actor_entropy", "actor entropy"),
                ("token_drift", "token drift"), ("task_agnostic_r2_pretrained", "task-agnostic R^2 start"),
-               ("task_agnostic_r2", "task-agnostic R^2 end"), ("task_agnostic_reliance", "task-agnostic reliance"))
+               ("task_agnostic_r2", "task-agnostic R^2 end"), ("task_agnostic_reliance", "task-agnostic reliance"),
+               ("upside_down_episodes", "episodes upside down"))
 
 
 def _number(value: float | None, digits: int = 3) -> str:

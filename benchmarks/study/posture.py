@@ -1,0 +1,170 @@
+"""Whether a study run's final policy keeps its body upright: DMC's planar runners (cheetah, walker, hopper) have a
+local optimum, often seen, in which the agent flips onto its back and moves on it for a fraction of the upright
+return.
+
+A diagnostic the study reports where a goal is missed, for each finished run on a DMC task of those domains (their
+planar root has the pitch joint ``rooty``): the run's final model acts (its policy's mode, as in the study's
+evaluations) for ``--episodes`` episodes, episode ``k`` reset with seed ``k`` as ``vmbrl3 eval`` does, and after
+every step the torso's pitch is read from the physics. An episode is **upside down** when the pitch (wrapped to
+(-pi, pi]) is beyond +-pi/2 for more than half its steps. ``upside_down_episodes`` is the fraction of episodes
+that are; ``posture.json`` in the run folder also holds each episode's return, fraction of steps upside down and
+mean forward speed, and the mean return of the upright and of the upside-down episodes. The study's report reads
+``upside_down_episodes`` into each arm's ``final_train`` and :mod:`benchmarks.study.save_runs` keeps the file.
+
+It needs the final model, which is not carried to another machine (``finished.json`` keeps its sha256 only), so
+run it on the machine that finished the run, before ``save_runs``; a run whose file names its final model's
+sha256 is skipped::
+
+    OMP_NUM_THREADS=1 python -m benchmarks.study.posture --runs-dir runs/study100k
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+
+from benchmarks.common import git_commit, write_json
+from benchmarks.study.summary import POSTURE_FILE
+from vmbrl3_sb3.app.evaluation import load_for_env
+from vmbrl3_sb3.app.resume import FINAL_MODEL
+from vmbrl3_sb3.common.zoo import sha256_of
+
+PITCH_JOINT = "rooty"  # the planar root's rotation about y: the torso's pitch in cheetah, walker and hopper
+PLANAR_DOMAINS = ("cheetah", "walker", "hopper")  # the DMC domains whose body has it
+EPISODES = 10  # as the study's evaluations
+
+
+def wrapped(angle: float) -> float:
+    """``angle`` (radians) wrapped to (-pi, pi]: the joint accumulates whole turns."""
+    return math.pi - (math.pi - angle) % (2 * math.pi)
+
+
+def is_upside_down(pitch: float) -> bool:
+    """Whether a torso at ``pitch`` (radians, any number of turns) has its back to the floor: beyond +-pi/2."""
+    return abs(wrapped(pitch)) > math.pi / 2
+
+
+def pitch_of(physics: Any) -> float | None:
+    """The torso's pitch from dm_control ``physics`` (None: the body has no :data:`PITCH_JOINT`)."""
+    try:
+        return float(physics.named.data.qpos[PITCH_JOINT][0])
+    except (KeyError, ValueError):
+        return None
+
+
+def physics_of(env: Any) -> Any | None:
+    """The dm_control physics under ``env``'s wrappers (None for envs without one, such as Meta-world's)."""
+    return getattr(env.unwrapped, "physics", None)
+
+
+@torch.no_grad()
+def episode_posture(model: Any, env: Any, seed: int) -> dict[str, float]:
+    """One deterministic episode from ``env.reset(seed=seed)``: its return, the fraction of its steps upside down
+    and the torso's mean forward speed (the x velocity of the root's ``rootx`` joint)."""
+    obs, _ = env.reset(seed=seed)
+    physics = physics_of(env)
+    state, start, done = None, True, False
+    total, upside_down, speeds = 0.0, [], []
+    while not done:
+        action, state = model.predict(obs[None], state, np.array([start]), deterministic=True)
+        obs, reward, terminated, truncated, _ = env.step(action[0])
+        total += float(reward)
+        start, done = False, terminated or truncated
+        upside_down.append(is_upside_down(pitch_of(physics)))
+        speeds.append(float(physics.named.data.qvel["rootx"][0]))
+    return {"return": total, "upside_down_steps": float(np.mean(upside_down)), "speed": float(np.mean(speeds))}
+
+
+def has_pitch(env_id: str) -> bool:
+    """Whether ``env_id`` is a DMC task of one of the :data:`PLANAR_DOMAINS` (``DMC-<domain>-<task>``)."""
+    return env_id.startswith("DMC-") and env_id.removeprefix("DMC-").rsplit("-", 1)[0] in PLANAR_DOMAINS
+
+
+def posture_record(run_dir: Path, episodes: int) -> dict[str, Any]:
+    """``posture.json``'s content for a finished run of a DMC task whose body has a pitch."""
+    start = time.perf_counter()
+    model_path = run_dir / FINAL_MODEL
+    model, env, env_id = load_for_env(model_path, device="cpu")
+    try:
+        physics = physics_of(env)
+        if physics is None or pitch_of(physics) is None:
+            raise ValueError(f"{env_id}'s env has no dm_control body with a {PITCH_JOINT!r} joint")
+        with torch.random.fork_rng():  # deterministic actions draw nothing; seeded all the same
+            torch.manual_seed(0)
+            per_episode = [episode_posture(model, env, seed) for seed in range(episodes)]
+    finally:
+        env.close()
+    flipped = [e["upside_down_steps"] > 0.5 for e in per_episode]
+    returns = np.array([e["return"] for e in per_episode])
+    mask = np.array(flipped)
+    return {
+        "run": run_dir.name,
+        "env": env_id,
+        "upside_down_episodes": float(mask.mean()),
+        "return_mean": float(returns.mean()),
+        "return_upright_mean": float(returns[~mask].mean()) if (~mask).any() else None,
+        "return_upside_down_mean": float(returns[mask].mean()) if mask.any() else None,
+        "episodes": per_episode,
+        "num_timesteps": int(model.num_timesteps),
+        "model": FINAL_MODEL,
+        "model_sha256": sha256_of(model_path),
+        "commit": git_commit(),
+        "seconds": round(time.perf_counter() - start, 1),
+    }
+
+
+def up_to_date(run_dir: Path, episodes: int) -> bool:
+    """Whether the run's file holds this many episodes of its final model as it is now."""
+    try:
+        previous = json.loads((run_dir / POSTURE_FILE).read_text())
+        return (len(previous["episodes"]) == episodes
+                and previous["model_sha256"] == sha256_of(run_dir / FINAL_MODEL))
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs-dir", type=Path, required=True, help="the study's --runs-dir")
+    parser.add_argument("--episodes", type=int, default=EPISODES, help=f"episodes per run (default {EPISODES})")
+    args = parser.parse_args(argv)
+    if not args.runs_dir.is_dir():
+        parser.error(f"--runs-dir {args.runs_dir} is not a folder: pass the study's --runs-dir")
+    if args.episodes < 1:
+        parser.error(f"--episodes {args.episodes}: give at least 1")
+    failed = 0
+    for run_dir in sorted(p for p in args.runs_dir.iterdir() if (p / "config.yml").is_file()):
+        env_id = str(yaml.safe_load((run_dir / "config.yml").read_text()).get("env"))
+        if not has_pitch(env_id):
+            print(f"{run_dir.name}: {env_id} has no planar body ({', '.join(PLANAR_DOMAINS)}), nothing to measure")
+            continue
+        if not (run_dir / FINAL_MODEL).is_file():
+            print(f"{run_dir.name}: not finished here (no {FINAL_MODEL}), nothing to measure")
+            continue
+        if up_to_date(run_dir, args.episodes):
+            print(f"{run_dir.name}: up to date")
+            continue
+        try:
+            record = posture_record(run_dir, args.episodes)
+        except (OSError, ValueError, KeyError) as err:
+            print(f"{run_dir.name}: {err}", file=sys.stderr)
+            failed += 1
+            continue
+        write_json(run_dir / POSTURE_FILE, record)
+        print(f"{run_dir.name} at step {record['num_timesteps']}: {record['upside_down_episodes']:.0%} of "
+              f"{args.episodes} episodes upside down, return {record['return_mean']:.1f} ({record['seconds']} s)",
+              flush=True)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

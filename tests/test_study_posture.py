@@ -1,0 +1,78 @@
+"""benchmarks.study.posture: a torso on its back is told from an upright one in real cheetah physics; a finished
+DMC run's posture.json holds the evaluation's own episodes and reaches the report and save_runs; runs it cannot
+measure are named."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from envs import DotEnv
+from tiny_train import TINY_TRAIN
+
+from benchmarks.study.posture import has_pitch, is_upside_down, physics_of, pitch_of, wrapped
+from benchmarks.study.posture import main as posture_main
+from benchmarks.study.save_runs import RUN_FILES
+from benchmarks.study.summary import DIAGNOSTICS_FILES, POSTURE_FILE, measured
+from vmbrl3_sb3.app.cli import main
+from vmbrl3_sb3.app.envs import make_env
+from vmbrl3_sb3.app.evaluation import evaluate, load_for_env
+
+
+def test_pitch_wraps_whole_turns():
+    assert wrapped(0.0) == 0.0 and wrapped(math.pi) == pytest.approx(math.pi)
+    assert wrapped(2 * math.pi + 0.25) == pytest.approx(0.25) and wrapped(-2 * math.pi - 0.25) == pytest.approx(-0.25)
+    assert not is_upside_down(0.3) and not is_upside_down(-1.5) and not is_upside_down(4 * math.pi + 1.0)
+    assert is_upside_down(math.pi) and is_upside_down(-1.7) and is_upside_down(2 * math.pi + 2.0)
+
+
+def test_a_cheetah_on_its_back_is_upside_down():
+    env = make_env("DMC-cheetah-run")
+    try:
+        env.reset(seed=0)
+        physics = physics_of(env)
+        assert not is_upside_down(pitch_of(physics))
+        with physics.reset_context():
+            physics.named.data.qpos["rooty"] = math.pi
+        assert is_upside_down(pitch_of(physics))
+    finally:
+        env.close()
+    assert physics_of(DotEnv()) is None  # no dm_control body: nothing to measure
+    assert has_pitch("DMC-cheetah-run") and has_pitch("DMC-walker-walk") and has_pitch("DMC-hopper-hop")
+    assert not has_pitch("DMC-finger-spin") and not has_pitch("MW-drawer-open") and not has_pitch("tests.envs:DotEnv")
+
+
+@pytest.mark.slow
+def test_a_finished_cheetah_run_gets_its_evaluations_posture(tmp_path, capsys, monkeypatch):
+    runs = tmp_path / "runs"
+    base = [*TINY_TRAIN, "--no-progress", "--pretrained", "none", "--eval-freq", "0", "--log-dir", str(runs)]
+    assert main(["train", *base, "--env", "DMC-cheetah-run", "--steps", "120"]) == 0
+    assert main(["train", *base, "--env", "tests.envs:DotEnv", "--steps", "40"]) == 0
+    cheetah, dot = runs / "DMC-cheetah-run_scratch_s0", runs / "tests.envs-DotEnv_scratch_s0"
+
+    assert posture_main(["--runs-dir", str(runs), "--episodes", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert f"{dot.name}: tests.envs:DotEnv has no planar body (cheetah, walker, hopper), nothing to measure" in printed
+    assert not (dot / POSTURE_FILE).exists()
+    record = json.loads((cheetah / POSTURE_FILE).read_text())
+    (episode,) = record["episodes"]
+    assert record["num_timesteps"] == 120 and record["upside_down_episodes"] in (0.0, 1.0)
+    assert 0.0 <= episode["upside_down_steps"] <= 1.0
+    assert (record["upside_down_episodes"] == 1.0) == (episode["upside_down_steps"] > 0.5)
+    # The episode is the evaluation's first: the same seed, the same deterministic actions, the same return.
+    model, env, _ = load_for_env(cheetah / "final_model.zip", device="cpu")
+    try:
+        assert evaluate(model, env, episodes=1)["returns"] == [episode["return"]]
+    finally:
+        env.close()
+
+    # The report's final_train and save_runs read the file; a rerun skips it until the final model changes.
+    assert measured(cheetah, POSTURE_FILE, ("upside_down_episodes",)) == {
+        "upside_down_episodes": record["upside_down_episodes"]}
+    assert POSTURE_FILE in RUN_FILES and (POSTURE_FILE, ("upside_down_episodes",)) in DIAGNOSTICS_FILES
+    assert posture_main(["--runs-dir", str(runs), "--episodes", "1"]) == 0
+    assert f"{cheetah.name}: up to date" in capsys.readouterr().out
+    (cheetah / "final_model.zip").rename(cheetah / "moved.zip")
+    assert posture_main(["--runs-dir", str(runs), "--episodes", "1"]) == 0
+    assert f"{cheetah.name}: not finished here (no final_model.zip), nothing to measure" in capsys.readouterr().out
+    assert np.isfinite(record["return_mean"])
