@@ -33,6 +33,7 @@ import torch
 import yaml
 
 from benchmarks.common import git_commit, write_json
+from benchmarks.study.runner import run_folders
 from benchmarks.study.summary import POSTURE_FILE
 from vmbrl3_sb3.app.evaluation import load_for_env
 from vmbrl3_sb3.app.resume import FINAL_MODEL
@@ -137,12 +138,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs-dir", type=Path, required=True, help="the study's --runs-dir")
     parser.add_argument("--episodes", type=int, default=EPISODES, help=f"episodes per run (default {EPISODES})")
     args = parser.parse_args(argv)
-    if not args.runs_dir.is_dir():
-        parser.error(f"--runs-dir {args.runs_dir} is not a folder: pass the study's --runs-dir")
     if args.episodes < 1:
         parser.error(f"--episodes {args.episodes}: give at least 1")
+    try:
+        folders = run_folders(args.runs_dir)
+    except FileNotFoundError as err:
+        parser.error(str(err))
     failed = 0
-    for run_dir in sorted(p for p in args.runs_dir.iterdir() if (p / "config.yml").is_file()):
+    for run_dir in folders:
         env_id = str(yaml.safe_load((run_dir / "config.yml").read_text()).get("env"))
         if not has_pitch(env_id):
             print(f"{run_dir.name}: {env_id} has no planar body ({', '.join(PLANAR_DOMAINS)}), nothing to measure")

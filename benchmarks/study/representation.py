@@ -48,6 +48,7 @@ import torch
 import yaml
 
 from benchmarks.common import git_commit, write_json
+from benchmarks.study.runner import run_folders
 from benchmarks.study.summary import REPRESENTATION_FILE
 from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.agent.buffers import SequenceBatch, SequenceReplayBuffer
@@ -263,12 +264,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs-dir", type=Path, required=True, help="the study's --runs-dir")
     parser.add_argument("--frames", type=int, default=FRAMES, help=f"frames of the token drift (default {FRAMES})")
     args = parser.parse_args(argv)
-    if not args.runs_dir.is_dir():
-        parser.error(f"--runs-dir {args.runs_dir} is not a folder: pass the study's --runs-dir")
     if args.frames < 1:
         parser.error(f"--frames {args.frames}: give at least 1")
+    try:
+        folders = run_folders(args.runs_dir)
+    except FileNotFoundError as err:
+        parser.error(str(err))
     failed = 0
-    for run_dir in sorted(p for p in args.runs_dir.iterdir() if (p / "config.yml").is_file()):
+    for run_dir in folders:
         if up_to_date(run_dir):
             print(f"{run_dir.name}: up to date")
             continue

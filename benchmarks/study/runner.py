@@ -75,6 +75,14 @@ def finished_step(run_dir: Path) -> int | None:
         return None
 
 
+def run_folders(runs_dir: Path) -> list[Path]:
+    """The run folders of a study's runs dir (those with a ``config.yml``), by name; a FileNotFoundError that
+    names the fix when ``runs_dir`` is no folder."""
+    if not runs_dir.is_dir():
+        raise FileNotFoundError(f"--runs-dir {runs_dir} is not a folder: pass the study's --runs-dir")
+    return sorted(p for p in runs_dir.iterdir() if (p / "config.yml").is_file())
+
+
 def steps_done(run_dir: Path) -> int:
     """The step of the run's newest complete checkpoint, else of its ``finished.json`` (0 when neither is there or
     readable)."""

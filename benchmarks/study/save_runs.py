@@ -21,7 +21,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from benchmarks.study.runner import FINISHED, LEDGER, LOGS, steps_done
+from benchmarks.study.runner import FINISHED, LEDGER, LOGS, run_folders, steps_done
 from benchmarks.study.summary import POSTURE_FILE, REPRESENTATION_FILE
 from vmbrl3_sb3.app.portable import CARRIED, pack, read_manifest
 from vmbrl3_sb3.app.run import Run
@@ -67,10 +67,8 @@ def _megabytes(folder: Path) -> str:
 def save_runs(runs_dir: Path, to: Path, carry: bool = False) -> dict[str, str]:
     """Copy the curve files of every run folder of ``runs_dir`` (those with a ``config.yml``) and its ledger into
     ``to``, with ``carry`` each unfinished run's newest checkpoint too; returns {run: what was kept}."""
-    if not runs_dir.is_dir():
-        raise FileNotFoundError(f"--runs-dir {runs_dir} is not a folder: pass the study's --runs-dir")
     saved: dict[str, str] = {}
-    for folder in sorted(p for p in runs_dir.iterdir() if (p / "config.yml").is_file()):
+    for folder in run_folders(runs_dir):
         target = to / folder.name
         for name in RUN_FILES:
             if (folder / name).is_file():
