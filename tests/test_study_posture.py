@@ -46,7 +46,8 @@ def test_a_cheetah_on_its_back_is_upside_down():
 def test_a_finished_cheetah_run_gets_its_evaluations_posture(tmp_path, capsys, monkeypatch):
     runs = tmp_path / "runs"
     base = [*TINY_TRAIN, "--no-progress", "--pretrained", "none", "--eval-freq", "0", "--log-dir", str(runs)]
-    assert main(["train", *base, "--env", "DMC-cheetah-run", "--steps", "120"]) == 0
+    short = ["--env-kwargs", "time_limit:200"]  # 100-step episodes, which posture and evaluate take from the run
+    assert main(["train", *base, "--env", "DMC-cheetah-run", *short, "--steps", "120"]) == 0
     assert main(["train", *base, "--env", "tests.envs:DotEnv", "--steps", "40"]) == 0
     cheetah, dot = runs / "DMC-cheetah-run_scratch_s0", runs / "tests.envs-DotEnv_scratch_s0"
 
