@@ -14,6 +14,7 @@ from benchmarks.study.posture import has_pitch, is_upside_down, physics_of, pitc
 from benchmarks.study.posture import main as posture_main
 from benchmarks.study.save_runs import RUN_FILES
 from benchmarks.study.summary import DIAGNOSTICS_FILES, POSTURE_FILE, measured
+from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.app.cli import main
 from vmbrl3_sb3.app.envs import make_env
 from vmbrl3_sb3.app.evaluation import evaluate, load_for_env
@@ -40,6 +41,22 @@ def test_a_cheetah_on_its_back_is_upside_down():
     assert physics_of(DotEnv()) is None  # no dm_control body: nothing to measure
     assert has_pitch("DMC-cheetah-run") and has_pitch("DMC-walker-walk") and has_pitch("DMC-hopper-hop")
     assert not has_pitch("DMC-finger-spin") and not has_pitch("MW-drawer-open") and not has_pitch("tests.envs:DotEnv")
+
+
+def test_evaluate_shows_every_step_to_on_step_with_its_episode_and_env():
+    envs = [DotEnv(), DotEnv()]
+    model = VMBRL3(envs[0], size="tiny", seed=0, device="cpu")
+    seen: list[tuple[int, int]] = []
+
+    def on_step(episode, env):
+        seen.append((episode, next(i for i, e in enumerate(envs) if e is env)))
+        assert env._t == sum(k == episode for k, _ in seen)  # after the step, before a finished episode's reset
+
+    result = evaluate(model, envs, episodes=3, on_step=on_step)
+    steps = [sum(1 for k, _ in seen if k == episode) for episode in range(3)]
+    assert steps == result["lengths"] and all(n > 0 for n in steps)
+    assert {i for k, i in seen if k == 0} == {0} and {i for k, i in seen if k == 1} == {1}  # one env per episode
+    assert evaluate(model, envs, episodes=3)["returns"] == result["returns"]  # watching changes nothing
 
 
 @pytest.mark.slow

@@ -35,7 +35,7 @@ import yaml
 from benchmarks.common import git_commit, write_json
 from benchmarks.study.runner import run_folders
 from benchmarks.study.summary import POSTURE_FILE
-from vmbrl3_sb3.app.evaluation import load_for_env
+from vmbrl3_sb3.app.evaluation import evaluate, load_for_env
 from vmbrl3_sb3.app.resume import FINAL_MODEL
 from vmbrl3_sb3.common.zoo import sha256_of
 
@@ -67,22 +67,22 @@ def physics_of(env: Any) -> Any | None:
     return getattr(env.unwrapped, "physics", None)
 
 
-@torch.no_grad()
-def episode_posture(model: Any, env: Any, seed: int) -> dict[str, float]:
-    """One deterministic episode from ``env.reset(seed=seed)``: its return, the fraction of its steps upside down
-    and the torso's mean forward speed (the x velocity of the root's ``rootx`` joint)."""
-    obs, _ = env.reset(seed=seed)
-    physics = physics_of(env)
-    state, start, done = None, True, False
-    total, upside_down, speeds = 0.0, [], []
-    while not done:
-        action, state = model.predict(obs[None], state, np.array([start]), deterministic=True)
-        obs, reward, terminated, truncated, _ = env.step(action[0])
-        total += float(reward)
-        start, done = False, terminated or truncated
-        upside_down.append(is_upside_down(pitch_of(physics)))
-        speeds.append(float(physics.named.data.qvel["rootx"][0]))
-    return {"return": total, "upside_down_steps": float(np.mean(upside_down)), "speed": float(np.mean(speeds))}
+def posture_episodes(model: Any, env: Any, episodes: int) -> list[dict[str, float]]:
+    """The study's deterministic evaluation (:func:`~vmbrl3_sb3.app.evaluation.evaluate`, episode ``k`` from
+    ``env.reset(seed=k)``) with the body read after every step: per episode its return, the fraction of its steps
+    upside down and the torso's mean forward speed (the x velocity of the root's ``rootx`` joint)."""
+    upside_down: list[list[bool]] = [[] for _ in range(episodes)]
+    speeds: list[list[float]] = [[] for _ in range(episodes)]
+
+    def read_body(episode: int, stepped: Any) -> None:
+        physics = physics_of(stepped)
+        upside_down[episode].append(is_upside_down(pitch_of(physics)))
+        speeds[episode].append(float(physics.named.data.qvel["rootx"][0]))
+
+    with torch.random.fork_rng():  # evaluate seeds the global generator; the caller's stream stays as it was
+        returns = evaluate(model, env, episodes, deterministic=True, seed=0, on_step=read_body)["returns"]
+    return [{"return": r, "upside_down_steps": float(np.mean(u)), "speed": float(np.mean(v))}
+            for r, u, v in zip(returns, upside_down, speeds, strict=True)]
 
 
 def has_pitch(env_id: str) -> bool:
@@ -99,14 +99,11 @@ def posture_record(run_dir: Path, episodes: int) -> dict[str, Any]:
         physics = physics_of(env)
         if physics is None or pitch_of(physics) is None:
             raise ValueError(f"{env_id}'s env has no dm_control body with a {PITCH_JOINT!r} joint")
-        with torch.random.fork_rng():  # deterministic actions draw nothing; seeded all the same
-            torch.manual_seed(0)
-            per_episode = [episode_posture(model, env, seed) for seed in range(episodes)]
+        per_episode = posture_episodes(model, env, episodes)
     finally:
         env.close()
-    flipped = [e["upside_down_steps"] > 0.5 for e in per_episode]
     returns = np.array([e["return"] for e in per_episode])
-    mask = np.array(flipped)
+    mask = np.array([e["upside_down_steps"] > 0.5 for e in per_episode])
     return {
         "run": run_dir.name,
         "env": env_id,
