@@ -153,6 +153,26 @@ def test_workers_time_limit_sends_sigterm_once_then_sigkill_after_the_grace(tmp_
         assert 4.0 <= record["wall_seconds"] < 30  # 3 s limit + 1 s grace, not the 60 s sleep
 
 
+def test_no_run_starts_with_less_than_min_left_of_the_time_limit(tmp_path, monkeypatch, capsys):
+    runs, notes = tmp_path / "runs", tmp_path / "notes"
+    stand_in_runs(monkeypatch, notes, runs, {"vmbrl3": 1.0, "scratch": 0.3, "naive_finetune": 0.3})
+    # --min-left above the whole limit: the first fill starts both slots all the same; the third run waits.
+    argv = _stand_in_argv(runs, tmp_path / "se.json", "--workers", "2", "--time-limit", "0.2", "--min-left", "1")
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "tests.envs-DotEnv_naive_finetune_s0: not started, " in printed and "(--min-left 1)" in printed
+    assert "time limit reached; run the same command again to go on" in printed
+    assert all("end" in notes_of(notes / v) for v in ("vmbrl3", "scratch")) and not (notes / "naive_finetune").exists()
+    ledger = ledger_of(runs)
+    session = ledger["sessions"][-1]
+    assert session["stopped_by"] == "time limit" and session["runs_started"] == 2 and session["seconds"] < 10
+    for entry in ledger["runs"].values():
+        assert [r["stopped_by"] for r in entry["invocations"]] == [None]  # both ran to their end, unstopped
+
+    assert main([*argv[:-2], "--min-left", "0"]) == 0  # 0: runs start until the limit
+    assert "end" in notes_of(notes / "naive_finetune") and ledger_of(runs)["sessions"][-1]["stopped_by"] is None
+
+
 # ------------------------------------------------------------------------------------------ the runs-dir lock
 
 

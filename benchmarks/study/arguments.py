@@ -26,6 +26,7 @@ DEFAULT_TASKS = ("DMC-cheetah-run", "MW-drawer-open")
 DEFAULT_LEVELS = {"DMC-cheetah-run": 200.0, "MW-drawer-open": 0.5}
 DEFAULT_STEPS = 10_000
 DEFAULT_EVAL_FREQ = 2_000
+DEFAULT_MIN_LEFT = 15.0  # minutes: room for a small run's prefill and MAE warm-up, which write no checkpoint
 DEFAULT_EVAL_EPISODES = 5
 
 
@@ -161,6 +162,10 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     a("--time-limit", type=float, default=None, metavar="MINUTES",
       help="stop the running runs (each keeps its newest checkpoint) after MINUTES and start no new one; "
       "the same command again goes on")
+    a("--min-left", type=float, default=DEFAULT_MIN_LEFT, metavar="MINUTES",
+      help="with --time-limit, start no run with less than MINUTES of it left, once the first runs have started: "
+      "its prefill and MAE warm-up would end with no checkpoint (default %(default)g; 0: start runs until the "
+      "limit)")
     a("--runs-dir", default=str(RUNS),
       help="where the run folders, logs and ledger go (default %(default)s)")
     a("--out", default=str(RESULTS / "sample_efficiency.json"),
@@ -230,6 +235,8 @@ def parse_args(argv: list[str] | None, description: str | None = None) -> argpar
         parser.error(f"--workers must be >= 1, got {args.workers}")
     if args.time_limit is not None and args.time_limit <= 0:
         parser.error(f"--time-limit must be positive minutes, got {args.time_limit}")
+    if args.min_left < 0:
+        parser.error(f"--min-left must be >= 0 minutes, got {args.min_left}")
     if args.aggregate_only:
         if not Path(args.runs_dir).is_dir():
             parser.error(f"--aggregate-only: --runs-dir {args.runs_dir} does not exist")

@@ -246,6 +246,9 @@ class Study:
     :param workers: runs training at the same time.
     :param threads: ``OMP_NUM_THREADS`` of each run.
     :param time_limit: minutes after which the running runs are stopped and no new one starts (None: no limit).
+    :param min_left: with ``time_limit``, no run starts with fewer minutes than this left, except in the first
+        fill of the worker slots: a run started late spends its last minutes on prefill and the MAE warm-up and
+        stops with no checkpoint, so the work is lost; the next invocation starts it instead.
     :param command: this study's command line, for the ledger and the lock.
     :param machine: :func:`benchmarks.common.machine_info` of this machine, for the ledger.
     :param report: called with the ledger after every run that ends (``final=False``) and by :meth:`write`.
@@ -255,12 +258,15 @@ class Study:
     def __init__(self, plan: list[PlannedRun], runs_dir: Path, steps: int, workers: int, threads: int,
                  time_limit: float | None, command: str, machine: dict[str, Any],
                  report: Callable[[dict[str, Any], bool], dict[str, Any]],
-                 lock: StudyLock | None = None) -> None:
+                 lock: StudyLock | None = None, min_left: float = 0.0) -> None:
         self.plan, self.runs_dir, self.steps = plan, Path(runs_dir), steps
         self.workers, self.threads, self.command, self.report = workers, threads, command, report
         self.ledger = read_ledger(self.runs_dir)
         self.started = time.monotonic()
         self.deadline = None if time_limit is None else self.started + 60.0 * time_limit
+        self.min_left_s = 60.0 * min_left
+        self.filled = False  # the first fill of the worker slots is done: min_left holds from then on
+        self.held_back: str | None = None  # the run min_left kept from starting
         self.stop_reason: str | None = None
         self.signal_code = 0
         self.signals = 0
@@ -308,6 +314,8 @@ class Study:
                     else:
                         self._stop_running()
                     if not self.running:
+                        if self.held_back is not None and self.stop_reason is None:
+                            self.stop_reason = "time limit"  # the next run would start too late
                         break
                     time.sleep(POLL_S)
             self.session["steal"] = steal.as_dict()
@@ -321,13 +329,21 @@ class Study:
                 run.out.close()
 
     def _fill(self, todo: Iterator[PlannedRun]) -> None:
-        """Start the next unfinished runs of the plan while a worker slot is free."""
-        while len(self.running) < self.workers:
+        """Start the next unfinished runs of the plan while a worker slot is free (none once one was held back)."""
+        while len(self.running) < self.workers and self.held_back is None:
             planned = next(todo, None)
             if planned is None:
-                return
-            if not run_finished(planned.run_dir, self.steps):
-                self.running.append(self._start(planned))
+                break
+            if run_finished(planned.run_dir, self.steps):
+                continue
+            left = None if self.deadline is None else self.deadline - time.monotonic()
+            if self.filled and left is not None and left < self.min_left_s:
+                self.held_back = planned.run_dir.name
+                print(f"[{_now()}] {self.held_back}: not started, {left / 60:.1f} min of the time limit left "
+                      f"(--min-left {self.min_left_s / 60:g}); the next invocation starts it", flush=True)
+                break
+            self.running.append(self._start(planned))
+        self.filled = True
 
     def _start(self, planned: PlannedRun) -> _Run:
         run_dir, cmd = planned.run_dir, planned.command

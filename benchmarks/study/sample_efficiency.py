@@ -345,7 +345,8 @@ def write_report(args: argparse.Namespace, command: str, machine: dict[str, Any]
                      "target": args.target, "levels": args.level_table,
                      "pretrained": args.pretrained or "the zoo's default (zoo_configs/vmbrl3.yml)",
                      "hyperparams": args.hyperparams, "runs_dir": str(args.runs_dir),
-                     "time_limit_minutes": args.time_limit, "order": "seed-major: for seed, for task, for arm"},
+                     "time_limit_minutes": args.time_limit, "min_left_minutes": args.min_left,
+                     "order": "seed-major: for seed, for task, for arm"},
         "final": final,
         **parts,
         "ranking": rank_arms(parts["tasks"], args.tasks, parts["status"]["study_complete"], args.rank_last,
@@ -399,7 +400,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         study = Study(plan, Path(args.runs_dir), args.steps, args.workers, args.threads, args.time_limit,
                       command, machine, lambda ledger, final: write_report(args, command, machine, ledger, final),
-                      lock)
+                      lock, min_left=args.min_left)
         try:
             study.run()
         finally:
