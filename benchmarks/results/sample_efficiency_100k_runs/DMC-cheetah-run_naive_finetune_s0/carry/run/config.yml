@@ -83,4 +83,6 @@ versions:
   gymnasium: 1.4.0
   numpy: 2.4.6
   python: 3.11.7
-resumed: []
+resumed:
+- from: 13500
+  at: '2026-12-23T20:38:00+00:00'
