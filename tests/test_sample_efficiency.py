@@ -82,6 +82,9 @@ def test_aggregation_frames_to_target_and_ratio(tmp_path, capsys):
     assert runs_by_name[f"{mw}_vmbrl3_s0"]["wall_seconds"] is None  # no ledger: not run by the script
     assert report["status"] == {**report["status"], "total": 12, "complete": 7, "partial": 1, "not_started": 4,
                                 "failed": 0, "study_complete": False}
+    left = report["status"]["remaining"]  # mw naive_finetune s1 at 3000 of 4000; 4 dmc runs not started
+    assert left["steps"] == 17000 and {t: v["steps"] for t, v in left["tasks"].items()} == {mw: 1000, dmc: 16000}
+    assert left["wall_hours"] is None and "left: 17,000 agent steps, pace not measured yet" in printed  # no ledger
     assert report["budget"]["steps"] == 4000 and report["budget"]["frames"] == {mw: 8000, dmc: 8000}
     assert "not the paper's budget" in report["budget"]["note"]
     assert report["machine"]["cpu_model"] and "torch" in report["machine"]["packages"]
@@ -105,6 +108,31 @@ def test_pace_per_thread_count():
     assert two == {"threads": 2, "invocations": 2, "steps": 1000, "wall_seconds": 70.0,
                    "seconds_per_1000_steps": 70.0, "run_seconds_at_this_pace": 280}
     assert pace([], 4000) == []
+
+
+def test_remaining_cost_at_the_measured_pace():
+    """Steps left per task; hours at the pace measured with the study's threads (a task with none measured takes
+    the others'), over the workers; runs outside the plan count nowhere."""
+    def status(run, task, done, pace_rows):
+        return {"run": run, "task": task, "steps_done": done, "steps_target": 4000, "pace": pace_rows}
+
+    def row(threads, steps, wall):
+        return {"threads": threads, "steps": steps, "wall_seconds": wall}
+
+    statuses = [status("a0", "A", 4000, [row(1, 4000, 2000.0)]),  # 0.5 s a step at 1 thread
+                status("a1", "A", 1000, [row(1, 1000, 1000.0), row(2, 1000, 100.0)]),  # the 2-thread row: not ours
+                status("b0", "B", 0, []),
+                status("other", "A", 0, [row(1, 1000, 9000.0)])]  # a run folder the plan does not name
+    left = se.remaining_cost(statuses, {"a0", "a1", "b0"}, threads=1, workers=2)
+    pace_a = 3000.0 / 5000  # seconds a step: A's planned runs at 1 thread
+    assert left["tasks"]["A"] == {"steps": 3000, "seconds_per_1000_steps": 600.0, "pace_from": "this task's runs"}
+    assert left["tasks"]["B"] == {"steps": 4000, "seconds_per_1000_steps": 600.0, "pace_from": "other tasks' runs"}
+    assert left["steps"] == 7000 and left["run_hours"] == pytest.approx(round(7000 * pace_a / 3600, 2))
+    assert left["wall_hours"] == pytest.approx(round(7000 * pace_a / 3600 / 2, 2))
+    unmeasured = se.remaining_cost(statuses[2:3], {"b0"}, threads=1, workers=1)
+    assert unmeasured["tasks"]["B"]["pace_from"] is None and unmeasured["wall_hours"] is None
+    finished = se.remaining_cost([status("c0", "C", 4000, [])], {"c0"}, threads=1, workers=1)
+    assert finished["steps"] == 0 and finished["wall_hours"] == 0.0  # nothing left costs nothing, measured or not
 
 
 def test_seed_major_order():

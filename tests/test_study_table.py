@@ -35,6 +35,8 @@ def test_the_tables_carry_the_reports_figures(tmp_path, capsys):
     assert main([str(out)]) == 0
     text = capsys.readouterr().out
     assert text.startswith("4 of 8 runs complete (4000 agent steps each, `small`)")
+    left = json.loads(out.read_text())["status"]["remaining"]["steps"]  # no ledger, so no pace: steps only
+    assert left >= 2 * 4000 and text.splitlines()[0].endswith(f"; left: {left:,} agent steps, pace not measured yet")
     assert (f"Carried to another machine (`vmbrl3 unpack`): `{dmc}_scratch_s1` at step 2000 (CPU A to CPU B, 100.0% "
             "of the replay's frames identical, 0 episodes re-simulated)") in text
     assert f"**{dmc}, return** (target: `scratch`'s final mean 40 at 8k frames, 2 seeds)" in text

@@ -21,7 +21,8 @@ PNG beside it: per task and arm the mean curve over seeds on a common frame grid
 action repeat) with a 95% bootstrap band, per-seed and mean final scores, the target arm's (``--target``, default
 ``scratch``) final mean score as the target, the frames at which each arm's mean curve first reaches it, and the
 sample-efficiency ratio (the target's frames to target / the arm's). The report keeps its keys: ``variants``
-holds the arms. ``RUNS_DIR/ledger.json`` keeps each subprocess' wall time,
+holds the arms; its ``status.remaining`` is what the planned runs have left, in steps and in hours at the pace
+measured so far (also in the summary line). ``RUNS_DIR/ledger.json`` keeps each subprocess' wall time,
 exit code and why it stopped; ``RUNS_DIR/logs/<run>.log`` its output.
 
 Default budget, for a 2-core CPU: 10,000 agent steps (20,000 frames at action repeat 2) per run, evaluated every
@@ -74,10 +75,11 @@ from vmbrl3_sb3.app.run_folder import run_name
 
 PACKAGES = ("torch", "numpy", "mujoco", "dm-control", "metaworld", "gymnasium", "stable-baselines3")
 BUDGET_WHY = (
-    "a budget a 2-core CPU finishes: the small preset takes ~1.0 s per update at batch 16x50 with 2 threads, "
-    "~1.8 s with one (benchmarks/results/train_throughput.json); with the zoo's 1,000 prefill steps, 100 updates "
-    "at the start and one per 5 steps after, a 10,000-step run is ~1,900 updates, about 1 h on one core with its "
-    "evaluations, so 18 runs (2 tasks x 3 variants x 3 seeds) take about 18 core-hours; checkpoints at every "
+    "the default budget (10,000 steps a run) is one a 2-core CPU finishes: the small preset takes ~1.0 s per "
+    "update at batch 16x50 with 2 threads, ~1.8 s with one (benchmarks/results/train_throughput.json); with the "
+    "zoo's 1,000 prefill steps, 100 updates at the start and one per 5 steps after, a 10,000-step run is ~1,900 "
+    "updates, about 1 h on one core with its evaluations, so 18 runs (2 tasks x 3 variants x 3 seeds) take about "
+    "18 core-hours; this study's cost as measured: each run's pace and status.remaining; checkpoints at every "
     "evaluation so that a stopped run loses at most one evaluation interval"
 )
 BUDGET_NOTE = (
@@ -276,10 +278,48 @@ def aggregate(args: argparse.Namespace,
     counts["not_started"] = sum(s["status"] == "not started" for s in statuses)
     walls = [s["wall_seconds"] for s in statuses if s["wall_seconds"] is not None]
     status = {"total": len(statuses), **counts, "study_complete": counts["complete"] == len(statuses),
-              "wall_hours_measured": round(sum(walls) / 3600, 3)}
+              "wall_hours_measured": round(sum(walls) / 3600, 3),
+              "remaining": remaining_cost(statuses, {run_name(t, a, s) for t, a, s in plan}, args.threads,
+                                          args.workers)}
     commits = task_commits(statuses)
     status["mixed_commits"] = sorted(task for task, found in commits.items() if len(found) > 1)
     return {"status": status, "commits": commits, "tasks": tasks, "runs": statuses}, curves, returns
+
+
+def remaining_cost(statuses: list[dict[str, Any]], planned: set[str], threads: int,
+                   workers: int) -> dict[str, Any]:
+    """What the planned runs have left: agent steps per task and in all, and the hours they take at the pace
+    measured so far with ``threads`` (:func:`pace`: a task's runs' wall seconds over their steps; a task with no
+    measured run takes the other tasks' pace, its ``pace_from`` says so; None where nothing was measured).
+    ``run_hours`` is one run after another; ``wall_hours`` is that over ``workers``, since runs that share the
+    machine were measured sharing it."""
+    done: dict[str, list[float]] = {}  # task -> [steps, seconds] measured at `threads`
+    left: dict[str, int] = {}
+    for status in statuses:
+        if status["run"] not in planned:
+            continue
+        task = status["task"]
+        left[task] = left.get(task, 0) + max(int(status["steps_target"]) - int(status["steps_done"]), 0)
+        measured = done.setdefault(task, [0.0, 0.0])
+        for row in status["pace"]:
+            if row["threads"] == threads:
+                measured[0] += row["steps"]
+                measured[1] += row["wall_seconds"]
+    overall = [sum(m[0] for m in done.values()), sum(m[1] for m in done.values())]
+    per_task: dict[str, dict[str, Any]] = {}
+    hours: float | None = 0.0
+    for task, steps in left.items():
+        own = done[task][0] > 0
+        steps_measured, seconds = done[task] if own else overall
+        per_step = seconds / steps_measured if steps_measured > 0 else None
+        per_task[task] = {"steps": steps,
+                          "seconds_per_1000_steps": None if per_step is None else round(1000 * per_step, 1),
+                          "pace_from": "this task's runs" if own else "other tasks' runs" if per_step else None}
+        if steps and hours is not None:
+            hours = None if per_step is None else hours + steps * per_step / 3600
+    return {"steps": sum(left.values()), "threads": threads, "workers": workers, "tasks": per_task,
+            "run_hours": None if hours is None else round(hours, 2),
+            "wall_hours": None if hours is None else round(hours / workers, 2)}
 
 
 def task_commits(statuses: list[dict[str, Any]]) -> dict[str, list[str]]:

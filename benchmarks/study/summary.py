@@ -199,17 +199,32 @@ def summarize_tasks(curves: list[Curve], statuses: list[dict[str, Any]], variant
 
 
 def summary_line(report: dict[str, Any]) -> str:
-    """One line: runs complete, and per task the target and each arm's frames to it (ratio)."""
+    """One line: runs complete, what is left (steps, hours), and per task the target and each arm's frames to it
+    (ratio)."""
     status = report["status"]
     parts = [f"sample_efficiency: {status['complete']}/{status['total']} runs complete "
              f"({report['budget']['steps']} steps, {report['budget']['size']})"]
     if status["mixed_commits"]:
         parts.append(f"mixed commits within {', '.join(status['mixed_commits'])} (report's commits)")
+    left = left_line(status)
+    if left:
+        parts.append(left)
     for task, summary in report["tasks"].items():
         parts.append(_metric_line(task, summary))
         if "return" in summary:
             parts.append(_metric_line(task, summary["return"]))
     return " | ".join(parts)
+
+
+def left_line(status: dict[str, Any]) -> str:
+    """"left: N agent steps, ~H h at W at a time ..." of an unfinished study's ``status.remaining``; "" when
+    nothing is left (or the report predates it)."""
+    left = status.get("remaining")
+    if not left or not left["steps"]:
+        return ""
+    hours = "pace not measured yet" if left["wall_hours"] is None else (
+        f"~{left['wall_hours']:.3g} h at {left['workers']} at a time and the pace measured so far")
+    return f"left: {left['steps']:,} agent steps, {hours}"
 
 
 def _metric_line(task: str, summary: dict[str, Any]) -> str:

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from benchmarks.study.summary import left_line
 from vmbrl3_sb3.common.io import atomic_write_bytes
 
 #: Diagnostics shown (keys of each arm's ``final_train``) and their column heads.
@@ -83,7 +84,8 @@ def report_tables(report: dict[str, Any]) -> str:
     commits = "; ".join(f"{task} {', '.join(c[:7] for c in commits) or '-'}"
                         for task, commits in report.get("commits", {}).items())
     out = [f"{status['complete']} of {status['total']} runs complete ({report['budget']['steps']} agent steps each, "
-           f"`{report['budget']['size']}`)" + (f"; commits: {commits}" if commits else "")]
+           f"`{report['budget']['size']}`)" + (f"; commits: {commits}" if commits else "")
+           + (f"; {left}" if (left := left_line(status)) else "")]
     moves = [f"`{run['run']}` at step {c['num_timesteps']} ({c['from']} to {c['to']}, "
              f"{c['frames_identical_fraction']:.1%} of the replay's frames identical, {c['episodes_diverged']} "
              "episodes re-simulated)" for run in report.get("runs", []) for c in run.get("carried") or []]
