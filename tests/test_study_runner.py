@@ -248,25 +248,32 @@ def test_tiny_study_two_workers_run_at_once_and_match_one_worker(tmp_path, tiny_
     assert report["tasks"][DOT]["variants"]["scratch"]["final_score_mean"] == final
 
 
+def _logs(runs: Path) -> str:
+    """The last lines of every run's log: what a failed assertion of a real study prints."""
+    return "\n".join(f"== {log.name}\n" + "\n".join(log.read_text(errors="replace").splitlines()[-15:])
+                     for log in sorted((runs / "logs").glob("*.log")))
+
+
 def test_tiny_study_two_workers_time_limit_stops_both_and_resumes(tmp_path, tiny_checkpoint, monkeypatch):
     monkeypatch.chdir(ROOT)
     runs, out = tmp_path / "runs", tmp_path / "se.json"
     argv = _tiny_argv(runs, out, tiny_checkpoint, "--workers", "2")
     names = {"tests.envs-DotEnv_vmbrl3_s0", "tests.envs-DotEnv_scratch_s0"}
 
-    assert main([*argv, "--time-limit", "0.05"]) == 0  # 3 s: both runs are stopped
+    assert main([*argv, "--time-limit", "0.05"]) == 0, _logs(runs)  # 3 s: both runs are stopped
     report = json.loads(out.read_text())
     runs_by_name = {r["run"]: r for r in report["runs"]}
     for name in names:
-        assert runs_by_name[name]["stopped_by"] == "time limit" and runs_by_name[name]["status"] == "partial"
+        stopped = runs_by_name[name]["stopped_by"] == "time limit" and runs_by_name[name]["status"] == "partial"
+        assert stopped, (runs_by_name[name], _logs(runs))
     assert invocations(runs) == dict.fromkeys(names, 1) and not report["status"]["study_complete"]
     assert report["sessions"][-1]["stopped_by"] == "time limit" and report["sessions"][-1]["runs_started"] == 2
 
-    assert main(argv) == 0  # goes on: both finish
+    assert main(argv) == 0, _logs(runs)  # goes on: both finish
     report = json.loads(out.read_text())
     assert report["status"]["study_complete"] and invocations(runs) == dict.fromkeys(names, 2)
     for run in report["runs"]:
-        assert run["complete"] and run["steps_done"] == 200 and run["last_exit_code"] == 0
+        assert run["complete"] and run["steps_done"] == 200 and run["last_exit_code"] == 0, (run, _logs(runs))
     assert report["sessions"][-1]["stopped_by"] is None and report["sessions"][-1]["workers"] == 2
 
 
