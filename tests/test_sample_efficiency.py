@@ -40,7 +40,8 @@ def test_aggregation_frames_to_target_and_ratio(tmp_path, capsys):
     report = json.loads(out.read_text())
     printed = capsys.readouterr().out
     assert "sample_efficiency: 7/12 runs complete" in printed
-    assert "naive_finetune final 0.2, target at never, 95% bands overlap scratch's everywhere" in printed  # 2 seeds
+    assert "naive_finetune final 0.4, target at never" in printed  # its complete seed's
+    assert "naive_finetune final 0.4, target at never, 95% bands" not in printed  # one seed: no bands to compare
 
     task = report["tasks"][mw]
     assert task["metric"] == "success rate" and task["action_repeat"] == 2
@@ -57,8 +58,15 @@ def test_aggregation_frames_to_target_and_ratio(tmp_path, capsys):
     assert vmbrl3["separate_from_target_at"] == [4000, 6000, 8000]  # at 2000 frames both bands hold .2
     assert scratch["separate_from_target_at"] == []
     assert naive["frames_to_target"] is None and naive["sample_efficiency_ratio"] is None
-    assert naive["seeds"] == [0, 1] and naive["seeds_complete"] == 1 and naive["frames_common"] == 6000
-    assert naive["frames_budget"] == 8000 and naive["final_score_mean"] == pytest.approx(0.2)
+    # An unfinished seed stays out of the arm's figures while it has a complete one (else the common grid would
+    # cut both to the unfinished one's 3 evaluations), and is in per_seed with its latest evaluation.
+    assert naive["seeds"] == [0, 1] and naive["seeds_complete"] == 1 and naive["seeds_in_curve"] == [0]
+    assert naive["frames_common"] == 8000 and naive["curve"]["mean"] == pytest.approx([0.0, 0.0, 0.2, 0.4])
+    assert naive["frames_budget"] == 8000 and naive["final_score_mean"] == pytest.approx(0.4)
+    assert naive["separate_from_target_at"] is None  # one seed in its curve: no spread to judge
+    assert [(s["seed"], s["frames"], s["complete"]) for s in naive["per_seed"]] == [(0, 8000, True), (1, 6000, False)]
+    assert naive["per_seed"][1]["final_score"] == pytest.approx(0.2)
+    assert scratch["seeds_in_curve"] == [0, 1] and task["target"]["seeds"] == 2
     low, high = np.array(vmbrl3["curve"]["ci95_low"]), np.array(vmbrl3["curve"]["ci95_high"])
     assert np.all(low <= np.array(vmbrl3["curve"]["mean"]) + 1e-12) and np.all(high >= low)
 

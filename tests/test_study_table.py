@@ -25,25 +25,30 @@ def test_the_tables_carry_the_reports_figures(tmp_path, capsys):
     (runs / f"{dmc}_scratch_s1" / "carried.json").write_text(json.dumps([{  # as vmbrl3 unpack records it
         "num_timesteps": 2000, "frames_identical_fraction": 1.0, "episodes_diverged": 0,
         "packed": {"machine": {"cpu_model": "CPU A"}}, "unpacked": {"machine": {"cpu_model": "CPU B"}}}]))
+    fake_run(runs, dmc, "scratch", 2, [0.0, 10.0], False, False)  # just started: outside scratch's figures
     fake_run(runs, mw, "scratch", 0, [0.0, 0.2, 0.2, 0.4], False, True, returns=[10.0, 20.0, 30.0, 40.0])
     fake_run(runs, mw, "vmbrl3", 0, [0.0, 0.4, 0.6], False, True, returns=[10.0, 30.0, 50.0])
     assert study_main(["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", dmc, mw,
-                       "--variants", "vmbrl3", "scratch", "--seeds", "0", "1", "--steps", "4000",
+                       "--variants", "vmbrl3", "scratch", "--seeds", "0", "1", "2", "--steps", "4000",
                        "--eval-freq", "1000"]) == 0
     capsys.readouterr()
 
     assert main([str(out)]) == 0
     text = capsys.readouterr().out
-    assert text.startswith("4 of 8 runs complete (4000 agent steps each, `small`)")
+    assert text.startswith("4 of 12 runs complete (4000 agent steps each, `small`)")
     left = json.loads(out.read_text())["status"]["remaining"]["steps"]  # no ledger, so no pace: steps only
-    assert left >= 2 * 4000 and text.splitlines()[0].endswith(f"; left: {left:,} agent steps, pace not measured yet")
+    # DMC: scratch s2 2,000 and vmbrl3 s2 4,000 left; MW: vmbrl3 s0 1,000 and four runs not started
+    assert left == 23000 and text.splitlines()[0].endswith(f"; left: {left:,} agent steps, pace not measured yet")
     assert (f"Carried to another machine (`vmbrl3 unpack`): `{dmc}_scratch_s1` at step 2000 (CPU A to CPU B, 100.0% "
             "of the replay's frames identical, 0 episodes re-simulated)") in text
-    assert f"**{dmc}, return** (target: `scratch`'s final mean 40 at 8k frames, 2 seeds)" in text
+    assert f"**{dmc}, return** (target: `scratch`'s final mean 40 at 8k frames, 2 seeds, unfinished)" in text
+    assert ("An arm's figures are over its complete seeds while it has any; not yet in them: `scratch` seed 2 at 4k "
+            "frames (latest 10).") in text
     vmbrl3 = next(line for line in text.splitlines() if line.startswith("| `vmbrl3`"))  # DMC's, the first task
     assert vmbrl3.startswith("| `vmbrl3` | 2 (2) | 8k | 80 [80, 80] | 80 | 4k | 2.00 (2.00, 2.00) | never |")
     assert vmbrl3.endswith("| 1.25 | 0.5 | -0.25 | 0.001 | - |")  # the one seed measured; no posture
     scratch = next(line for line in text.splitlines() if line.startswith("| `scratch`"))
+    assert scratch.startswith("| `scratch` | 3 (2) | 8k | 40 [40, 40] |")
     assert scratch.endswith("| - | - | - | - | 0.375 |")  # the mean over seeds of the episodes upside down
     assert "| 4k | 40.5 [40, 41] | 10 [10, 10] |" in text  # the curves: mean [band] per arm
     # Meta-world: the success rate with its fixed level, then the return; the unfinished target says so

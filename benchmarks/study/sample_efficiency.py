@@ -367,6 +367,8 @@ def write_report(args: argparse.Namespace, command: str, machine: dict[str, Any]
         "it, and the sample-efficiency ratio = scratch's frames to target / the variant's (> 1: fewer frames); "
         "separate_from_target_at: the frames where a variant's 95% band and scratch's do not overlap (empty: the "
         "difference is within the spread over seeds; null: either has one seed, so no spread to compare); "
+        "each arm's curve, final scores and final_train are over its complete seeds while it has any "
+        "(seeds_in_curve), the unfinished ones stay in per_seed; "
         "final_train: the last logged training metrics, mean over seeds, with the token drift and the "
         "task-agnostic model's fit (benchmarks.study.representation) where measured; final_score_iqm: the "
         "interquartile mean of the seeds' final scores; frames_to_target and the ratio also per seed (per_seed, "

@@ -83,8 +83,16 @@ def _train_means(runs: list[Curve]) -> dict[str, float]:
     return {key.removeprefix("train/"): float(np.mean(v)) for key, v in values.items()}
 
 
+def curve_runs(runs: list[Curve], complete: dict[tuple[str, int], bool]) -> list[Curve]:
+    """The runs an arm's mean curve is over: its complete seeds while it has any, else all its seeds. A seed
+    just started would otherwise cut every seed's curve to its first evaluations (the common grid), and the
+    target with it; an unfinished seed stays in ``per_seed`` with its latest evaluation."""
+    return [c for c in runs if complete.get((c.variant, c.seed), False)] or runs
+
+
 def _variant_summary(runs: list[Curve], complete: dict[tuple[str, int], bool], frames_budget: int) -> dict[str, Any]:
-    grid, values = on_common_grid(runs)
+    in_curve = curve_runs(runs, complete)
+    grid, values = on_common_grid(in_curve)
     low, high = bootstrap_band(values)
     mean = values.mean(0)
     curve = {"frames": grid.tolist(), "mean": mean.tolist(), "ci95_low": low.tolist(), "ci95_high": high.tolist()}
@@ -94,6 +102,7 @@ def _variant_summary(runs: list[Curve], complete: dict[tuple[str, int], bool], f
         "metric": runs[0].metric,
         "seeds": [c.seed for c in runs],
         "seeds_complete": sum(complete.get((c.variant, c.seed), False) for c in runs),
+        "seeds_in_curve": [c.seed for c in in_curve],
         "frames_common": float(grid[-1]),
         "frames_budget": frames_budget,
         "curve": curve,
@@ -105,7 +114,7 @@ def _variant_summary(runs: list[Curve], complete: dict[tuple[str, int], bool], f
         "sample_efficiency_ratio": None,
         "frames_to_level": None,
         "separate_from_target_at": None,
-        "final_train": _train_means(runs),
+        "final_train": _train_means(in_curve),
     }
 
 
@@ -138,9 +147,9 @@ def _task_summary(variants: dict[str, list[Curve]], complete: dict[tuple[str, in
     scratch = summaries.get(target_arm)
     target = None
     if scratch is not None:
-        seeds = len(scratch["seeds"])
+        seeds = len(scratch["seeds_in_curve"])
         target = {"variant": target_arm, "score": scratch["final_score_mean"], "frames": scratch["final_frames"],
-                  "seeds": seeds, "complete": scratch["seeds_complete"] == seeds}
+                  "seeds": seeds, "complete": scratch["seeds_complete"] == len(scratch["seeds"])}
         for arm, summary in summaries.items():
             summary["frames_to_target"] = _reach(summary["curve"], target["score"])
             for seed, curve in zip(summary["per_seed"], sorted(variants[arm], key=lambda c: c.seed), strict=True):
@@ -151,7 +160,7 @@ def _task_summary(variants: dict[str, list[Curve]], complete: dict[tuple[str, in
             summary["sample_efficiency_ratio"] = _ratio(base, own)
             summary["sample_efficiency_ratio_per_seed"] = [_ratio(base, seed["frames_to_target"])
                                                            for seed in summary["per_seed"]]
-            if min(len(summary["seeds"]), seeds) >= MIN_SEEDS_TO_SEPARATE:
+            if min(len(summary["seeds_in_curve"]), seeds) >= MIN_SEEDS_TO_SEPARATE:
                 summary["separate_from_target_at"] = separate_from(summary["curve"], scratch["curve"])
     if level is not None:
         for summary in summaries.values():

@@ -100,8 +100,21 @@ def report_tables(report: dict[str, Any]) -> str:
                 f"target: `{target['variant']}`'s final mean {_number(target['score'])} at "
                 f"{_frames(target['frames'])} frames, {target['seeds']} seed{'s' * (target['seeds'] != 1)}"
                 f"{'' if target['complete'] else ', unfinished'}")
-            out += ["", f"**{task}, {metric}** ({told})", "", *arms_table(part), "", *curves_table(part)]
+            line = left_out(part)
+            out += ["", f"**{task}, {metric}** ({told})", "", *arms_table(part), *(["", line] if line else []), "",
+                    *curves_table(part)]
     return "\n".join(out) + "\n"
+
+
+def left_out(summary: dict[str, Any]) -> str | None:
+    """The line naming the unfinished seeds outside their arm's figures (None: every seed is in them)."""
+    seeds = [f"`{arm}` seed {s['seed']} at {_frames(s['frames'])} frames (latest {_number(s['final_score'])})"
+             for arm, v in summary["variants"].items() for s in v["per_seed"]
+             if s["seed"] not in v.get("seeds_in_curve", v["seeds"])]
+    if not seeds:
+        return None
+    return ("An arm's figures are over its complete seeds while it has any; not yet in them: " + ", ".join(seeds)
+            + ".")
 
 
 def markers(report: str) -> tuple[str, str]:

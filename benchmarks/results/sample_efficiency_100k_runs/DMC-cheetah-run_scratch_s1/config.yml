@@ -1,6 +1,6 @@
 format: vmbrl3-run-1
 env: DMC-cheetah-run
-variant: vmbrl3
+variant: scratch
 seed: 1
 action_repeat: 2
 observation_shape:
@@ -9,14 +9,14 @@ observation_shape:
 - 3
 action_shape:
 - 6
-command: vmbrl3 train --env DMC-cheetah-run --variant vmbrl3 --seed 1 --size small --steps 50000 --log-dir /work/runs/study100k
+command: vmbrl3 train --env DMC-cheetah-run --variant scratch --seed 1 --size small --steps 50000 --log-dir /work/runs/study100k
   --eval-freq 2500 --eval-episodes 10 --checkpoint-freq 2500 --device cpu --no-progress --resume
-created: '2026-12-23T18:14:01+00:00'
+created: '2026-12-24T03:18:47+00:00'
 settings:
   env: DMC-cheetah-run
   env_kwargs: {}
   pretrained: null
-  variant: vmbrl3
+  variant: scratch
   size: small
   encoder: null
   steps: 50000
@@ -31,14 +31,11 @@ settings:
   tensorboard_log: null
   hyperparams: {}
   run_name: null
-pretrained:
-  name: dmc-small
-  path: /work/wt-study/zoo_configs/pretrained/dmc-small.safetensors
-  sha256: 9826f93bf1f4139681a2d014c663085da94ad916e01d51a9b99ec394d54aa79b
+pretrained: null
 agent:
   size: small
-  pretrained: /work/wt-study/zoo_configs/pretrained/dmc-small.safetensors
-  variant: vmbrl3
+  pretrained: null
+  variant: scratch
   encoder: conv_mae
   learning_rate: 0.0003
   encoder_lr: 0.0003
@@ -83,8 +80,4 @@ versions:
   gymnasium: 1.4.0
   numpy: 2.4.6
   python: 3.11.7
-resumed:
-- from: 10000
-  at: '2026-12-23T20:38:00+00:00'
-- from: 24000
-  at: '2026-12-23T23:19:52+00:00'
+resumed: []
