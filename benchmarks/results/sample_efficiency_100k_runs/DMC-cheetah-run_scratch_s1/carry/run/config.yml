@@ -80,4 +80,6 @@ versions:
   gymnasium: 1.4.0
   numpy: 2.4.6
   python: 3.11.7
-resumed: []
+resumed:
+- from: 2000
+  at: '2026-12-24T03:49:37+00:00'
