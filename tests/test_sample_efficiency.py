@@ -16,6 +16,7 @@ from benchmarks.study import arguments as study_args
 from benchmarks.study import summary as study_summary
 from benchmarks.study.sample_efficiency import main, pace, planned_runs
 from vmbrl3_sb3.app.aggregate import interquartile_mean
+from vmbrl3_sb3.app.plotting import Curve
 
 pytestmark = pytest.mark.slow  # a benchmark
 
@@ -81,6 +82,13 @@ def test_aggregation_frames_to_target_and_ratio(tmp_path, capsys):
 
     by_return = report["tasks"][mw]["return"]  # the returns of the success-rate task are all 0 here: trivial
     assert by_return["metric"] == "return" and by_return["target_trivial"] is True
+
+    # The figure draws the runs the summaries are over: naive_finetune's unfinished seed 1 is left out of it.
+    curves = [Curve(runs / f"{mw}_{v}_s{s}", mw, v, s, np.zeros(1), np.zeros(1), "success rate")
+              for v in ("scratch", "naive_finetune", "other") for s in (0, 1)]
+    kept = se.in_curves(curves, report["tasks"])
+    assert [(c.variant, c.seed) for c in kept] == [("scratch", 0), ("scratch", 1), ("naive_finetune", 0),
+                                                   ("other", 0), ("other", 1)]  # an arm it has no summary of: kept
 
     runs_by_name = {r["run"]: r for r in report["runs"]}
     assert runs_by_name[f"{mw}_naive_finetune_s1"]["status"] == "partial"

@@ -248,14 +248,24 @@ def _return_panels(returns: list[Curve]) -> list[Curve]:
     return [dataclasses.replace(c, env=f"{c.env} (return)") for c in returns]
 
 
+def in_curves(curves: Sequence[Curve], tasks: dict[str, dict[str, Any]]) -> list[Curve]:
+    """The runs each arm's summary in ``tasks`` (a task's summaries of one metric) has its mean curve over
+    (``seeds_in_curve``: its complete seeds while it has any), so that the figure shows the report's curves."""
+    def kept(curve: Curve) -> bool:
+        arm = tasks.get(curve.env, {}).get("variants", {}).get(curve.variant)
+        return arm is None or curve.seed in arm["seeds_in_curve"]
+    return [c for c in curves if kept(c)]
+
+
 def write_png(curves: list[Curve], tasks: dict[str, dict[str, Any]], path: Path,
               returns: Sequence[Curve] = (), target: str = TARGET_VARIANT) -> Path | None:
-    """The curves (plotting.figure), then the ``returns`` in panels of their own, with each panel's target as a
-    dashed line; None without curves."""
+    """The curves (plotting.figure) of the runs the summaries' mean curves are over, then the ``returns`` in
+    panels of their own, with each panel's target as a dashed line; None without curves."""
     if not curves:
         return None
-    fig = figure([*curves, *_return_panels(list(returns))])
-    targets = {**tasks, **{f"{name} (return)": t["return"] for name, t in tasks.items() if "return" in t}}
+    by_return = {name: t["return"] for name, t in tasks.items() if "return" in t}
+    fig = figure([*in_curves(curves, tasks), *_return_panels(in_curves(returns, by_return))])
+    targets = {**tasks, **{f"{name} (return)": section for name, section in by_return.items()}}
     for ax in fig.axes:
         task = targets.get(ax.get_title())
         if task is None or task["target"] is None:
