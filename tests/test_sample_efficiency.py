@@ -161,6 +161,9 @@ def test_seed_major_order():
     (["--variants", "vmbrl3"], "must include scratch"),
     (["--steps", "0"], "--steps must be positive"),
     (["--steps", "100", "--eval-freq", "200"], "--eval-freq 200 is more than --steps 100"),
+    (["--steps", "150", "--eval-freq", "100"], "the runs' last evaluation would be at step 100, before they end, so "
+                                                "their curves and final scores would miss the last 50 steps; use "
+                                                "--steps 200 or an --eval-freq that divides it"),
     (["--eval-episodes", "0"], "--eval-episodes must be positive"),
     (["--seeds", "0", "0"], "duplicate"),
     (["--time-limit", "0"], "--time-limit must be positive"),

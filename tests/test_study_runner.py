@@ -22,48 +22,6 @@ from benchmarks.study.sample_efficiency import StudyLock, StudyLocked, main
 pytestmark = pytest.mark.slow  # a benchmark
 
 
-def test_tiny_study_stops_at_time_limit_resumes_and_skips_finished(tmp_path, tiny_checkpoint, monkeypatch):
-    monkeypatch.chdir(ROOT)  # tests.envs:DotEnv imports from the repository root
-    runs, out = tmp_path / "runs", tmp_path / "se.json"
-    argv = ["--tasks", DOT, "--variants", "vmbrl3", "scratch", "--seeds", "0", "--steps", "200", "--eval-freq", "100",
-            "--eval-episodes", "1", "--pretrained", str(tiny_checkpoint), "--runs-dir", str(runs), "--out", str(out),
-            *TINY]
-    first, second = "tests.envs-DotEnv_vmbrl3_s0", "tests.envs-DotEnv_scratch_s0"
-
-    assert main([*argv, "--time-limit", "0.05"]) == 0  # 3 s: the first run is stopped, the second never starts
-    report = json.loads(out.read_text())
-    runs_by_name = {r["run"]: r for r in report["runs"]}
-    assert runs_by_name[first]["stopped_by"] == "time limit" and runs_by_name[first]["status"] == "partial"
-    assert runs_by_name[second]["status"] == "not started" and invocations(runs) == {first: 1}
-    assert report["sessions"][-1]["stopped_by"] == "time limit" and not report["status"]["study_complete"]
-
-    assert main(argv) == 0  # goes on: both runs finish
-    report = json.loads(out.read_text())
-    assert report["status"]["study_complete"] and invocations(runs) == {first: 2, second: 1}
-    task = report["tasks"][DOT]
-    assert set(task["variants"]) == {"vmbrl3", "scratch"}
-    for summary in task["variants"].values():
-        assert summary["curve"]["frames"] == [0, 100, 200] and summary["seeds_complete"] == 1
-        assert len(summary["curve"]["mean"]) == len(summary["curve"]["ci95_low"]) == 3
-    scratch = task["variants"]["scratch"]
-    assert task["target"]["score"] == scratch["final_score_mean"] == scratch["per_seed"][0]["final_score"]
-    reach = scratch["frames_to_target"]  # 0 where scratch ends no higher than its untrained policy began
-    assert reach is not None
-    ratio = scratch["sample_efficiency_ratio"]
-    assert ratio == pytest.approx(1.0) if reach else ratio is None
-    for run in report["runs"]:
-        assert run["complete"] and run["steps_done"] == 200 and run["last_exit_code"] == 0 and run["wall_seconds"] > 0
-        assert "OMP_NUM_THREADS=1 python -m vmbrl3_sb3.app.cli train" in run["train_command"]
-        assert [(p["threads"], p["invocations"], p["steps"]) for p in run["pace"]] == [(1, run["invocations"], 200)]
-    logs = {p.name: p.read_bytes() for p in (runs / "logs").iterdir()}
-    assert b"final model:" in logs[f"{first}.log"] and b"final model:" in logs[f"{second}.log"]
-
-    assert main(argv) == 0  # finished runs are skipped: no new subprocess, no new log lines
-    assert invocations(runs) == {first: 2, second: 1}
-    assert {p.name: p.read_bytes() for p in (runs / "logs").iterdir()} == logs
-    assert json.loads(out.read_text())["sessions"][-1]["runs_started"] == 0
-
-
 # ------------------------------------------------------------------------------------------ --workers, on stand-ins
 
 def _stand_in_argv(runs: Path, out: Path, *more: str) -> list[str]:
@@ -220,61 +178,79 @@ def _started(record: dict) -> float:
     return datetime.datetime.fromisoformat(record["started"]).timestamp()
 
 
-def test_tiny_study_two_workers_run_at_once_and_match_one_worker(tmp_path, tiny_checkpoint, monkeypatch):
-    monkeypatch.chdir(ROOT)  # tests.envs:DotEnv imports from the repository root
-    names = ("tests.envs-DotEnv_vmbrl3_s0", "tests.envs-DotEnv_scratch_s0")
-    parallel, alone = tmp_path / "w2", tmp_path / "w1"
-    assert main(_tiny_argv(parallel / "runs", parallel / "se.json", tiny_checkpoint, "--workers", "2")) == 0
-    ledger = ledger_of(parallel / "runs")
-    assert ledger["sessions"][-1]["workers"] == 2 and ledger["sessions"][-1]["runs_started"] == 2
-    a, b = (ledger["runs"][name]["invocations"][0] for name in names)
-    assert a["exit_code"] == b["exit_code"] == 0 and a["steps_after"] == b["steps_after"] == 200
-    # at once: one after the other, the second would start a["wall_seconds"] (> 2 s) after the first
-    assert abs(_started(a) - _started(b)) <= 1 and min(a["wall_seconds"], b["wall_seconds"]) > 2
-    report = json.loads((parallel / "se.json").read_text())
-    assert report["status"]["study_complete"] and all(r["last_exit_code"] == 0 for r in report["runs"])
-    logs = {name: (parallel / "runs" / "logs" / f"{name}.log").read_bytes() for name in names}
-    assert all(log.count(b"final model:") == 1 and name.encode() in log for name, log in logs.items())
-    assert names[1].encode() not in logs[names[0]] and names[0].encode() not in logs[names[1]]  # one log per run
-
-    # the scratch run alone (--workers 1) trains the same, whether or not another run shared the CPU
-    assert main(_tiny_argv(alone / "runs", alone / "se.json", tiny_checkpoint, variants=["scratch"])) == 0
-    assert ledger_of(alone / "runs")["sessions"][-1]["workers"] == 1
-    with np.load(parallel / "runs" / names[1] / "evaluations.npz") as two, \
-            np.load(alone / "runs" / names[1] / "evaluations.npz") as one:
-        assert list(two["timesteps"]) == list(one["timesteps"]) == [0, 100, 200]  # the untrained policy first
-        np.testing.assert_array_equal(two["results"], one["results"])
-    final = json.loads((alone / "se.json").read_text())["tasks"][DOT]["variants"]["scratch"]["final_score_mean"]
-    assert report["tasks"][DOT]["variants"]["scratch"]["final_score_mean"] == final
-
-
 def _logs(runs: Path) -> str:
     """The last lines of every run's log: what a failed assertion of a real study prints."""
     return "\n".join(f"== {log.name}\n" + "\n".join(log.read_text(errors="replace").splitlines()[-15:])
                      for log in sorted((runs / "logs").glob("*.log")))
 
 
-def test_tiny_study_two_workers_time_limit_stops_both_and_resumes(tmp_path, tiny_checkpoint, monkeypatch):
-    monkeypatch.chdir(ROOT)
+def _time_up_once_all_train(study: study_runner.Study) -> bool:
+    """The time limit, reached the moment every worker's run has evaluated its untrained policy: each run is then
+    inside ``learn``, with its stop handler in place (a stop during its imports would end it without a checkpoint)."""
+    return len(study.running) == study.workers and all(
+        (run.planned.run_dir / "evaluations.npz").is_file() for run in study.running)
+
+
+def test_tiny_study_two_workers_stop_at_time_limit_resume_match_one_worker_and_skip_finished(
+        tmp_path, tiny_checkpoint, monkeypatch):
+    monkeypatch.chdir(ROOT)  # tests.envs:DotEnv imports from the repository root
     runs, out = tmp_path / "runs", tmp_path / "se.json"
     argv = _tiny_argv(runs, out, tiny_checkpoint, "--workers", "2")
-    names = {"tests.envs-DotEnv_vmbrl3_s0", "tests.envs-DotEnv_scratch_s0"}
+    names = ("tests.envs-DotEnv_vmbrl3_s0", "tests.envs-DotEnv_scratch_s0")
 
-    assert main([*argv, "--time-limit", "0.05"]) == 0, _logs(runs)  # 3 s: both runs are stopped
+    with monkeypatch.context() as clock:  # the limit's minutes on the real clock: the stand-in tests above
+        clock.setattr(study_runner.Study, "_time_up", _time_up_once_all_train)
+        assert main([*argv, "--time-limit", "60"]) == 0, _logs(runs)
     report = json.loads(out.read_text())
     runs_by_name = {r["run"]: r for r in report["runs"]}
     for name in names:
         stopped = runs_by_name[name]["stopped_by"] == "time limit" and runs_by_name[name]["status"] == "partial"
         assert stopped, (runs_by_name[name], _logs(runs))
     assert invocations(runs) == dict.fromkeys(names, 1) and not report["status"]["study_complete"]
-    assert report["sessions"][-1]["stopped_by"] == "time limit" and report["sessions"][-1]["runs_started"] == 2
+    session = report["sessions"][-1]
+    assert session["stopped_by"] == "time limit" and session["runs_started"] == 2 and session["workers"] == 2
+    a, b = (ledger_of(runs)["runs"][name]["invocations"][0] for name in names)
+    assert abs(_started(a) - _started(b)) <= 1  # at once: one after the other, the second starts seconds later
 
     assert main(argv) == 0, _logs(runs)  # goes on: both finish
     report = json.loads(out.read_text())
     assert report["status"]["study_complete"] and invocations(runs) == dict.fromkeys(names, 2)
+    assert report["sessions"][-1]["stopped_by"] is None and report["sessions"][-1]["workers"] == 2
+    task = report["tasks"][DOT]
+    assert set(task["variants"]) == {"vmbrl3", "scratch"}
+    for summary in task["variants"].values():
+        assert summary["curve"]["frames"] == [0, 100, 200] and summary["seeds_complete"] == 1
+        assert len(summary["curve"]["mean"]) == len(summary["curve"]["ci95_low"]) == 3
+    scratch = task["variants"]["scratch"]
+    assert task["target"]["score"] == scratch["final_score_mean"] == scratch["per_seed"][0]["final_score"]
+    reach = scratch["frames_to_target"]  # 0 where scratch ends no higher than its untrained policy began
+    assert reach is not None
+    ratio = scratch["sample_efficiency_ratio"]
+    assert ratio == pytest.approx(1.0) if reach else ratio is None
     for run in report["runs"]:
         assert run["complete"] and run["steps_done"] == 200 and run["last_exit_code"] == 0, (run, _logs(runs))
-    assert report["sessions"][-1]["stopped_by"] is None and report["sessions"][-1]["workers"] == 2
+        assert run["wall_seconds"] > 0
+        assert "OMP_NUM_THREADS=1 python -m vmbrl3_sb3.app.cli train" in run["train_command"]
+        assert [(p["threads"], p["invocations"], p["steps"]) for p in run["pace"]] == [(1, 2, 200)]
+    logs = {name: (runs / "logs" / f"{name}.log").read_bytes() for name in names}
+    assert all(log.count(b"final model:") == 1 and name.encode() in log for name, log in logs.items())
+    assert names[1].encode() not in logs[names[0]] and names[0].encode() not in logs[names[1]]  # one log per run
+
+    assert main(argv) == 0  # finished runs are skipped: no new subprocess, no new log lines
+    assert invocations(runs) == dict.fromkeys(names, 2)
+    assert {name: (runs / "logs" / f"{name}.log").read_bytes() for name in names} == logs
+    assert json.loads(out.read_text())["sessions"][-1]["runs_started"] == 0
+
+    # the scratch run alone (--workers 1, never stopped) trains the same as beside another run, stopped and resumed
+    alone = tmp_path / "alone"
+    assert main(_tiny_argv(alone / "runs", alone / "se.json", tiny_checkpoint, variants=["scratch"])) == 0
+    assert ledger_of(alone / "runs")["sessions"][-1]["workers"] == 1
+    with np.load(runs / names[1] / "evaluations.npz") as two, np.load(alone / "runs" / names[1] /
+                                                                      "evaluations.npz") as one:
+        assert list(two["timesteps"]) == list(one["timesteps"]) == [0, 100, 200]  # the untrained policy first
+        np.testing.assert_array_equal(two["results"], one["results"])
+    final = json.loads((alone / "se.json").read_text())["tasks"][DOT]["variants"]["scratch"]["final_score_mean"]
+    assert scratch["final_score_mean"] == final
 
 
 def test_steal_meter_counts_waited_children_as_ours():

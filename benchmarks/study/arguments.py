@@ -225,6 +225,11 @@ def parse_args(argv: list[str] | None, description: str | None = None) -> argpar
         parser.error(f"--eval-freq must be positive, got {args.eval_freq} (the curves need evaluations)")
     if args.eval_freq > args.steps:
         parser.error(f"--eval-freq {args.eval_freq} is more than --steps {args.steps}: no evaluation would run")
+    if args.steps % args.eval_freq:
+        last, up = args.steps // args.eval_freq * args.eval_freq, -(-args.steps // args.eval_freq) * args.eval_freq
+        parser.error(f"--steps {args.steps} is not a multiple of --eval-freq {args.eval_freq}: the runs' last "
+                     f"evaluation would be at step {last}, before they end, so their curves and final scores would "
+                     f"miss the last {args.steps - last} steps; use --steps {up} or an --eval-freq that divides it")
     if args.rank_last < 1:
         parser.error(f"--rank-last must be positive, got {args.rank_last}")
     if args.eval_episodes < 1:
