@@ -12,7 +12,7 @@ from benchmarks.study.sample_efficiency import main
 
 def _arm(frames: list[float], mean: list[float], complete: bool = True) -> dict:
     return {"curve": {"frames": frames, "mean": mean}, "seeds": [0, 1], "seeds_complete": 2 if complete else 1,
-            "frames_common": frames[-1], "frames_budget": 8000}
+            "seeds_in_curve": [0, 1] if complete else [0], "frames_common": frames[-1], "frames_budget": 8000}
 
 
 def _task(metric: str, arms: dict[str, dict], returns: dict[str, dict] | None = None) -> dict:
@@ -67,6 +67,7 @@ def test_a_partial_ranking_is_provisional_and_scores_every_arm_at_the_same_frame
     assert ranking["tasks"]["T"]["frames"] == [2000.0, 4000.0]  # y reached 4000 frames: x is scored there too
     assert ranking["tasks"]["T"]["scores"] == pytest.approx({"x": 1.5, "y": 5.5})
     assert not ranking["complete"] and not ranking["tasks"]["T"]["complete"]
+    assert ranking["tasks"]["T"]["seeds"] == {"x": 2, "y": 1}  # the seeds the scored curves are over
     assert last_common_frames([{"frames": [0, 5, 10]}, {"frames": [0, 5]}], 3) == [0.0, 5.0]
 
 

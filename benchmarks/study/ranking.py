@@ -1,13 +1,13 @@
 """The arms ranked across tasks by a rule fixed before the results are in: a screen's decision, computed by the
 report rather than by hand.
 
-The rule (``--rank-last K``, default 2), among the arms that ran on every task: per task, an arm's score is
-its mean curve (mean over seeds) averaged over the last K evaluations that every seed of every arm reached, of
-the task's main metric; where every arm scores 0 on it (a success rate no arm reached), of the return instead.
-Within a task the arms are ranked by score, 1 the best, tied arms sharing the mean of their places. The rank sums
-over the tasks order the arms, the lowest first; a tie goes to the arm ranked better on the first task of
-``--tasks``, then the next. The ranking is final (``complete``) only when every planned run is complete; before
-that it is provisional and says so.
+The rule (``--rank-last K``, default 2), among the arms that ran on every task: per task, an arm's score is its mean
+curve (mean over the seeds in it: its complete seeds while it has any, as the report's) averaged over the last K
+evaluations that every arm's curve reached, of the task's main metric; where every arm scores 0 on it (a success
+rate no arm reached), of the return instead. Within a task the arms are ranked by score, 1 the best, tied arms
+sharing the mean of their places. The rank sums over the tasks order the arms, the lowest first; a tie goes to the
+arm ranked better on the first task of ``--tasks``, then the next. The ranking is final (``complete``) only when
+every planned run is complete; before that it is provisional and says so.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import numpy as np
 
 DEFAULT_LAST = 2
 RULE = ("among the arms that ran on every task: per task, each arm's mean curve over seeds averaged over the "
-        "last {last} evaluations that every seed of every arm reached, of the task's main metric (of the return "
+        "last {last} evaluations that every arm's curve reached, of the task's main metric (of the return "
         "where every arm scores 0 on it); ranks within a task (1 best, ties share the mean place); arms ordered by "
         "the sum of their ranks, lowest first, a tie going to the better rank on the first task, then the next")
 
@@ -57,7 +57,7 @@ def _task_ranking(summary: dict[str, Any], arms: set[str], last: int) -> dict[st
         frames, scores = _scores(section, arms, last)
     ranked = [v for arm, v in section["variants"].items() if arm in arms]
     complete = all(v["seeds_complete"] == len(v["seeds"]) and v["frames_common"] >= v["frames_budget"] for v in ranked)
-    seeds = {arm: len(v["seeds"]) for arm, v in section["variants"].items() if arm in arms}
+    seeds = {arm: len(v["seeds_in_curve"]) for arm, v in section["variants"].items() if arm in arms}  # scored
     return {"metric": metric, "frames": frames, "seeds": seeds, "scores": scores, "ranks": places(scores),
             "complete": complete}
 
