@@ -15,6 +15,7 @@ import benchmarks.study.sample_efficiency as se
 from benchmarks.study import arguments as study_args
 from benchmarks.study import summary as study_summary
 from benchmarks.study.sample_efficiency import main, pace, planned_runs
+from benchmarks.study.table import report_tables
 from vmbrl3_sb3.app.aggregate import interquartile_mean
 from vmbrl3_sb3.app.plotting import Curve
 
@@ -238,6 +239,38 @@ def test_final_train_is_the_mean_over_seeds_of_the_last_logged_values(tmp_path):
     assert main(argv) == 0
     final_train = json.loads(out.read_text())["tasks"][dmc]["variants"]["scratch"]["final_train"]
     assert final_train == {"reward_loss": pytest.approx(0.375)}
+
+
+def test_train_windows_are_the_logged_values_over_fifths_of_the_budget_then_over_seeds(tmp_path):
+    runs, out = tmp_path / "runs", tmp_path / "se.json"
+    dmc = "DMC-cheetah-run"  # action repeat 2: 2000 steps are 4000 frames, fifths of 800 frames
+    logged = {0: [(0, "", ""), (200, -1, 1), (400, -3, 1), (1000, -5, 2), (2000, -7, ""), (2100, -100, 100)],
+              1: [(400, -4, 3), (600, -6, ""), (2000, -9, 5)]}
+    for seed, rows in logged.items():
+        fake_run(runs, dmc, "scratch", seed, [1.0, 2.0], True, False, steps=2000)
+        lines = ["time/total_timesteps,train/actor_entropy,train/kl"] + [",".join(map(str, r)) for r in rows]
+        (runs / f"{dmc}_scratch_s{seed}" / "progress.csv").write_text("\n".join(lines) + "\n")
+    edges = [0.0, 800.0, 1600.0, 2400.0, 3200.0, 4000.0]
+    # frames 800 ends the first window; step 2100 (4200 frames) is past the budget; blank cells are skipped
+    assert study_summary.window_means(runs / f"{dmc}_scratch_s0", edges, 2) == {
+        "train/actor_entropy": [-2.0, None, -5.0, None, -7.0], "train/kl": [1.0, None, 2.0, None, None],
+        "train/reward_loss": [None] * 5}
+    assert study_summary.window_means(tmp_path / "nowhere", edges, 2) == {}
+    argv = ["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", dmc, "--variants", "scratch",
+            "--seeds", "0", "1", "--steps", "2000", "--eval-freq", "1000"]
+    assert main(argv) == 0
+    report = json.loads(out.read_text())
+    windows = report["tasks"][dmc]["variants"]["scratch"]["train_windows"]
+    assert windows == {"frames": edges, "actor_entropy": [-3.0, -6.0, -5.0, None, -8.0],
+                       "kl": [2.0, None, 2.0, None, 5.0], "reward_loss": [None] * 5}
+    fake_run(runs, dmc, "vmbrl3", 0, [1.0, 2.0], True, False, steps=2000)  # no progress.csv: no windows, no rows
+    assert main([*argv, "--variants", "vmbrl3", "scratch"]) == 0
+    report = json.loads(out.read_text())
+    assert report["tasks"][dmc]["variants"]["vmbrl3"]["train_windows"] is None
+    table = report_tables(report)
+    assert "| actor entropy | `vmbrl3` |" not in table
+    assert "| logged, mean over frames | arm | 0k-0.8k | 0.8k-1.6k | 1.6k-2.4k | 2.4k-3.2k | 3.2k-4k |" in table
+    assert "| actor entropy | `scratch` | -3 | -6 | -5 | - | -8 |" in table and "| KL | `scratch` | 2 | - |" in table
 
 
 def test_separate_from_compares_only_the_shared_frames():

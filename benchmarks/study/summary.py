@@ -26,6 +26,11 @@ TARGET_VARIANT = "scratch"
 # (each variant predicts its own encoder's tokens), so it is left out.
 TRAIN_KEYS = ("train/reward_loss", "train/kl", "train/actor_entropy", "train/value_mean", "train/imagined_reward_mean",
               "train/n_updates")
+#: How the training went, not only where it ended (the JSON's ``train_windows``): each of these logged values,
+#: mean over each of ``TRAIN_WINDOWS`` equal spans of the frames budget, then over seeds, e.g. whether one arm's
+#: actor entropy falls earlier than another's.
+TRAIN_WINDOW_KEYS = ("train/actor_entropy", "train/kl", "train/reward_loss")
+TRAIN_WINDOWS = 5
 #: Seeds each of two curves needs before their bands are compared: one seed's band is its own score, no spread.
 MIN_SEEDS_TO_SEPARATE = 2
 #: What became of a run's pre-trained representation (:mod:`benchmarks.study.representation` writes it into the
@@ -56,6 +61,51 @@ def last_logged(run_dir: Path, keys: Sequence[str] = TRAIN_KEYS) -> dict[str, fl
     except (OSError, ValueError):
         return {}
     return last
+
+
+def window_means(run_dir: Path, edges: Sequence[float], frames_per_step: int,
+                 keys: Sequence[str] = TRAIN_WINDOW_KEYS) -> dict[str, list[float | None]]:
+    """Each of ``keys``' values in a run's ``progress.csv``, mean over the rows logged within each window of
+    frames (``edges``: W+1 increasing frames; window i holds ``edges[i] < frames <= edges[i+1]``, the first its
+    start too; a row's frames are its ``time/total_timesteps`` x ``frames_per_step``): {key: W means, None for a
+    window without a value}; {} without a readable ``progress.csv``."""
+    sums = {k: np.zeros(len(edges) - 1) for k in keys}
+    counts = {k: np.zeros(len(edges) - 1) for k in keys}
+    try:
+        with open(Path(run_dir) / "progress.csv", newline="") as f:
+            for row in csv.DictReader(f):
+                frames = float(row["time/total_timesteps"]) * frames_per_step
+                if frames > edges[-1]:
+                    continue
+                window = max(int(np.searchsorted(edges, frames, side="left")) - 1, 0)
+                for k in keys:
+                    if row.get(k) not in (None, ""):
+                        sums[k][window] += float(row[k])
+                        counts[k][window] += 1
+    except (OSError, ValueError, KeyError):
+        return {}
+    return {k: [float(t / n) if n else None for t, n in zip(sums[k], counts[k], strict=True)] for k in keys}
+
+
+def _train_windows(runs: list[Curve], frames_budget: int, frames_per_step: int) -> dict[str, Any] | None:
+    """:data:`TRAIN_WINDOW_KEYS` over :data:`TRAIN_WINDOWS` equal spans of the frames budget, mean over the runs
+    that logged each in each span: {"frames": the W+1 edges, key without ``train/``: W means or None}; None
+    without a budget or a run's ``progress.csv``."""
+    if frames_budget <= 0:
+        return None
+    edges = np.linspace(0.0, float(frames_budget), TRAIN_WINDOWS + 1)
+    per_run = [window_means(c.run_dir, edges, frames_per_step) for c in runs]
+    if not any(per_run):
+        return None
+    out: dict[str, Any] = {"frames": edges.tolist()}
+    for key in TRAIN_WINDOW_KEYS:
+        logged = [m[key] for m in per_run if key in m]
+        means: list[float | None] = []
+        for window in range(TRAIN_WINDOWS):
+            values = [means_of_run[window] for means_of_run in logged if means_of_run[window] is not None]
+            means.append(float(np.mean(values)) if values else None)
+        out[key.removeprefix("train/")] = means
+    return out
 
 
 def measured(run_dir: Path, file: str, keys: Sequence[str]) -> dict[str, float]:
@@ -90,7 +140,8 @@ def curve_runs(runs: list[Curve], complete: dict[tuple[str, int], bool]) -> list
     return [c for c in runs if complete.get((c.variant, c.seed), False)] or runs
 
 
-def _variant_summary(runs: list[Curve], complete: dict[tuple[str, int], bool], frames_budget: int) -> dict[str, Any]:
+def _variant_summary(runs: list[Curve], complete: dict[tuple[str, int], bool], frames_budget: int,
+                     frames_per_step: int) -> dict[str, Any]:
     in_curve = curve_runs(runs, complete)
     grid, values = on_common_grid(in_curve)
     low, high = bootstrap_band(values)
@@ -115,6 +166,7 @@ def _variant_summary(runs: list[Curve], complete: dict[tuple[str, int], bool], f
         "frames_to_level": None,
         "separate_from_target_at": None,
         "final_train": _train_means(in_curve),
+        "train_windows": _train_windows(in_curve, frames_budget, frames_per_step),
     }
 
 
@@ -142,8 +194,8 @@ def _task_summary(variants: dict[str, list[Curve]], complete: dict[tuple[str, in
     ``level`` of the metric (for when the target arm ends near a random policy)."""
     order = {v: i for i, v in enumerate(variant_order)}
     ordered = sorted(variants.items(), key=lambda kv: (order.get(kv[0], len(order)), kv[0]))
-    summaries = {v: _variant_summary(sorted(runs, key=lambda c: c.seed), complete, steps.get(v, 0) * action_repeat)
-                 for v, runs in ordered}
+    summaries = {v: _variant_summary(sorted(runs, key=lambda c: c.seed), complete, steps.get(v, 0) * action_repeat,
+                                     action_repeat) for v, runs in ordered}
     scratch = summaries.get(target_arm)
     target = None
     if scratch is not None:

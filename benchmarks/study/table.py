@@ -1,6 +1,7 @@
 """A study report as Markdown tables, for the README: per task and metric, each arm's seeds, final score with
 its 95% band and interquartile mean, frames to the target and to the fixed level, the ratios (of the mean curves
-and per seed), the training and representation diagnostics at the end, and the mean curves with their bands.
+and per seed), the training and representation diagnostics at the end, the mean curves with their bands, and the
+logged training diagnostics over each fifth of the run.
 
 Every figure comes from the report (:mod:`benchmarks.study.sample_efficiency` writes it), so none is typed by
 hand. ``--into FILE`` writes the tables between the two marker lines of FILE that name the report (the README's
@@ -78,6 +79,26 @@ def curves_table(summary: dict[str, Any]) -> list[str]:
     return rows
 
 
+#: Diagnostics over the run (keys of each arm's ``train_windows``) and their row heads.
+WINDOW_DIAGNOSTICS = (("actor_entropy", "actor entropy"), ("kl", "KL"), ("reward_loss", "reward loss"))
+
+
+def windows_table(summary: dict[str, Any]) -> list[str]:
+    """How training went: a row per diagnostic and arm, a column per span of the frames budget (the mean of
+    the values logged in it, over seeds); no rows when no arm has ``train_windows``."""
+    windows = {arm: v["train_windows"] for arm, v in summary["variants"].items() if v.get("train_windows")}
+    if not windows:
+        return []
+    edges = next(iter(windows.values()))["frames"]
+    spans = [f"{_frames(a)}-{_frames(b)}" for a, b in zip(edges[:-1], edges[1:], strict=True)]
+    rows = ["| logged, mean over frames | arm | " + " | ".join(spans) + " |", "|" + "---|" * (len(spans) + 2)]
+    for key, head in WINDOW_DIAGNOSTICS:
+        for arm, w in windows.items():
+            rows.append(f"| {head} | `{arm}` | " + " | ".join(_number(v) for v in w.get(key, [None] * len(spans)))
+                        + " |")
+    return rows
+
+
 def report_tables(report: dict[str, Any]) -> str:
     """Every task's tables of a report, with a heading per task and metric."""
     status = report["status"]
@@ -94,7 +115,7 @@ def report_tables(report: dict[str, Any]) -> str:
         out.append("Carried to another machine (`vmbrl3 unpack`): " + "; ".join(moves))
     for task, summary in report["tasks"].items():
         parts = [(summary["metric"], summary)] + ([("return", summary["return"])] if "return" in summary else [])
-        for metric, part in parts:
+        for i, (metric, part) in enumerate(parts):
             target = part["target"]
             told = "no target run" if target is None else (
                 f"target: `{target['variant']}`'s final mean {_number(target['score'])} at "
@@ -103,6 +124,8 @@ def report_tables(report: dict[str, Any]) -> str:
             line = left_out(part)
             out += ["", f"**{task}, {metric}** ({told})", "", *arms_table(part), *(["", line] if line else []), "",
                     *curves_table(part)]
+            windows = windows_table(part) if i == 0 else []  # the same runs' training under both metrics
+            out += ["", *windows] if windows else []
     return "\n".join(out) + "\n"
 
 
