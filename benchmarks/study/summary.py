@@ -1,8 +1,9 @@
 """What a study's curves say, per task: each arm's mean curve over seeds with its 95% bootstrap band and final
 scores, the target arm's final mean score as the target, the frames at which each arm first reaches it, the
 sample-efficiency ratio (the target arm's frames to target / the arm's; None where either reaches it at frame 0,
-a ratio of nothing learned), where the bands separate, the training diagnostics at the end, and the one-line
-summary. The study (:mod:`benchmarks.study.sample_efficiency`) loads the curves and writes the report."""
+a ratio of nothing learned), where the bands separate, the training diagnostics at the end and over the run,
+and the one-line summary. The study (:mod:`benchmarks.study.sample_efficiency`) loads the curves and writes the
+report."""
 
 from __future__ import annotations
 
