@@ -269,7 +269,7 @@ def test_train_windows_are_the_logged_values_over_fifths_of_the_budget_then_over
     assert report["tasks"][dmc]["variants"]["vmbrl3"]["train_windows"] is None
     table = report_tables(report)
     assert "| actor entropy | `vmbrl3` |" not in table
-    assert "| logged, mean over frames | arm | 0k-0.8k | 0.8k-1.6k | 1.6k-2.4k | 2.4k-3.2k | 3.2k-4k |" in table
+    assert "| logged, mean over frames | arm | 0-0.8k | 0.8k-1.6k | 1.6k-2.4k | 2.4k-3.2k | 3.2k-4k |" in table
     assert "| actor entropy | `scratch` | -3 | -6 | -5 | - | -8 |" in table and "| KL | `scratch` | 2 | - |" in table
 
 

@@ -90,7 +90,7 @@ def windows_table(summary: dict[str, Any]) -> list[str]:
     if not windows:
         return []
     edges = next(iter(windows.values()))["frames"]
-    spans = [f"{_frames(a)}-{_frames(b)}" for a, b in zip(edges[:-1], edges[1:], strict=True)]
+    spans = [f"{_frames(a) if a else 0}-{_frames(b)}" for a, b in zip(edges[:-1], edges[1:], strict=True)]
     rows = ["| logged, mean over frames | arm | " + " | ".join(spans) + " |", "|" + "---|" * (len(spans) + 2)]
     for key, head in WINDOW_DIAGNOSTICS:
         for arm, w in windows.items():
