@@ -1,6 +1,7 @@
 """Test settings: one torch thread per test process (2-core machines whose host steals time: 2 threads that wait
 on each other run many times slower than 1), test files spread over one process per core (pytest-xdist, ``-n auto
---dist loadfile`` in setup.cfg; ``-n 0`` runs them in one), headless rendering chosen by ``wrappers``."""
+--dist loadfile --no-loadscope-reorder`` in setup.cfg, the long files first; ``-n 0`` runs them in one), headless
+rendering chosen by ``wrappers``."""
 
 import os
 
@@ -24,6 +25,15 @@ def pytest_xdist_auto_num_workers(config) -> int:
     """``-n auto``: one worker per usable core, at most ``MAX_WORKERS``."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     return max(1, min(cores, MAX_WORKERS))
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """The files holding a ``slow`` test first (each file's tests in their order), so that ``--dist loadfile``
+    hands the long files out first and the many short ones even out the workers at the end. xdist's own order
+    (the files with the most tests first) leaves the benchmarks' files, few tests and the longest, for last, and
+    one worker idle while the other runs them."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow_files)
 
 
 @pytest.fixture(scope="session")
