@@ -94,3 +94,16 @@ def test_a_finished_cheetah_run_gets_its_evaluations_posture(tmp_path, capsys, m
     assert posture_main(["--runs-dir", str(runs), "--episodes", "1"]) == 0
     assert f"{cheetah.name}: not finished here (no final_model.zip), nothing to measure" in capsys.readouterr().out
     assert np.isfinite(record["return_mean"])
+
+
+def test_a_run_it_cannot_read_is_named_and_the_others_measured(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    for name, config in (("a_broken", "env: [DMC-cheetah-run\n"), ("b_dot", "env: tests.envs:DotEnv\n")):
+        (runs / name).mkdir(parents=True)
+        (runs / name / "config.yml").write_text(config)
+    assert posture_main(["--runs-dir", str(runs)]) == 1
+    out, err = capsys.readouterr()
+    assert err.startswith("a_broken: ") and "b_dot: tests.envs:DotEnv has no planar body" in out
+    with pytest.raises(SystemExit):
+        posture_main(["--runs-dir", str(runs), "--episodes", "0"])
+    assert "--episodes 0: give at least 1" in capsys.readouterr().err

@@ -20,7 +20,6 @@ sha256 is skipped::
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -33,7 +32,7 @@ import torch
 import yaml
 
 from benchmarks.common import git_commit, write_json
-from benchmarks.study.runner import run_folders
+from benchmarks.study.each_run import measure_each_run
 from benchmarks.study.summary import POSTURE_FILE
 from vmbrl3_sb3.app.evaluation import evaluate, load_for_env
 from vmbrl3_sb3.app.resume import FINAL_MODEL
@@ -130,40 +129,24 @@ def up_to_date(run_dir: Path, episodes: int) -> bool:
         return False
 
 
+def measure(run_dir: Path, episodes: int) -> str:
+    """Measure one run folder's final policy over ``episodes`` episodes into its ``posture.json``, unless its task
+    has no planar body, it is not finished here or its file is up to date: the line that says which."""
+    env_id = str(yaml.safe_load((run_dir / "config.yml").read_text()).get("env"))
+    if not has_pitch(env_id):
+        return f"{run_dir.name}: {env_id} has no planar body ({', '.join(PLANAR_DOMAINS)}), nothing to measure"
+    if not (run_dir / FINAL_MODEL).is_file():
+        return f"{run_dir.name}: not finished here (no {FINAL_MODEL}), nothing to measure"
+    if up_to_date(run_dir, episodes):
+        return f"{run_dir.name}: up to date"
+    record = posture_record(run_dir, episodes)
+    write_json(run_dir / POSTURE_FILE, record)
+    return (f"{run_dir.name} at step {record['num_timesteps']}: {record['upside_down_episodes']:.0%} of "
+            f"{episodes} episodes upside down, return {record['return_mean']:.1f} ({record['seconds']} s)")
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--runs-dir", type=Path, required=True, help="the study's --runs-dir")
-    parser.add_argument("--episodes", type=int, default=EPISODES, help=f"episodes per run (default {EPISODES})")
-    args = parser.parse_args(argv)
-    if args.episodes < 1:
-        parser.error(f"--episodes {args.episodes}: give at least 1")
-    try:
-        folders = run_folders(args.runs_dir)
-    except FileNotFoundError as err:
-        parser.error(str(err))
-    failed = 0
-    for run_dir in folders:
-        env_id = str(yaml.safe_load((run_dir / "config.yml").read_text()).get("env"))
-        if not has_pitch(env_id):
-            print(f"{run_dir.name}: {env_id} has no planar body ({', '.join(PLANAR_DOMAINS)}), nothing to measure")
-            continue
-        if not (run_dir / FINAL_MODEL).is_file():
-            print(f"{run_dir.name}: not finished here (no {FINAL_MODEL}), nothing to measure")
-            continue
-        if up_to_date(run_dir, args.episodes):
-            print(f"{run_dir.name}: up to date")
-            continue
-        try:
-            record = posture_record(run_dir, args.episodes)
-        except (OSError, ValueError, KeyError) as err:
-            print(f"{run_dir.name}: {err}", file=sys.stderr)
-            failed += 1
-            continue
-        write_json(run_dir / POSTURE_FILE, record)
-        print(f"{run_dir.name} at step {record['num_timesteps']}: {record['upside_down_episodes']:.0%} of "
-              f"{args.episodes} episodes upside down, return {record['return_mean']:.1f} ({record['seconds']} s)",
-              flush=True)
-    return 1 if failed else 0
+    return measure_each_run(argv, __doc__.splitlines()[0], "episodes", EPISODES, "episodes per run", measure)
 
 
 if __name__ == "__main__":

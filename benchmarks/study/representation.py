@@ -33,7 +33,6 @@ gives how the representation moved over training::
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import copy
 import json
@@ -48,7 +47,7 @@ import torch
 import yaml
 
 from benchmarks.common import git_commit, write_json
-from benchmarks.study.runner import run_folders
+from benchmarks.study.each_run import measure_each_run
 from benchmarks.study.summary import REPRESENTATION_FILE
 from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.agent.buffers import SequenceBatch, SequenceReplayBuffer
@@ -259,37 +258,23 @@ def with_history(record: dict[str, Any], run_dir: Path) -> dict[str, Any]:
     return {**record, "history": [entries[step] for step in sorted(entries)]}
 
 
+def measure(run_dir: Path, frames: int) -> str:
+    """Measure one run folder's representation (``frames`` frames of token drift) into its
+    ``representation.json``, unless it is up to date or started from no checkpoint: the line that says which."""
+    if up_to_date(run_dir):
+        return f"{run_dir.name}: up to date"
+    record = representation_record(run_dir, frames)
+    if record is None:
+        return f"{run_dir.name}: no pre-trained checkpoint, nothing to compare"
+    write_json(run_dir / REPRESENTATION_FILE, with_history(record, run_dir))
+    r2 = record["task_agnostic_r2"]
+    return (f"{run_dir.name} at step {record['num_timesteps']} ({record['model']}): token drift "
+            f"{record['token_drift']:.4f}, task-agnostic R^2 {record['task_agnostic_r2_pretrained']:.3f} at the "
+            f"start" + ("" if r2 is None else f", {r2:.3f} now") + f" ({record['seconds']} s)")
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--runs-dir", type=Path, required=True, help="the study's --runs-dir")
-    parser.add_argument("--frames", type=int, default=FRAMES, help=f"frames of the token drift (default {FRAMES})")
-    args = parser.parse_args(argv)
-    if args.frames < 1:
-        parser.error(f"--frames {args.frames}: give at least 1")
-    try:
-        folders = run_folders(args.runs_dir)
-    except FileNotFoundError as err:
-        parser.error(str(err))
-    failed = 0
-    for run_dir in folders:
-        if up_to_date(run_dir):
-            print(f"{run_dir.name}: up to date")
-            continue
-        try:
-            record = representation_record(run_dir, args.frames)
-        except (OSError, ValueError, KeyError) as err:
-            print(f"{run_dir.name}: {err}", file=sys.stderr)
-            failed += 1
-            continue
-        if record is None:
-            print(f"{run_dir.name}: no pre-trained checkpoint, nothing to compare")
-            continue
-        write_json(run_dir / REPRESENTATION_FILE, with_history(record, run_dir))
-        r2 = record["task_agnostic_r2"]
-        print(f"{run_dir.name} at step {record['num_timesteps']} ({record['model']}): token drift "
-              f"{record['token_drift']:.4f}, task-agnostic R^2 {record['task_agnostic_r2_pretrained']:.3f} at the "
-              f"start" + ("" if r2 is None else f", {r2:.3f} now") + f" ({record['seconds']} s)", flush=True)
-    return 1 if failed else 0
+    return measure_each_run(argv, __doc__.splitlines()[0], "frames", FRAMES, "frames of the token drift", measure)
 
 
 if __name__ == "__main__":
