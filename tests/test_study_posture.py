@@ -13,7 +13,7 @@ from tiny_train import TINY_TRAIN
 from benchmarks.study.posture import has_pitch, is_upside_down, physics_of, pitch_of, wrapped
 from benchmarks.study.posture import main as posture_main
 from benchmarks.study.save_runs import RUN_FILES
-from benchmarks.study.summary import DIAGNOSTICS_FILES, POSTURE_FILE, measured
+from benchmarks.study.summary import DIAGNOSTICS_FILES, POSTURE_FILE, POSTURE_KEYS, measured
 from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.app.cli import main
 from vmbrl3_sb3.app.envs import make_env
@@ -77,6 +77,9 @@ def test_a_finished_cheetah_run_gets_its_evaluations_posture(tmp_path, capsys, m
     assert record["num_timesteps"] == 120 and record["upside_down_episodes"] in (0.0, 1.0)
     assert 0.0 <= episode["upside_down_steps"] <= 1.0
     assert (record["upside_down_episodes"] == 1.0) == (episode["upside_down_steps"] > 0.5)
+    flipped = record["upside_down_episodes"] == 1.0  # the one episode's return is on the side it fell on
+    assert (record["return_upright_mean"], record["return_upside_down_mean"]) == (
+        (None, episode["return"]) if flipped else (episode["return"], None))
     # The episode is the evaluation's first: the same seed, the same deterministic actions, the same return.
     model, env, _ = load_for_env(cheetah / "final_model.zip", device="cpu")
     try:
@@ -85,9 +88,9 @@ def test_a_finished_cheetah_run_gets_its_evaluations_posture(tmp_path, capsys, m
         env.close()
 
     # The report's final_train and save_runs read the file; a rerun skips it until the final model changes.
-    assert measured(cheetah, POSTURE_FILE, ("upside_down_episodes",)) == {
-        "upside_down_episodes": record["upside_down_episodes"]}
-    assert POSTURE_FILE in RUN_FILES and (POSTURE_FILE, ("upside_down_episodes",)) in DIAGNOSTICS_FILES
+    assert POSTURE_FILE in RUN_FILES and (POSTURE_FILE, POSTURE_KEYS) in DIAGNOSTICS_FILES
+    assert measured(cheetah, POSTURE_FILE, POSTURE_KEYS) == {  # the report leaves out the side with no episode
+        k: record[k] for k in ("upside_down_episodes", "return_upright_mean") if record[k] is not None}
     assert posture_main(["--runs-dir", str(runs), "--episodes", "1"]) == 0
     assert f"{cheetah.name}: up to date" in capsys.readouterr().out
     (cheetah / "final_model.zip").rename(cheetah / "moved.zip")

@@ -20,8 +20,9 @@ def test_the_tables_carry_the_reports_figures(tmp_path, capsys):
     (runs / f"{dmc}_vmbrl3_s0" / "representation.json").write_text(json.dumps(
         {"token_drift": 1.25, "task_agnostic_r2_pretrained": 0.5, "task_agnostic_r2": -0.25,
          "task_agnostic_reliance": 0.001}))
-    for seed, flipped in ((0, 0.5), (1, 0.25)):  # as benchmarks.study.posture writes it
-        (runs / f"{dmc}_scratch_s{seed}" / "posture.json").write_text(json.dumps({"upside_down_episodes": flipped}))
+    for seed, flipped, upright in ((0, 0.5, 30.0), (1, 1.0, None)):  # as benchmarks.study.posture writes it
+        (runs / f"{dmc}_scratch_s{seed}" / "posture.json").write_text(json.dumps(
+            {"upside_down_episodes": flipped, "return_upright_mean": upright}))
     (runs / f"{dmc}_scratch_s1" / "carried.json").write_text(json.dumps([{  # as vmbrl3 unpack records it
         "num_timesteps": 2000, "frames_identical_fraction": 1.0, "episodes_diverged": 0,
         "packed": {"machine": {"cpu_model": "CPU A"}}, "unpacked": {"machine": {"cpu_model": "CPU B"}}}]))
@@ -46,10 +47,11 @@ def test_the_tables_carry_the_reports_figures(tmp_path, capsys):
             "frames (latest 10).") in text
     vmbrl3 = next(line for line in text.splitlines() if line.startswith("| `vmbrl3`"))  # DMC's, the first task
     assert vmbrl3.startswith("| `vmbrl3` | 2 (2) | 8k | 80 [80, 80] | 80 | 4k | 2.00 (2.00, 2.00) | never |")
-    assert vmbrl3.endswith("| 1.25 | 0.5 | -0.25 | 0.001 | - |")  # the one seed measured; no posture
+    assert vmbrl3.endswith("| 1.25 | 0.5 | -0.25 | 0.001 | - | - |")  # the one seed measured; no posture
     scratch = next(line for line in text.splitlines() if line.startswith("| `scratch`"))
     assert scratch.startswith("| `scratch` | 3 (2) | 8k | 40 [40, 40] |")
-    assert scratch.endswith("| - | - | - | - | 0.375 |")  # the mean over seeds of the episodes upside down
+    # The mean over seeds of the episodes upside down; the return upright of the one seed that had such episodes.
+    assert scratch.endswith("| - | - | - | - | 0.75 | 30 |")
     assert "| 4k | 40.5 [40, 41] | 10 [10, 10] |" in text  # the curves: mean [band] per arm
     # Meta-world: the success rate with its fixed level, then the return; the unfinished target says so
     assert f"**{mw}, success rate** (target: `scratch`'s final mean 0.4 at 8k frames, 1 seed, unfinished)" in text

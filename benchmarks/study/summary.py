@@ -38,9 +38,11 @@ MIN_SEEDS_TO_SEPARATE = 2
 #: run folder): these of its values are read into ``final_train`` beside the logged metrics.
 REPRESENTATION_FILE = "representation.json"
 REPRESENTATION_KEYS = ("token_drift", "task_agnostic_r2_pretrained", "task_agnostic_r2", "task_agnostic_reliance")
-#: Whether a finished DMC run's policy keeps its body upright (:mod:`benchmarks.study.posture`), the same way.
+#: Whether a finished DMC run's policy keeps its body upright (:mod:`benchmarks.study.posture`), the same way:
+#: the fraction of its episodes spent upside down, and its mean return over the others (what the arm scores where
+#: it does not flip; left out for a run whose every episode flipped).
 POSTURE_FILE = "posture.json"
-POSTURE_KEYS = ("upside_down_episodes",)
+POSTURE_KEYS = ("upside_down_episodes", "return_upright_mean")
 #: The diagnostics files a run folder may hold, with the values ``final_train`` reads from each.
 DIAGNOSTICS_FILES = ((REPRESENTATION_FILE, REPRESENTATION_KEYS), (POSTURE_FILE, POSTURE_KEYS))
 

@@ -25,7 +25,7 @@ from vmbrl3_sb3.common.io import atomic_write_bytes
 DIAGNOSTICS = (("reward_loss", "reward loss"), ("kl", "KL"), ("actor_entropy", "actor entropy"),
                ("token_drift", "token drift"), ("task_agnostic_r2_pretrained", "task-agnostic R^2 start"),
                ("task_agnostic_r2", "task-agnostic R^2 end"), ("task_agnostic_reliance", "task-agnostic reliance"),
-               ("upside_down_episodes", "episodes upside down"))
+               ("upside_down_episodes", "episodes upside down"), ("return_upright_mean", "return upright"))
 
 
 def _number(value: float | None, digits: int = 3) -> str:
