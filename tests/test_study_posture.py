@@ -43,14 +43,23 @@ def test_a_cheetah_on_its_back_is_upside_down():
     assert not has_pitch("DMC-finger-spin") and not has_pitch("MW-drawer-open") and not has_pitch("tests.envs:DotEnv")
 
 
-def test_evaluate_shows_every_step_to_on_step_with_its_episode_and_env():
-    envs = [DotEnv(), DotEnv()]
+class ToldDotEnv(DotEnv):
+    """DotEnv whose step's info tells its step count."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, _ = super().step(action)
+        return obs, reward, terminated, truncated, {"t": self._t}
+
+
+def test_evaluate_shows_every_step_to_on_step_with_its_episode_env_and_info():
+    envs = [ToldDotEnv(), ToldDotEnv()]
     model = VMBRL3(envs[0], size="tiny", seed=0, device="cpu")
     seen: list[tuple[int, int]] = []
 
-    def on_step(episode, env):
+    def on_step(episode, env, info):
         seen.append((episode, next(i for i, e in enumerate(envs) if e is env)))
         assert env._t == sum(k == episode for k, _ in seen)  # after the step, before a finished episode's reset
+        assert info == {"t": env._t}  # the step's own info
 
     result = evaluate(model, envs, episodes=3, on_step=on_step)
     steps = [sum(1 for k, _ in seen if k == episode) for episode in range(3)]

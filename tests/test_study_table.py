@@ -29,6 +29,8 @@ def test_the_tables_carry_the_reports_figures(tmp_path, capsys):
     fake_run(runs, dmc, "scratch", 2, [0.0, 10.0], False, False)  # just started: outside scratch's figures
     fake_run(runs, mw, "scratch", 0, [0.0, 0.2, 0.2, 0.4], False, True, returns=[10.0, 20.0, 30.0, 40.0])
     fake_run(runs, mw, "vmbrl3", 0, [0.0, 0.4, 0.6], False, True, returns=[10.0, 30.0, 50.0])
+    (runs / f"{mw}_vmbrl3_s0" / "reach.json").write_text(json.dumps(  # as benchmarks.study.reach writes it
+        {"near_object_episodes": 0.3, "object_progress": 0.25}))
     assert study_main(["--aggregate-only", "--runs-dir", str(runs), "--out", str(out), "--tasks", dmc, mw,
                        "--variants", "vmbrl3", "scratch", "--seeds", "0", "1", "2", "--steps", "4000",
                        "--eval-freq", "1000"]) == 0
@@ -57,6 +59,15 @@ def test_the_tables_carry_the_reports_figures(tmp_path, capsys):
     assert f"**{mw}, success rate** (target: `scratch`'s final mean 0.4 at 8k frames, 1 seed, unfinished)" in text
     assert f"**{mw}, return**" in text and "frames to 0.5" in text
     assert "| 8k |  | 0.4 [0.4, 0.4] |" in text  # vmbrl3 stopped at 6k frames: a blank cell
+    # A diagnostic no arm of a task has gets no column: no progress.csv here, no posture on Meta-world, no reach
+    # on DMC; the Meta-world arm without a reach.json shows a dash.
+    heads = [line for line in text.splitlines() if line.startswith("| arm |")]
+    assert len(heads) == 3 and not any("reward loss" in h or "actor entropy" in h for h in heads)
+    assert "episodes upside down" in heads[0] and "episodes near the object" not in heads[0]
+    assert all(h.endswith("| episodes near the object | object's progress to goal |") for h in heads[1:])
+    mw_rows = [line for line in text.split(f"**{mw}, success rate**")[1].splitlines() if line.startswith("| `")]
+    assert [r.endswith("| 0.3 | 0.25 |") for r in mw_rows if r.startswith("| `vmbrl3`")] == [True, True]
+    assert all(r.endswith("| - | - |") for r in mw_rows if r.startswith("| `scratch`"))
 
 
 def test_a_file_that_is_no_report_is_named(tmp_path, capsys):

@@ -1,7 +1,7 @@
-"""The command both per-run diagnostics share (:mod:`~benchmarks.study.representation`,
-:mod:`~benchmarks.study.posture`): ``--runs-dir`` and one count option, then one measurement per run folder,
-each printed as a line; a run whose measurement fails is named on stderr with why, the others are still
-measured, and the exit status is 1."""
+"""The command the per-run diagnostics share (:mod:`~benchmarks.study.representation`,
+:mod:`~benchmarks.study.posture`, :mod:`~benchmarks.study.reach`): ``--runs-dir`` and one count option, then one
+measurement per run folder, each printed as a line; a run whose measurement fails is named on stderr with why, the
+others are still measured, and the exit status is 1."""
 
 from __future__ import annotations
 

@@ -20,7 +20,6 @@ sha256 is skipped::
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 import time
@@ -31,12 +30,12 @@ import numpy as np
 import torch
 import yaml
 
-from benchmarks.common import git_commit, write_json
+from benchmarks.common import write_json
 from benchmarks.study.each_run import measure_each_run
+from benchmarks.study.final_policy import measured_model, nothing_to_do
 from benchmarks.study.summary import POSTURE_FILE
 from vmbrl3_sb3.app.evaluation import evaluate, load_for_env
 from vmbrl3_sb3.app.resume import FINAL_MODEL
-from vmbrl3_sb3.common.zoo import sha256_of
 
 PITCH_JOINT = "rooty"  # the planar root's rotation about y: the torso's pitch in cheetah, walker and hopper
 PLANAR_DOMAINS = ("cheetah", "walker", "hopper")  # the DMC domains whose body has it
@@ -73,7 +72,7 @@ def posture_episodes(model: Any, env: Any, episodes: int) -> list[dict[str, floa
     upside_down: list[list[bool]] = [[] for _ in range(episodes)]
     speeds: list[list[float]] = [[] for _ in range(episodes)]
 
-    def read_body(episode: int, stepped: Any) -> None:
+    def read_body(episode: int, stepped: Any, info: dict[str, Any]) -> None:
         physics = physics_of(stepped)
         upside_down[episode].append(is_upside_down(pitch_of(physics)))
         speeds[episode].append(float(physics.named.data.qvel["rootx"][0]))
@@ -111,22 +110,8 @@ def posture_record(run_dir: Path, episodes: int) -> dict[str, Any]:
         "return_upright_mean": float(returns[~mask].mean()) if (~mask).any() else None,
         "return_upside_down_mean": float(returns[mask].mean()) if mask.any() else None,
         "episodes": per_episode,
-        "num_timesteps": int(model.num_timesteps),
-        "model": FINAL_MODEL,
-        "model_sha256": sha256_of(model_path),
-        "commit": git_commit(),
-        "seconds": round(time.perf_counter() - start, 1),
+        **measured_model(run_dir, model, start),
     }
-
-
-def up_to_date(run_dir: Path, episodes: int) -> bool:
-    """Whether the run's file holds this many episodes of its final model as it is now."""
-    try:
-        previous = json.loads((run_dir / POSTURE_FILE).read_text())
-        return (len(previous["episodes"]) == episodes
-                and previous["model_sha256"] == sha256_of(run_dir / FINAL_MODEL))
-    except (OSError, ValueError, KeyError, TypeError):
-        return False
 
 
 def measure(run_dir: Path, episodes: int) -> str:
@@ -135,10 +120,8 @@ def measure(run_dir: Path, episodes: int) -> str:
     env_id = str(yaml.safe_load((run_dir / "config.yml").read_text()).get("env"))
     if not has_pitch(env_id):
         return f"{run_dir.name}: {env_id} has no planar body ({', '.join(PLANAR_DOMAINS)}), nothing to measure"
-    if not (run_dir / FINAL_MODEL).is_file():
-        return f"{run_dir.name}: not finished here (no {FINAL_MODEL}), nothing to measure"
-    if up_to_date(run_dir, episodes):
-        return f"{run_dir.name}: up to date"
+    if (skipped := nothing_to_do(run_dir, POSTURE_FILE, episodes)) is not None:
+        return skipped
     record = posture_record(run_dir, episodes)
     write_json(run_dir / POSTURE_FILE, record)
     return (f"{run_dir.name} at step {record['num_timesteps']}: {record['upside_down_episodes']:.0%} of "

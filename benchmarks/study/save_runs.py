@@ -1,5 +1,5 @@
-"""Keep a study's curves where git keeps them: each run's config, evaluations, progress, representation and
-posture diagnostics, its subprocess log and the ledger, copied from a runs dir (which holds gigabytes of
+"""Keep a study's curves where git keeps them: each run's config, evaluations, progress, representation, posture
+and reach diagnostics, its subprocess log and the ledger, copied from a runs dir (which holds gigabytes of
 checkpoints and replay) into a small folder; with ``--carry``, also each unfinished run's newest checkpoint
 without its replay's frames (``vmbrl3 pack``), so that :mod:`benchmarks.study.restore_runs` can go on with it on
 another machine.
@@ -22,7 +22,7 @@ import sys
 from pathlib import Path
 
 from benchmarks.study.runner import FINISHED, LEDGER, LOGS, run_folders, steps_done
-from benchmarks.study.summary import POSTURE_FILE, REPRESENTATION_FILE
+from benchmarks.study.summary import POSTURE_FILE, REACH_FILE, REPRESENTATION_FILE
 from vmbrl3_sb3.app.portable import CARRIED, pack, read_manifest
 from vmbrl3_sb3.app.run import Run
 from vmbrl3_sb3.app.run_folder import RunFolderBusy
@@ -30,7 +30,8 @@ from vmbrl3_sb3.common.io import atomic_write_bytes
 from vmbrl3_sb3.common.zoo import sha256_of
 
 #: What the curves and the diagnostics are read from.
-RUN_FILES = ("config.yml", "evaluations.npz", "progress.csv", REPRESENTATION_FILE, POSTURE_FILE, CARRIED)
+RUN_FILES = ("config.yml", "evaluations.npz", "progress.csv", REPRESENTATION_FILE, POSTURE_FILE, REACH_FILE,
+             CARRIED)
 RUN_LOG = "train.log"  # the run's subprocess log (RUNS_DIR/logs/<run>.log), beside its files
 CARRY = "carry"  # a saved run's vmbrl3 pack bundle
 #: What a carry leaves out: files a resumed run does not need (it writes its own events and strip again).

@@ -43,8 +43,13 @@ REPRESENTATION_KEYS = ("token_drift", "task_agnostic_r2_pretrained", "task_agnos
 #: it does not flip; left out for a run whose every episode flipped).
 POSTURE_FILE = "posture.json"
 POSTURE_KEYS = ("upside_down_episodes", "return_upright_mean")
+#: How far a finished Meta-world run's policy gets (:mod:`benchmarks.study.reach`), the same way: the fraction of
+#: its episodes in which the hand came near the object, and the mean part of the object's way to its goal it moved.
+REACH_FILE = "reach.json"
+REACH_KEYS = ("near_object_episodes", "object_progress")
 #: The diagnostics files a run folder may hold, with the values ``final_train`` reads from each.
-DIAGNOSTICS_FILES = ((REPRESENTATION_FILE, REPRESENTATION_KEYS), (POSTURE_FILE, POSTURE_KEYS))
+DIAGNOSTICS_FILES = ((REPRESENTATION_FILE, REPRESENTATION_KEYS), (POSTURE_FILE, POSTURE_KEYS),
+                     (REACH_FILE, REACH_KEYS))
 
 
 def frames_to_target(frames: np.ndarray, mean: np.ndarray, target: float) -> float | None:

@@ -25,7 +25,8 @@ from vmbrl3_sb3.common.io import atomic_write_bytes
 DIAGNOSTICS = (("reward_loss", "reward loss"), ("kl", "KL"), ("actor_entropy", "actor entropy"),
                ("token_drift", "token drift"), ("task_agnostic_r2_pretrained", "task-agnostic R^2 start"),
                ("task_agnostic_r2", "task-agnostic R^2 end"), ("task_agnostic_reliance", "task-agnostic reliance"),
-               ("upside_down_episodes", "episodes upside down"), ("return_upright_mean", "return upright"))
+               ("upside_down_episodes", "episodes upside down"), ("return_upright_mean", "return upright"),
+               ("near_object_episodes", "episodes near the object"), ("object_progress", "object's progress to goal"))
 
 
 def _number(value: float | None, digits: int = 3) -> str:
@@ -45,11 +46,14 @@ def _ratio(value: float | None) -> str:
 
 
 def arms_table(summary: dict[str, Any]) -> list[str]:
-    """One row per arm of one task's summary of one metric."""
+    """One row per arm of one task's summary of one metric; a diagnostic no arm of the task has (posture on
+    Meta-world, reach on DMC, drift before any run was measured) gets no column."""
     level = summary.get("level")
+    shown = [(key, head) for key, head in DIAGNOSTICS
+             if any(v["final_train"].get(key) is not None for v in summary["variants"].values())]
     heads = ["arm", "seeds (complete)", "frames", "final mean [95% band]", "final IQM", "frames to target",
              "ratio (per seed)", *([f"frames to {level:g}"] if level is not None else []),
-             *(head for _, head in DIAGNOSTICS)]
+             *(head for _, head in shown)]
     rows = ["| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
     for arm, v in summary["variants"].items():
         curve = v["curve"]
@@ -59,7 +63,7 @@ def arms_table(summary: dict[str, Any]) -> list[str]:
                  _number(v["final_score_iqm"]), _frames(v["frames_to_target"]),
                  f"{_ratio(v['sample_efficiency_ratio'])} ({per_seed or '-'})",
                  *([_frames(v["frames_to_level"])] if level is not None else []),
-                 *(_number(v["final_train"].get(key)) for key, _ in DIAGNOSTICS)]
+                 *(_number(v["final_train"].get(key)) for key, _ in shown)]
         rows.append("| " + " | ".join(cells) + " |")
     return rows
 

@@ -135,7 +135,7 @@ def video_frame(env: gym.Env, obs: np.ndarray, size: int = VIDEO_SIZE) -> np.nda
 
 def evaluate(model: Any, env: gym.Env | Sequence[gym.Env], episodes: int = 10, deterministic: bool = True,
              seed: int = 0, recorder: VideoRecorder | None = None, progress: bool = False,
-             on_step: Callable[[int, gym.Env], None] | None = None) -> dict[str, Any]:
+             on_step: Callable[[int, gym.Env, dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Run ``episodes`` episodes; returns, lengths and (where the env reports ``success``) successes, by episode.
 
     :param env: an env, or several that step together (the policy acts for all in one batch); each takes the next
@@ -143,8 +143,9 @@ def evaluate(model: Any, env: gym.Env | Sequence[gym.Env], episodes: int = 10, d
     :param deterministic: act with the policy's mode (the default, as SB3's ``evaluate_policy``), else sample.
     :param recorder: a video that gets every frame (the reset frame, then one per step); one env only.
     :param progress: print a line per finished episode to stderr (return, length, video frames so far).
-    :param on_step: called after every step with the episode's index and the env that took it, before a finished
-        episode's env resets: a diagnostic reads the env's state there (the torso's pitch, say).
+    :param on_step: called after every step with the episode's index, the env that took it and the step's
+        ``info``, before a finished episode's env resets: a diagnostic reads the env's state there (the torso's
+        pitch, say, or Meta-world's distance of the object to its goal).
     """
     envs = [env] if isinstance(env, gym.Env) else list(env)
     if episodes < 1:
@@ -186,7 +187,7 @@ def evaluate(model: Any, env: gym.Env | Sequence[gym.Env], episodes: int = 10, d
             if recorder is not None:
                 recorder.add(video_frame(envs[i], obs[i]))
             if on_step is not None:
-                on_step(k, envs[i])
+                on_step(k, envs[i], info)
             if not (terminated or truncated):
                 continue
             finished += 1
