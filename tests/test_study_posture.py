@@ -8,14 +8,13 @@ import math
 import numpy as np
 import pytest
 from envs import DotEnv
-from tiny_train import TINY_TRAIN
+from tiny_train import finished_runs
 
 from benchmarks.study.posture import has_pitch, is_upside_down, physics_of, pitch_of, wrapped
 from benchmarks.study.posture import main as posture_main
 from benchmarks.study.save_runs import RUN_FILES
 from benchmarks.study.summary import DIAGNOSTICS_FILES, POSTURE_FILE, POSTURE_KEYS, measured
 from vmbrl3_sb3 import VMBRL3
-from vmbrl3_sb3.app.cli import main
 from vmbrl3_sb3.app.envs import make_env
 from vmbrl3_sb3.app.evaluation import evaluate, load_for_env
 
@@ -71,11 +70,7 @@ def test_evaluate_shows_every_step_to_on_step_with_its_episode_env_and_info():
 @pytest.mark.slow
 def test_a_finished_cheetah_run_gets_its_evaluations_posture(tmp_path, capsys, monkeypatch):
     runs = tmp_path / "runs"
-    base = [*TINY_TRAIN, "--no-progress", "--pretrained", "none", "--eval-freq", "0", "--log-dir", str(runs)]
-    short = ["--env-kwargs", "time_limit:200"]  # 100-step episodes, which posture and evaluate take from the run
-    assert main(["train", *base, "--env", "DMC-cheetah-run", *short, "--steps", "120"]) == 0
-    assert main(["train", *base, "--env", "tests.envs:DotEnv", "--steps", "40"]) == 0
-    cheetah, dot = runs / "DMC-cheetah-run_scratch_s0", runs / "tests.envs-DotEnv_scratch_s0"
+    cheetah, dot = finished_runs(runs, "DMC-cheetah-run", 120)
 
     assert posture_main(["--runs-dir", str(runs), "--episodes", "1"]) == 0
     printed = capsys.readouterr().out

@@ -7,14 +7,13 @@ import json
 import numpy as np
 import pytest
 from metaworld.policies import SawyerDrawerOpenV3Policy
-from tiny_train import TINY_TRAIN
+from tiny_train import finished_runs
 
 from benchmarks.study.final_policy import nothing_to_do
 from benchmarks.study.reach import episode_reach, is_metaworld
 from benchmarks.study.reach import main as reach_main
 from benchmarks.study.save_runs import RUN_FILES
 from benchmarks.study.summary import DIAGNOSTICS_FILES, REACH_FILE, REACH_KEYS, measured
-from vmbrl3_sb3.app.cli import main
 from vmbrl3_sb3.app.envs import make_env
 from vmbrl3_sb3.app.evaluation import evaluate, load_for_env
 from vmbrl3_sb3.common.zoo import sha256_of
@@ -68,11 +67,7 @@ def test_a_diagnostic_is_redone_when_its_final_model_or_episodes_change(tmp_path
 @pytest.mark.slow
 def test_a_finished_metaworld_run_gets_its_evaluations_reach(tmp_path, capsys):
     runs = tmp_path / "runs"
-    base = [*TINY_TRAIN, "--no-progress", "--pretrained", "none", "--eval-freq", "0", "--log-dir", str(runs)]
-    short = ["--env-kwargs", "time_limit:200"]  # 100-step episodes, which reach and evaluate take from the run
-    assert main(["train", *base, "--env", "MW-drawer-open", *short, "--steps", "20"]) == 0
-    assert main(["train", *base, "--env", "tests.envs:DotEnv", "--steps", "40"]) == 0
-    drawer, dot = runs / "MW-drawer-open_scratch_s0", runs / "tests.envs-DotEnv_scratch_s0"
+    drawer, dot = finished_runs(runs, "MW-drawer-open", 20)
 
     assert reach_main(["--runs-dir", str(runs), "--episodes", "1"]) == 0
     printed = capsys.readouterr().out

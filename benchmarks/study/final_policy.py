@@ -1,15 +1,19 @@
 """What the diagnostics of a finished run's final policy share (:mod:`~benchmarks.study.posture`,
-:mod:`~benchmarks.study.reach`): whether a run folder has a final model to measure and a file not yet up to date
-with it, and the fields that name the model a file measured, so a rerun skips it until the model changes."""
+:mod:`~benchmarks.study.reach`): whether a run folder's task is one they measure, has a final model and a file not
+yet up to date with it; the fields that name the model a file measured, so a rerun skips it until the model
+changes; and the measurement of one run folder, written and told in a line."""
 
 from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import git_commit
+import yaml
+
+from benchmarks.common import git_commit, write_json
 from vmbrl3_sb3.app.resume import FINAL_MODEL
 from vmbrl3_sb3.common.zoo import sha256_of
 
@@ -40,3 +44,19 @@ def measured_model(run_dir: Path, model: Any, started: float) -> dict[str, Any]:
         "commit": git_commit(),
         "seconds": round(time.perf_counter() - started, 1),
     }
+
+
+def measure_final_policy(run_dir: Path, episodes: int, file: str, unmeasurable: Callable[[str], str | None],
+                         record_of: Callable[[Path, int], dict[str, Any]],
+                         described: Callable[[dict[str, Any]], str]) -> str:
+    """Measure one run folder's final policy over ``episodes`` episodes into its ``file`` with ``record_of``, unless
+    ``unmeasurable`` says why its task (the env id of its ``config.yml``) is not one to measure, or
+    :func:`nothing_to_do`: the line that says which, or what ``described`` tells of the record."""
+    env_id = str(yaml.safe_load((run_dir / "config.yml").read_text()).get("env"))
+    if (why := unmeasurable(env_id)) is not None:
+        return f"{run_dir.name}: {env_id} {why}, nothing to measure"
+    if (skipped := nothing_to_do(run_dir, file, episodes)) is not None:
+        return skipped
+    record = record_of(run_dir, episodes)
+    write_json(run_dir / file, record)
+    return f"{run_dir.name} at step {record['num_timesteps']}: {described(record)} ({record['seconds']} s)"

@@ -28,11 +28,9 @@ from typing import Any
 
 import numpy as np
 import torch
-import yaml
 
-from benchmarks.common import write_json
 from benchmarks.study.each_run import measure_each_run
-from benchmarks.study.final_policy import measured_model, nothing_to_do
+from benchmarks.study.final_policy import measure_final_policy, measured_model
 from benchmarks.study.summary import POSTURE_FILE
 from vmbrl3_sb3.app.evaluation import evaluate, load_for_env
 from vmbrl3_sb3.app.resume import FINAL_MODEL
@@ -117,15 +115,11 @@ def posture_record(run_dir: Path, episodes: int) -> dict[str, Any]:
 def measure(run_dir: Path, episodes: int) -> str:
     """Measure one run folder's final policy over ``episodes`` episodes into its ``posture.json``, unless its task
     has no planar body, it is not finished here or its file is up to date: the line that says which."""
-    env_id = str(yaml.safe_load((run_dir / "config.yml").read_text()).get("env"))
-    if not has_pitch(env_id):
-        return f"{run_dir.name}: {env_id} has no planar body ({', '.join(PLANAR_DOMAINS)}), nothing to measure"
-    if (skipped := nothing_to_do(run_dir, POSTURE_FILE, episodes)) is not None:
-        return skipped
-    record = posture_record(run_dir, episodes)
-    write_json(run_dir / POSTURE_FILE, record)
-    return (f"{run_dir.name} at step {record['num_timesteps']}: {record['upside_down_episodes']:.0%} of "
-            f"{episodes} episodes upside down, return {record['return_mean']:.1f} ({record['seconds']} s)")
+    return measure_final_policy(
+        run_dir, episodes, POSTURE_FILE,
+        lambda env_id: None if has_pitch(env_id) else f"has no planar body ({', '.join(PLANAR_DOMAINS)})",
+        posture_record, lambda record: (f"{record['upside_down_episodes']:.0%} of {len(record['episodes'])} "
+                                        f"episodes upside down, return {record['return_mean']:.1f}"))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -28,11 +28,9 @@ from typing import Any
 
 import numpy as np
 import torch
-import yaml
 
-from benchmarks.common import write_json
 from benchmarks.study.each_run import measure_each_run
-from benchmarks.study.final_policy import measured_model, nothing_to_do
+from benchmarks.study.final_policy import measure_final_policy, measured_model
 from benchmarks.study.summary import REACH_FILE
 from vmbrl3_sb3.app.evaluation import evaluate, load_for_env
 from vmbrl3_sb3.app.resume import FINAL_MODEL
@@ -102,16 +100,11 @@ def reach_record(run_dir: Path, episodes: int) -> dict[str, Any]:
 def measure(run_dir: Path, episodes: int) -> str:
     """Measure one run folder's final policy over ``episodes`` episodes into its ``reach.json``, unless its task is
     not Meta-world's, it is not finished here or its file is up to date: the line that says which."""
-    env_id = str(yaml.safe_load((run_dir / "config.yml").read_text()).get("env"))
-    if not is_metaworld(env_id):
-        return f"{run_dir.name}: {env_id} is not a Meta-world task, nothing to measure"
-    if (skipped := nothing_to_do(run_dir, REACH_FILE, episodes)) is not None:
-        return skipped
-    record = reach_record(run_dir, episodes)
-    write_json(run_dir / REACH_FILE, record)
-    return (f"{run_dir.name} at step {record['num_timesteps']}: near the object in "
-            f"{record['near_object_episodes']:.0%} of {episodes} episodes, object's progress to its goal "
-            f"{record['object_progress']:.0%}, success {record['success_rate']:.0%} ({record['seconds']} s)")
+    return measure_final_policy(
+        run_dir, episodes, REACH_FILE, lambda env_id: None if is_metaworld(env_id) else "is not a Meta-world task",
+        reach_record, lambda record: (f"near the object in {record['near_object_episodes']:.0%} of "
+                                      f"{len(record['episodes'])} episodes, object's progress to its goal "
+                                      f"{record['object_progress']:.0%}, success {record['success_rate']:.0%}"))
 
 
 def main(argv: list[str] | None = None) -> int:
