@@ -13,6 +13,7 @@ from study_runs import DOT, ROOT, TINY
 
 from benchmarks.study.representation import (
     HISTORY_KEYS,
+    measure,
     reliance_ratio,
     replay_frames,
     replay_windows,
@@ -20,8 +21,10 @@ from benchmarks.study.representation import (
     tokens_of,
 )
 from benchmarks.study.representation import main as representation_main
+from benchmarks.study.runner import FINISHED
 from benchmarks.study.sample_efficiency import main as study_main
 from benchmarks.study.save_runs import main as save_main
+from benchmarks.study.summary import REPRESENTATION_FILE
 from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.agent.buffers import SequenceReplayBuffer
 from vmbrl3_sb3.common.checkpoint import load_pretrained
@@ -139,3 +142,19 @@ def test_the_reliance_is_the_ratio_of_the_two_ablations_costs():
     assert reliance_ratio(losses) == pytest.approx(1.0 / 5.0)
     assert reliance_ratio({**losses, "embedding_mean": {"rep_loss": 6.0, "reward_loss": 0.5}}) is None  # no yardstick
     assert reliance_ratio({k: v for k, v in losses.items() if k != "embedding_mean"}) is None  # no concat_embed
+
+
+def test_a_run_finished_on_another_machine_keeps_its_representation(tmp_path):
+    """restore_runs brings a finished run back as its curves, files and finished.json, without checkpoints: its
+    representation.json of the final model is up to date; without one, the error says where to measure it."""
+    run = tmp_path / "DMC-cheetah-run_vmbrl3_s0"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.yml").write_text(yaml.safe_dump({"env": "DMC-cheetah-run", "pretrained": {"name": "x"}}))
+    (run / FINISHED).write_text(json.dumps({"num_timesteps": 100}))
+    with pytest.raises(FileNotFoundError, match="finished on another machine .* measure it where its checkpoints are"):
+        measure(run, 64)
+    (run / REPRESENTATION_FILE).write_text(json.dumps({"complete": True, "num_timesteps": 100}))
+    assert measure(run, 64) == f"{run.name}: up to date"
+    (run / FINISHED).unlink()  # neither finished here nor elsewhere: no checkpoint yet
+    with pytest.raises(FileNotFoundError, match="no complete checkpoint yet"):
+        measure(run, 64)

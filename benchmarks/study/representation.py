@@ -48,6 +48,7 @@ import yaml
 
 from benchmarks.common import git_commit, write_json
 from benchmarks.study.each_run import measure_each_run
+from benchmarks.study.runner import FINISHED
 from benchmarks.study.summary import REPRESENTATION_FILE
 from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.agent.buffers import SequenceBatch, SequenceReplayBuffer
@@ -193,6 +194,9 @@ def representation_record(run_dir: Path, frames: int = FRAMES) -> dict[str, Any]
     if not config.get("pretrained"):
         return None
     checkpoint = latest_checkpoint(run_dir)
+    if checkpoint is None and (run_dir / FINISHED).is_file():
+        raise FileNotFoundError(f"{run_dir.name} finished on another machine ({FINISHED}) and its "
+                                f"{REPRESENTATION_FILE} was not kept with it: measure it where its checkpoints are")
     if checkpoint is None:
         raise FileNotFoundError(f"{run_dir.name} has no complete checkpoint yet (its replay holds the frames)")
     complete = (run_dir / FINAL_MODEL).is_file()
@@ -237,10 +241,12 @@ def representation_record(run_dir: Path, frames: int = FRAMES) -> dict[str, Any]
 
 
 def up_to_date(run_dir: Path) -> bool:
-    """Whether the run's file already holds its newest model (its final one, or its newest checkpoint)."""
+    """Whether the run's file already holds its newest model (its final one, or its newest checkpoint); a run
+    that finished on another machine (:data:`~benchmarks.study.runner.FINISHED`, restored without its
+    checkpoints) is up to date when its file measured the final model."""
     try:
         previous = json.loads((run_dir / REPRESENTATION_FILE).read_text())
-        if (run_dir / FINAL_MODEL).is_file():
+        if (run_dir / FINAL_MODEL).is_file() or (run_dir / FINISHED).is_file():
             return previous["complete"] is True
         return previous["complete"] is False and previous["num_timesteps"] == latest_step(run_dir)
     except (OSError, ValueError, KeyError, TypeError):

@@ -80,4 +80,6 @@ versions:
   gymnasium: 1.4.0
   numpy: 2.4.6
   python: 3.11.7
-resumed: []
+resumed:
+- from: 10250
+  at: '2026-12-24T16:59:40+00:00'
