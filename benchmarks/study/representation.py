@@ -48,7 +48,7 @@ import yaml
 
 from benchmarks.common import git_commit, write_json
 from benchmarks.study.each_run import measure_each_run
-from benchmarks.study.runner import FINISHED
+from benchmarks.study.runner import FINISHED, finished_step
 from benchmarks.study.summary import REPRESENTATION_FILE
 from vmbrl3_sb3 import VMBRL3
 from vmbrl3_sb3.agent.buffers import SequenceBatch, SequenceReplayBuffer
@@ -194,7 +194,7 @@ def representation_record(run_dir: Path, frames: int = FRAMES) -> dict[str, Any]
     if not config.get("pretrained"):
         return None
     checkpoint = latest_checkpoint(run_dir)
-    if checkpoint is None and (run_dir / FINISHED).is_file():
+    if checkpoint is None and finished_step(run_dir) is not None:
         raise FileNotFoundError(f"{run_dir.name} finished on another machine ({FINISHED}) and its "
                                 f"{REPRESENTATION_FILE} was not kept with it: measure it where its checkpoints are")
     if checkpoint is None:
@@ -246,7 +246,7 @@ def up_to_date(run_dir: Path) -> bool:
     checkpoints) is up to date when its file measured the final model."""
     try:
         previous = json.loads((run_dir / REPRESENTATION_FILE).read_text())
-        if (run_dir / FINAL_MODEL).is_file() or (run_dir / FINISHED).is_file():
+        if (run_dir / FINAL_MODEL).is_file() or finished_step(run_dir) is not None:
             return previous["complete"] is True
         return previous["complete"] is False and previous["num_timesteps"] == latest_step(run_dir)
     except (OSError, ValueError, KeyError, TypeError):
