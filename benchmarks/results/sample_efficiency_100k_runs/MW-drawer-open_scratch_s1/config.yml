@@ -1,7 +1,7 @@
 format: vmbrl3-run-1
 env: MW-drawer-open
 variant: scratch
-seed: 0
+seed: 1
 action_repeat: 2
 observation_shape:
 - 64
@@ -9,9 +9,9 @@ observation_shape:
 - 3
 action_shape:
 - 4
-command: vmbrl3 train --env MW-drawer-open --variant scratch --seed 0 --size small --steps 50000 --log-dir /work/runs/study100k
+command: vmbrl3 train --env MW-drawer-open --variant scratch --seed 1 --size small --steps 50000 --log-dir /work/runs/study100k
   --eval-freq 2500 --eval-episodes 10 --checkpoint-freq 2500 --device cpu --no-progress --resume
-created: '2026-12-24T14:23:06+00:00'
+created: '2026-12-24T20:25:54+00:00'
 settings:
   env: MW-drawer-open
   env_kwargs: {}
@@ -20,7 +20,7 @@ settings:
   size: small
   encoder: null
   steps: 50000
-  seed: 0
+  seed: 1
   n_envs: 1
   log_dir: /work/runs/study100k
   eval_freq: 2500
@@ -80,6 +80,4 @@ versions:
   gymnasium: 1.4.0
   numpy: 2.4.6
   python: 3.11.7
-resumed:
-- from: 10250
-  at: '2026-12-24T16:59:40+00:00'
+resumed: []
