@@ -10,7 +10,11 @@ runs go on (it overwrites). A finished run (its final model written) gets ``fini
 model's sha256) instead of a carry; a run that is training (its folder locked) keeps the carry it had.
 
     python -m benchmarks.study.save_runs --runs-dir runs/study100k --to benchmarks/results/sample_efficiency_100k_runs
-    python -m benchmarks.study.save_runs --runs-dir runs/study100k --to ... --carry
+    python -m benchmarks.study.save_runs --runs-dir runs/study100k --to ... --carry --since LANDED
+
+``--since LANDED`` (the commit the session began from, the last one that landed) adds up the binary diffs of every
+commit since it and of the uncommitted change (:mod:`benchmarks.study.diff_size`) and exits 3 when they pass
+``--max-diff-mib``: carries are rewritten at every save, so commit them once per submission.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from benchmarks.study.diff_size import SUBMISSION_LIMIT_MIB, diff_size
 from benchmarks.study.runner import FINISHED, LEDGER, LOGS, run_folders, steps_done
 from benchmarks.study.summary import POSTURE_FILE, REACH_FILE, REPRESENTATION_FILE
 from vmbrl3_sb3.app.portable import CARRIED, pack, read_manifest
@@ -101,14 +106,27 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--to", type=Path, required=True, help="the folder to copy into (made if missing)")
     parser.add_argument("--carry", action="store_true",
                         help="also each unfinished run's newest checkpoint, without its replay's frames (vmbrl3 pack)")
+    parser.add_argument("--since", metavar="REV",
+                        help="the commit the submission starts from: add up the diffs since it, uncommitted included")
+    parser.add_argument("--max-diff-mib", type=float, default=SUBMISSION_LIMIT_MIB - 16,
+                        help="with --since: exit 3 when the diffs pass this (default %(default)s MiB)")
     args = parser.parse_args(argv)
     try:
         saved = save_runs(args.runs_dir, args.to, args.carry)
+        size = diff_size(args.to, args.since) if args.since else None
     except (FileNotFoundError, OSError, ValueError) as err:
         print(f"{parser.prog}: error: {err}", file=sys.stderr)
         return 2
     kept = "; ".join(f"{name}: {what}" for name, what in saved.items())
     print(f"{len(saved)} runs' curves and the ledger copied to {args.to}: {kept or 'no runs'}")
+    if size is None:
+        return 0
+    print(size.describe())
+    if size.total > args.max_diff_mib * 2**20:
+        print(f"{parser.prog}: error: the {size.describe()} pass --max-diff-mib {args.max_diff_mib:g}: carry once "
+              f"per submission (squash what came since: git reset --soft {args.since}, then one commit)",
+              file=sys.stderr)
+        return 3
     return 0
 
 
